@@ -98,15 +98,22 @@ def tiled(history: np.ndarray, episodes: int) -> list[np.ndarray]:
 
 # -- one measurement (runs in a child process) ----------------------------------------------
 class Timer:
-    """Accumulates the seconds spent in a wrapped callable, and the rows of its first argument."""
+    """Accumulates the seconds spent in the wrapped callables, and the rows of their first argument."""
 
-    def __init__(self, fn, count_rows: bool = True):
+    def __init__(self, fn=None, count_rows: bool = True):
         self.fn, self.count_rows, self.seconds, self.rows = fn, count_rows, 0.0, 0
 
     def __call__(self, *args, **kwargs):
+        return self.run(self.fn, *args, **kwargs)
+
+    def wrap(self, fn):
+        """``fn``, timed into this timer's totals."""
+        return lambda *args, **kwargs: self.run(fn, *args, **kwargs)
+
+    def run(self, fn, *args, **kwargs):
         start = time.perf_counter()
         try:
-            return self.fn(*args, **kwargs)
+            return fn(*args, **kwargs)
         finally:
             self.seconds += time.perf_counter() - start
             if self.count_rows:
@@ -131,12 +138,15 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
     density = encode = kde = None
     if is_engine_novelty(strategy):
         # The window (and its KDE) was prepared at the episode end; no episode ends here, so
-        # the one prepared GaussianKDE serves every measured call. Timed on the instance.
+        # the one prepared GaussianKDE serves every measured call. Timed on the instance, as is
+        # each decision step's candidate encoder (made once per search, called per population).
         kde = strategy.kde
         if not isinstance(kde, GaussianKDE):
             raise RuntimeError(f"{type(strategy).__name__} has no prepared GaussianKDE (kde = {kde!r})")
         density = kde.log_density = Timer(kde.log_density)
-        encode = strategy.encode = Timer(strategy.encode)
+        encode = Timer()
+        make_encoder = strategy.encoder.candidate_encoder
+        strategy.encoder.candidate_encoder = lambda state: encode.wrap(make_encoder(state))
     load_before = os.getloadavg()[0]
     env = KukaEnv(config)
     state = env.reset()
@@ -163,7 +173,7 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
     finally:
         env.close()
         if kde is not None:  # unwrap: the class' methods again
-            del kde.log_density, strategy.encode
+            del kde.log_density, strategy.encoder.candidate_encoder
     if kde is not None and strategy.kde is not kde:
         raise RuntimeError("the KDE was re-prepared during the measurement: its calls were not all timed")
     if naive:

@@ -48,6 +48,7 @@ from sklearn.neighbors import KernelDensity
 from workers.config import N_JOINTS, ExperimentConfig
 from workers.env import KukaEnv
 from workers.runner import configure_determinism
+from workers.search import Objective
 from workers.strategies import Choice, History, Strategy
 from workers.strategies.baseline import Baseline
 from workers.strategies.novelty import AutoencoderNovelty, NoveltyStrategy, PCANovelty, constraint_penalty
@@ -96,6 +97,9 @@ class NaiveNovelty(NoveltyStrategy):
 
     def fit_kde(self) -> KernelDensity:
         return KernelDensity(kernel="gaussian", bandwidth=self.config.kde_bandwidth).fit(self.window_codes)
+
+    def search_objective(self, state: np.ndarray) -> Objective:
+        return lambda actions: self.objective(state, actions)  # nothing prepared per decision step
 
     def objective(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Eq. A.1 for one population: B + excess if infeasible, else sklearn's log density."""

@@ -58,6 +58,29 @@ def test_the_arm_tracks_the_blended_velocity():
     assert np.abs(v - dq).max() < 5e-3
 
 
+def test_switching_collision_detection_off_changes_no_bit():
+    """KukaEnv turns collision detection off (nothing can collide); a world with PyBullet's
+    default collision filters must step to the very same joint states, through the joint limits."""
+    config = ExperimentConfig(episodes=1, steps_per_episode=60, seed=4)
+    env = KukaEnv(config)
+    env.reset()
+    with_defaults = KukaEnv(config)
+    with_defaults.reset()
+    c, robot = with_defaults._client, with_defaults._robot
+    for link in range(-1, c.getNumJoints(robot)):  # back to PyBullet's defaults: group 1, mask all
+        c.setCollisionFilterGroupMask(robot, link, collisionFilterGroup=1, collisionFilterMask=-1)
+    assert c.getNumJoints(robot) == 7 and c.getNumBodies() == 1  # the arm alone
+    actions = np.full((60, 7), LIMIT) * np.sign(np.sin(np.arange(60)[:, None] / 7 + np.arange(7)))
+    try:
+        for action in actions:
+            a, b = env.step(action), with_defaults.step(action)
+            np.testing.assert_array_equal(a.joint_positions, b.joint_positions)
+            np.testing.assert_array_equal(a.joint_velocities, b.joint_velocities)
+    finally:
+        env.close()
+        with_defaults.close()
+
+
 def _history_of_baseline(config, episodes=2):
     rng = np.random.default_rng(11)
     pairs = []

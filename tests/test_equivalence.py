@@ -22,15 +22,20 @@ COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"
 
 
 def recorded(strategy):
-    """Log every objective call of ``strategy``: (candidates, values)."""
-    calls, objective = [], strategy.objective
+    """Log every objective call of ``strategy``'s searches: (candidates, values)."""
+    calls, search_objective = [], strategy.search_objective
 
-    def logging_objective(state, actions):
-        values = objective(state, actions)
-        calls.append((actions.copy(), values.copy()))
-        return values
+    def logging_search_objective(state):
+        objective = search_objective(state)
 
-    strategy.objective = logging_objective
+        def logging_objective(actions):
+            values = objective(actions)
+            calls.append((actions.copy(), values.copy()))
+            return values
+
+        return logging_objective
+
+    strategy.search_objective = logging_search_objective
     return calls
 
 

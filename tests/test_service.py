@@ -18,6 +18,7 @@ import pytest
 from tests.server import Server, wait_for
 from workers.config import ExperimentConfig
 from workers.runner import JobSpec, run_job
+from workers.strategies import DEAREST_FIRST, STRATEGIES
 
 SMALL = {"episodes": 3, "steps_per_episode": 4}
 
@@ -62,6 +63,9 @@ def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_fo
     exp = response.json()
     assert len(exp["runs"]) == 6 and {r["status"] for r in exp["runs"]} == {"queued"}
     assert {(r["variant"], r["seed"]) for r in exp["runs"]} == {(v, s) for v in body["variants"] for s in (0, 1)}
+    # Queued dearest variant first (longest-processing-time-first), the seeds in the order given.
+    assert [(r["variant"], r["seed"]) for r in exp["runs"]] == [(v, s) for v in ("autoencoder", "pca", "baseline") for s in (0, 1)]
+    assert sorted(DEAREST_FIRST) == sorted(STRATEGIES)
 
     # Progress moves: follow one run's server-sent events to its end.
     first = exp["runs"][0]["id"]

@@ -1,8 +1,10 @@
 """Gaussian kernel density (section 2.4, Eq. 5.2; Table A.6: Gaussian kernel, bandwidth 0.5).
 
-Exact: every query is scored against every window point, so the result equals sklearn's
-``KernelDensity(kernel="gaussian").score_samples`` (exact at its default atol = rtol = 0) up
-to floating-point rounding. The window side is prepared once (``GaussianKDE``): the novelty
+Exact: every query is scored against every window point; the result is the definition up to
+floating-point rounding (tests/test_density.py checks it against a brute-force log-sum-exp).
+sklearn's ``KernelDensity(kernel="gaussian").score_samples`` agrees within about 1e-8 in the
+log at 4,000 points, except for queries whose kernels all underflow, where its tree is far off.
+The window side is prepared once (``GaussianKDE``): the novelty
 search scores 50 populations per decision step against a window that changes only at
 episode ends.
 
@@ -18,6 +20,11 @@ from __future__ import annotations
 import numpy as np
 
 _TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it shifted
+# Log kernels are raised to at least this before exp: exp of -708..-745 (subnormal results)
+# costs about 100x a normal one on x86, and novelty candidates sit far from most points. A raised
+# term adds at most n e^-700 ~ 4e-301 to a sum that is >= _TINY (else it is redone shifted):
+# a relative change below 1e-20.
+_LOG_KERNEL_FLOOR = -700.0
 _BLOCK_ELEMENTS = 4_000_000  # queries x points of one block of the kernel matrix (32 MB)
 
 
@@ -37,25 +44,51 @@ class GaussianKDE:
         self._augmented_t = np.ascontiguousarray(
             np.hstack([2 * s * p, np.full((n, 1), -s), -s * np.einsum("nd,nd->n", p, p)[:, None]]).T)
         self._log_norm = np.log(n) + 0.5 * d * np.log(2.0 * np.pi * bandwidth * bandwidth)
+        self._s = s
+        self._radius = float(np.sqrt(np.min(self._augmented_t[-1]) / -s))  # max |p - c|
+        self._ones = np.ones(n)  # row sums as one matrix-vector product
+        self._kernel: np.ndarray | None = None  # the reused kernel-matrix buffer (see log_density)
 
     def log_density(self, queries: np.ndarray) -> np.ndarray:
-        """log f_h(x) for each row x of ``queries``."""
+        """log f_h(x) for each row x of ``queries``.
+
+        The kernel matrix of a block is written into one buffer kept between calls: a fresh
+        (16 x 4,000) array each of the 50 populations of a search costs more in page faults
+        than its exponentials. So one instance serves one thread.
+        """
         q = np.atleast_2d(np.asarray(queries, dtype=np.float64)) - self.centre
-        augmented = np.hstack([q, np.einsum("qd,qd->q", q, q)[:, None], np.ones((len(q), 1))])
-        out = np.empty(len(q))
+        m, d = q.shape
+        augmented = np.empty((m, d + 2))
+        augmented[:, :d] = q
+        q_norm2 = np.einsum("qd,qd->q", q, q, out=augmented[:, d])
+        augmented[:, d + 1] = 1.0
+        # -s (|q - c| + max |p - c|)^2 bounds a row's log kernels from below: no floor needed above it.
+        lowest = -self._s * (np.sqrt(q_norm2) + self._radius) ** 2
+        out = np.empty(m)
         block = max(1, _BLOCK_ELEMENTS // self.n)
-        for start in range(0, len(q), block):
+        for start in range(0, m, block):
             qa = augmented[start : start + block]
-            log_kernel = qa @ self._augmented_t
-            total = np.exp(np.minimum(log_kernel, 0.0, out=log_kernel)).sum(axis=1)
-            log_sum = np.log(np.maximum(total, _TINY))
+            log_kernel = self._buffer(len(qa))
+            np.matmul(qa, self._augmented_t, out=log_kernel)
+            if lowest[start : start + block].min() < _LOG_KERNEL_FLOOR:
+                np.maximum(log_kernel, _LOG_KERNEL_FLOOR, out=log_kernel)
+            total = np.exp(log_kernel, out=log_kernel) @ self._ones  # exp <= 1 up to rounding
             low = total < _TINY
             if low.any():  # log-sum-exp shifted by the row maximum, for the far-away queries
                 lk = qa[low] @ self._augmented_t
                 peak = lk.max(axis=1, keepdims=True)
-                log_sum[low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))
-            out[start : start + block] = log_sum
-        return out - self._log_norm
+                total[low] = 1.0
+                out[start : start + block] = np.log(total)
+                out[start : start + block][low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))
+            else:
+                np.log(total, out=out[start : start + block])
+        out -= self._log_norm
+        return out
+
+    def _buffer(self, rows: int) -> np.ndarray:
+        if self._kernel is None or len(self._kernel) < rows:
+            self._kernel = np.empty((rows, self.n))
+        return self._kernel[:rows]
 
 
 def gaussian_kde_log_density(queries: np.ndarray, points: np.ndarray, bandwidth: float) -> np.ndarray:

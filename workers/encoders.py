@@ -7,14 +7,18 @@ Both take an optional standardisation of the pairs (not in the thesis; off by de
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 from sklearn.decomposition import PCA
 from torch import nn
+from torch.nn import functional as F
 
-from workers.config import PAIR_DIM, ExperimentConfig
+from workers.config import N_JOINTS, PAIR_DIM, ExperimentConfig
+
+CandidateEncoder = Callable[[np.ndarray], np.ndarray]  # actions (n, 7) -> codes (n, latent) in one state
 
 
 class Standardizer:
@@ -53,6 +57,16 @@ class PCAEncoder:
     def encode(self, pairs: np.ndarray) -> np.ndarray:
         return (self.standardizer(pairs) - self._mean) @ self._projection
 
+    def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
+        """Codes of (``state``, a) for the actions a of one search. PCA is affine, so the
+        state's share, (s - mean_s) W_s, is computed once per decision step, not per population."""
+        s_dim = 2 * N_JOINTS
+        pair = np.concatenate([state, np.zeros(PAIR_DIM - s_dim)])
+        centred = self.standardizer(pair) - self._mean  # its action half: (0 - m_a) / sc_a - mean_a
+        offset = centred[:s_dim] @ self._projection[:s_dim] + centred[s_dim:] @ self._projection[s_dim:]
+        action_projection = self._projection[s_dim:] / self.standardizer.scale[s_dim:, None]
+        return lambda actions: offset + actions @ action_projection
+
     def reconstruct(self, pairs: np.ndarray) -> np.ndarray:
         assert self.pca is not None
         x = self.pca.inverse_transform(self.pca.transform(self.standardizer(pairs)))
@@ -86,6 +100,7 @@ class AutoencoderEncoder:
             lr=config.ae_learning_rate,
             betas=(config.ae_beta1, config.ae_beta2),
             eps=config.ae_eps,
+            fused=True,  # one kernel per parameter update instead of a dozen small ops: 2x faster here
         )
         self.trained = False
 
@@ -100,10 +115,10 @@ class AutoencoderEncoder:
         losses = []
         self.net.train()
         for _ in range(self.config.ae_epochs):
-            order = torch.randperm(len(x), generator=generator)
+            shuffled = x[torch.randperm(len(x), generator=generator)]  # one gather per epoch
             total = 0.0
             for i in range(0, len(x), batch):
-                xb = x[order[i : i + batch]]
+                xb = shuffled[i : i + batch]
                 self.optimizer.zero_grad()
                 loss = loss_fn(self.net(xb), xb)
                 loss.backward()
@@ -118,6 +133,23 @@ class AutoencoderEncoder:
     def encode(self, pairs: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(self.standardizer(pairs).astype(np.float32))
         return self.net.encoder(x).numpy().astype(np.float64)
+
+    def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
+        """Codes of (``state``, a) for the actions a of one search: ``encode``'s float32 forward
+        pass, bit for bit, called as the three functional ops the encoder's modules run (half
+        the per-call cost of going through the modules, 50 times per decision step)."""
+        linear_in, prelu, linear_out = self.net.encoder
+        params = [t.detach() for t in (linear_in.weight, linear_in.bias, prelu.weight, linear_out.weight, linear_out.bias)]
+        w_in, b_in, slope, w_out, b_out = params
+
+        def encode_actions(actions: np.ndarray) -> np.ndarray:
+            pairs = self.standardizer(np.hstack([np.broadcast_to(state, (len(actions), state.size)), actions]))
+            with torch.inference_mode():
+                x = torch.from_numpy(pairs.astype(np.float32))
+                hidden = F.prelu(F.linear(x, w_in, b_in), slope)
+                return F.linear(hidden, w_out, b_out).numpy().astype(np.float64)
+
+        return encode_actions
 
     @torch.inference_mode()
     def reconstruct(self, pairs: np.ndarray) -> np.ndarray:

@@ -5,6 +5,11 @@ one ``stepSimulation`` is one control step (``fixedTimeStep`` = control step, sp
 ``physics_substeps`` substeps, 12 x 1/240 s). Joints run under VELOCITY_CONTROL with the
 commanded velocity blended from the measured one to the action (Eq. 4.1). PyBullet enforces
 the URDF's joint limits (Table A.7).
+
+The arm is alone in the world and PyBullet tests a multibody's links against each other only
+when asked (``URDF_USE_SELF_COLLISION``), so collision detection can never find a contact:
+it is switched off, which leaves every trajectory bit-identical (tests/test_engine.py) and
+takes about a third off the physics.
 """
 
 from __future__ import annotations
@@ -60,6 +65,8 @@ class KukaEnv:
             deterministicOverlappingPairs=1,
         )
         self._robot = c.loadURDF(URDF_PATH, useFixedBase=True)
+        for link in range(-1, c.getNumJoints(self._robot)):  # -1: the base; nothing to collide with
+            c.setCollisionFilterGroupMask(self._robot, link, collisionFilterGroup=0, collisionFilterMask=0)
         info = [c.getJointInfo(self._robot, j) for j in range(N_JOINTS)]
         return np.array([i[8] for i in info]), np.array([i[9] for i in info])
 

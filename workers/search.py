@@ -14,6 +14,7 @@ from typing import Callable
 
 import cma
 import numpy as np
+from scipy.linalg.lapack import dsyevd as syevd
 
 Objective = Callable[[np.ndarray], np.ndarray]  # (popsize, dim) -> (popsize,), lower is better
 
@@ -100,12 +101,14 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     sqrt_cs, sqrt_cc = math.sqrt(c_sigma * (2 - c_sigma) * mu_eff), math.sqrt(c_c * (2 - c_c) * mu_eff)
 
     sigma = float(sigma0)
-    C, B, D = np.eye(n), np.eye(n), np.ones(n)
+    C, B, BD_t = np.eye(n), np.eye(n), np.eye(n)  # C = B diag(D)^2 B^T; BD_t = (B diag(D))^T
     p_sigma, p_c = np.zeros(n), np.zeros(n)
+    w_neg_n = weights[mu:] * n
     best, best_value = m.copy(), math.inf
+    zs = rng.standard_normal((maxiter, lam, n))  # the same stream as one (lam, n) draw per iteration
     for g in range(maxiter):
-        z = rng.standard_normal((lam, n))
-        y = z @ (B * D).T  # y = B D z ~ N(0, C), and C^(-1/2) y = B z
+        z = zs[g]
+        y = z @ BD_t  # y = B D z ~ N(0, C), and C^(-1/2) y = B z
         candidates = m + sigma * y
         values = np.asarray(objective(candidates), dtype=np.float64)
         order = np.argsort(values, kind="stable")
@@ -115,20 +118,21 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
         y_w = w @ y_ranked[:mu]
         m = m + sigma * y_w  # c_m = 1
         p_sigma = (1 - c_sigma) * p_sigma + sqrt_cs * (B @ (w @ z_ranked[:mu]))  # C^(-1/2) y_w
-        norm_ps = float(np.sqrt(p_sigma @ p_sigma))
+        norm_ps = math.sqrt(p_sigma @ p_sigma)
         h_sigma = norm_ps / math.sqrt(1 - (1 - c_sigma) ** (2 * (g + 1))) < (1.4 + 2 / (n + 1)) * chi_n
-        p_c = (1 - c_c) * p_c + (sqrt_cc * y_w if h_sigma else 0.0)
+        p_c = (1 - c_c) * p_c + sqrt_cc * y_w if h_sigma else (1 - c_c) * p_c
         delta_h = 0.0 if h_sigma else c_c * (2 - c_c)
         # Rank-mu with all lambda weights; a negative weight is rescaled by n / ||C^(-1/2) y||^2.
         z_norm2 = np.einsum("ij,ij->i", z_ranked[mu:], z_ranked[mu:])
-        w_circ = np.concatenate([w, weights[mu:] * n / np.maximum(z_norm2, 1e-300)])
-        rank_mu = (y_ranked.T * w_circ) @ y_ranked
+        w_circ = np.concatenate([w, w_neg_n / np.maximum(z_norm2, 1e-300)])
         C = ((1 + c_1 * delta_h - c_1 - c_mu * weights.sum()) * C + c_1 * np.outer(p_c, p_c)
-             + c_mu * rank_mu)
+             + (c_mu * (y_ranked.T * w_circ)) @ y_ranked)
         sigma *= math.exp((c_sigma / d_sigma) * (norm_ps / chi_n - 1))
-        C = (C + C.T) / 2
-        eigenvalues, B = np.linalg.eigh(C)
-        D = np.sqrt(np.maximum(eigenvalues, 1e-300))
+        # LAPACK's syevd reads C's lower triangle only, so C needs no symmetrising.
+        eigenvalues, B, info = syevd(C, lower=1)
+        if info:
+            raise np.linalg.LinAlgError(f"the eigendecomposition of C failed (LAPACK info {info})")
+        BD_t = (B * np.sqrt(np.maximum(eigenvalues, 1e-300))).T
     return SearchResult(best, best_value, maxiter, maxiter * lam, "maxiter")
 
 

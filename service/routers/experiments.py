@@ -14,6 +14,7 @@ from service.models import INVALID, NOT_FOUND, CancelResult, Experiment, Experim
 from service.views import experiment_view
 from storage.catalog import NewRun
 from workers.provenance import code_version, package_versions
+from workers.strategies import DEAREST_FIRST
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
 
@@ -35,8 +36,9 @@ def create_experiment(body: ExperimentCreate, response: Response, catalog: Catal
                    f"above the cap of {settings.max_decision_steps}"}])
     spec = spec_of(body)
     spec_hash = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
-    runs = [NewRun(variant, c.seed, c.model_dump(mode="json"), c.config_hash(), c.episodes)
-            for variant, c in body.run_configs()]
+    # Queued dearest variant first (see DEAREST_FIRST), seeds in the order given.
+    runs = sorted((NewRun(variant, c.seed, c.model_dump(mode="json"), c.config_hash(), c.episodes)
+                   for variant, c in body.run_configs()), key=lambda run: DEAREST_FIRST.index(run.variant))
     experiment, created = catalog.create_experiment(
         body.name, spec, spec_hash, runs, code_version=code_version(), package_versions=package_versions(),
         max_attempts=settings.max_attempts, force=body.force)

@@ -25,7 +25,7 @@ import numpy as np
 from workers.config import N_JOINTS, ExperimentConfig
 from workers.density import GaussianKDE
 from workers.encoders import AutoencoderEncoder, PCAEncoder
-from workers.search import SEARCHES
+from workers.search import SEARCHES, Objective
 from workers.strategies.base import Choice, EpisodeUpdate, History, Strategy
 from workers.strategies.baseline import sample_baseline_action
 
@@ -60,22 +60,32 @@ class NoveltyStrategy(Strategy):
         self.window_codes = self.encode(history.window(self.config.kde_window_episodes))
         self.kde = GaussianKDE(self.window_codes, self.config.kde_bandwidth)
 
-    def objective(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Eq. A.1 for a whole population: penalty if infeasible, else log density of the code."""
+    def search_objective(self, state: np.ndarray) -> Objective:
+        """Eq. A.1 in ``state``, for whole populations: the penalty if infeasible, else the log
+        density of the code. The state is fixed during one search, so what depends on it alone
+        (the encoder's share of it) is prepared here, once per decision step."""
         cfg = self.config
-        values = constraint_penalty(actions, cfg.velocity_limit, cfg.constraint_penalty)
-        feasible = values == 0.0
-        if feasible.any():
-            pairs = np.hstack([np.broadcast_to(state, (int(feasible.sum()), state.size)), actions[feasible]])
-            values[feasible] = self.kde.log_density(self.encode(pairs))
-        return values
+        encode_actions = self.encoder.candidate_encoder(state)
+
+        def objective(actions: np.ndarray) -> np.ndarray:
+            values = constraint_penalty(actions, cfg.velocity_limit, cfg.constraint_penalty)
+            feasible = values == 0.0
+            if feasible.any():
+                values[feasible] = self.kde.log_density(encode_actions(actions[feasible]))
+            return values
+
+        return objective
+
+    def objective(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Eq. A.1 for one population of ``actions`` in ``state``."""
+        return self.search_objective(state)(actions)
 
     def choose_action(self, state: np.ndarray, history: History) -> Choice:
         cfg = self.config
         if self.window_codes is None:
             return Choice(sample_baseline_action(self.rng, cfg.velocity_limit))
         result = SEARCHES[cfg.search](  # pycma or the lean CMA-ES (config.search)
-            lambda actions: self.objective(state, actions),
+            self.search_objective(state),
             mean=state[N_JOINTS:],  # Table A.2: the mean is the current joint velocity
             sigma0=cfg.cma_sigma0,
             popsize=cfg.cma_popsize,

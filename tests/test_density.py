@@ -1,0 +1,64 @@
+"""The exact Gaussian KDE (workers/density.py) against the definition and hand values.
+
+The reference is the definition computed the slow, safe way: every squared distance, then
+log-sum-exp. (sklearn's tree-based ``score_samples`` is not used as the reference: even at
+atol = rtol = 0 it was off by 7e-9 in the log at 4,000 points, and by 114 for queries whose
+kernels all underflow.)
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+
+from workers import density
+from workers.density import GaussianKDE
+
+
+def reference_log_density(queries, points, bandwidth):
+    d2 = ((queries[:, None, :] - points[None, :, :]) ** 2).sum(axis=-1)
+    d = points.shape[1]
+    return (logsumexp(-d2 / (2 * bandwidth**2), axis=1) - math.log(len(points))
+            - 0.5 * d * math.log(2 * math.pi * bandwidth**2))
+
+
+def test_one_point_by_hand():
+    kde = GaussianKDE(np.zeros((1, 2)), bandwidth=0.5)
+    # N(x; 0, 0.25 I) in 2-D at x = (1, 0): exp(-1 / 0.5) / (2 pi 0.25)
+    assert kde.log_density(np.array([[1.0, 0.0]]))[0] == pytest.approx(-2.0 - math.log(2 * math.pi * 0.25), abs=1e-14)
+
+
+def test_one_instance_many_calls_of_other_sizes_equals_the_definition():
+    """The kernel buffer is reused between calls: sizes that shrink and grow must not leak rows."""
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(4000, 5)) + 3.0  # off-centre: the centring must hold
+    kde = GaussianKDE(points, bandwidth=0.5)
+    for rows in (16, 3, 1, 16, 40, 7):
+        queries = rng.normal(size=(rows, 5)) * 2 + 3.0
+        np.testing.assert_allclose(kde.log_density(queries), reference_log_density(queries, points, 0.5),
+                                   rtol=1e-12, atol=0)
+
+
+def test_blocks_and_far_queries_equal_the_definition(monkeypatch):
+    """Queries split over several blocks, some so far away that every kernel underflows."""
+    monkeypatch.setattr(density, "_BLOCK_ELEMENTS", 3 * 500)  # blocks of 3 queries
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(500, 3))
+    queries = np.vstack([rng.normal(size=(5, 3)), np.full((2, 3), 40.0), rng.normal(size=(3, 3))])
+    got = GaussianKDE(points, bandwidth=0.5).log_density(queries)
+    assert np.isfinite(got).all() and got[5] < -5000  # exp of that is 0.0 in float64
+    np.testing.assert_allclose(got, reference_log_density(queries, points, 0.5), rtol=1e-12, atol=0)
+
+
+def test_kernels_that_underflow_beside_ones_that_do_not_equal_the_definition():
+    """Two clusters 60 bandwidths apart: for a query at one, every kernel of the other is
+    exp(-7200); the subnormal guard raises those terms, and must not move the result."""
+    rng = np.random.default_rng(2)
+    points = np.vstack([rng.normal(size=(300, 5)), rng.normal(size=(300, 5)) + [30.0, 0, 0, 0, 0]])
+    queries = np.vstack([rng.normal(size=(4, 5)), rng.normal(size=(4, 5)) + [30.0, 0, 0, 0, 0]])
+    kde = GaussianKDE(points, bandwidth=0.5)
+    # The guard's bound uses the window's radius about its centre (here about 18).
+    assert kde._radius == pytest.approx(np.linalg.norm(points - points.mean(axis=0), axis=1).max(), rel=1e-12)
+    np.testing.assert_allclose(kde.log_density(queries), reference_log_density(queries, points, 0.5),
+                               rtol=1e-12, atol=0)
