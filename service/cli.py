@@ -69,7 +69,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.variant not in STRATEGIES:
         _fail(f"variant: unknown variant {args.variant!r}; known: {', '.join(STRATEGIES)}")
     overrides = load_config_file(args.config)
-    for field, value in (("episodes", args.episodes), ("steps_per_episode", args.steps), ("seed", args.seed)):
+    for field, value in (("episodes", args.episodes), ("steps_per_episode", args.steps), ("seed", args.seed),
+                         ("search", args.search)):
         if value is not None:
             overrides[field] = value
     try:
@@ -142,6 +143,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
         except ValueError:
             _fail(f"--seeds: a comma-separated list of integers is expected, got {args.seeds!r}")
     body["config"] = {**body.get("config", {}), **load_config_file(args.config)}
+    if args.search:
+        body["config"]["search"] = args.search
     if args.name:
         body["name"] = args.name
     if not body["variants"] or not body["seeds"]:
@@ -213,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=int, help="M decision steps per episode (default 200)")
     run.add_argument("--seed", type=int, help="the run's seed (default 0)")
     run.add_argument("--config", help="a JSON file of config fields")
+    run.add_argument("--search", choices=["cma", "lean"], help="the action search: pycma (default) or the lean CMA-ES")
     run.add_argument("--db", default="runs.duckdb", help="the DuckDB file to write (default runs.duckdb)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
@@ -237,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed")
     submit.add_argument("--seeds", help="comma-separated integers")
     submit.add_argument("--config", help="a JSON file of config overrides")
+    submit.add_argument("--search", choices=["cma", "lean"], help="the action search: pycma (default) or the lean CMA-ES")
     submit.add_argument("--name", help="the experiment's name")
     submit.add_argument("--force", action="store_true", help="a new experiment even if the same one exists")
     submit.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")

@@ -61,6 +61,8 @@ class EpisodeInfo(BaseModel):
     decide_s: float
     fit_s: float
     train_losses: list[float] = Field(description="the autoencoder's mean loss per epoch after this episode")
+    peak_rss_mb: float | None = Field(description="peak resident memory of the worker process that ran it, up to "
+                                                  "its end (MiB)")
 
 
 class Run(BaseModel):
@@ -92,6 +94,8 @@ class Run(BaseModel):
 class RunDetail(Run):
     attempt_history: list[Attempt]
     timings: dict[str, float] = Field(description="seconds over the stored episodes: physics, decide (search), fit, total")
+    peak_rss_mb: float | None = Field(description="the largest peak resident memory of a worker process over the "
+                                                  "stored episodes (MiB); null before the first")
 
 
 class Experiment(BaseModel):

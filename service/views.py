@@ -26,8 +26,9 @@ def run_detail(catalog: Catalog, run: RunRecord) -> RunDetail:
     episodes = catalog.episodes(run.id)
     timings = {key: sum(e[f"{key}_s"] for e in episodes) for key in ("physics", "decide", "fit")}
     timings["total"] = sum(e["seconds"] for e in episodes)
+    peaks = [e["peak_rss_mb"] for e in episodes if e["peak_rss_mb"] is not None]
     return RunDetail(**run_view(run).model_dump(), attempt_history=[Attempt(**a) for a in catalog.attempts(run.id)],
-                     timings=timings)
+                     timings=timings, peak_rss_mb=max(peaks) if peaks else None)
 
 
 def experiment_status(runs: list[RunRecord]) -> str:

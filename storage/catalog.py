@@ -290,9 +290,11 @@ class Catalog:
                 cur.unregister("_pairs")
                 cur.unregister("_control")
             now = _now()
-            cur.execute("INSERT INTO episodes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            cur.execute("INSERT INTO episodes (run_id, episode, attempt, stored_at, seconds, physics_s, decide_s, fit_s, "
+                        "train_losses, peak_rss_mb) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         [run_id, episode, attempt, now, timings.get("total", 0.0), timings.get("physics", 0.0),
-                         timings.get("decide", 0.0), timings.get("fit", 0.0), list(train_losses)])
+                         timings.get("decide", 0.0), timings.get("fit", 0.0), list(train_losses),
+                         timings.get("peak_rss_mb")])
             cur.execute("INSERT INTO checkpoints VALUES (?, ?, ?)", [run_id, episode, checkpoint])
             cur.execute("UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = ?, updated_at = ? WHERE id = ?",
                         [now + dt.timedelta(seconds=lease_seconds), now, run_id])
@@ -394,7 +396,7 @@ class Catalog:
 
     def episodes(self, run_id: str) -> list[dict[str, Any]]:
         cur = self._cursor().execute(
-            "SELECT episode, attempt, stored_at, seconds, physics_s, decide_s, fit_s, train_losses FROM episodes "
+            "SELECT episode, attempt, stored_at, seconds, physics_s, decide_s, fit_s, train_losses, peak_rss_mb FROM episodes "
             "WHERE run_id = ? ORDER BY episode", [run_id])
         names = [d[0] for d in cur.description]
         return [dict(zip(names, row)) for row in cur.fetchall()]

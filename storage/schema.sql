@@ -53,8 +53,10 @@ CREATE TABLE IF NOT EXISTS episodes (
     decide_s      DOUBLE NOT NULL,
     fit_s         DOUBLE NOT NULL,
     train_losses  DOUBLE[] NOT NULL,
+    peak_rss_mb   DOUBLE,             -- the worker process's peak resident memory so far (MiB)
     PRIMARY KEY (run_id, episode)
 );
+ALTER TABLE episodes ADD COLUMN IF NOT EXISTS peak_rss_mb DOUBLE;  -- files written before it existed
 -- The strategy's state after each episode (the last one resumes a run; the others let an
 -- evaluation use the encoder a run had at any episode).
 CREATE TABLE IF NOT EXISTS checkpoints (

@@ -39,6 +39,22 @@ def test_a_config_file_sets_any_field(tmp_path, sanex_cmd):
     assert con.execute("SELECT max(abs(a1)) FROM pairs").fetchall()[0][0] == pytest.approx(0.0872664626, rel=1e-9)
 
 
+def test_search_flag_picks_the_lean_search_and_episodes_record_the_worker_memory(tmp_path, sanex_cmd):
+    db = tmp_path / "lean.duckdb"
+    proc = subprocess.run([sanex_cmd, "run", "--variant", "pca", "--episodes", "2", "--steps", "6", "--search", "lean",
+                           "--db", str(db), "--quiet"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    con = duckdb.connect(str(db), read_only=True)
+    assert json.loads(con.execute("SELECT config FROM runs").fetchall()[0][0])["search"] == "lean"
+    # Episode 1 searched (6 pairs > latent_dim fit a PCA); the lean search always runs its 50 iterations.
+    assert con.execute("SELECT DISTINCT stop_reason FROM pairs WHERE episode = 1").fetchall() == [("maxiter",)]
+    peaks = [r[0] for r in con.execute("SELECT peak_rss_mb FROM episodes ORDER BY episode").fetchall()]
+    assert len(peaks) == 2 and 100 < peaks[0] <= peaks[1] < 4096  # torch and PyBullet are loaded: > 100 MiB
+    bad = subprocess.run([sanex_cmd, "run", "--variant", "pca", "--search", "cmaes", "--db", str(tmp_path / "no.duckdb")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--search" in bad.stderr and not (tmp_path / "no.duckdb").exists()
+
+
 @pytest.mark.parametrize(
     "args, field",
     [

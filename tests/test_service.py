@@ -90,6 +90,8 @@ def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_fo
         assert detail["config"]["seed"] == run["seed"] and len(detail["config_hash"]) == 64
         assert detail["code_version"] and "torch" in detail["package_versions"]
         assert detail["duration_s"] > 0 and detail["attempt_history"][0]["outcome"] == "succeeded"
+        peaks = [e["peak_rss_mb"] for e in client.get(f"/runs/{run['id']}/episodes").json()]
+        assert len(peaks) == 3 and peaks == sorted(peaks) and detail["peak_rss_mb"] == peaks[-1] > 100
         parquet = client.get(f"/runs/{run['id']}/pairs", params={"format": "parquet"})
         csv = client.get(f"/runs/{run['id']}/pairs", params={"format": "csv"})
         rows = client.get(f"/runs/{run['id']}/pairs", params={"format": "json"}).json()

@@ -8,6 +8,7 @@ bit-identical results. It writes nothing itself: the caller stores what it yield
 from __future__ import annotations
 
 import pickle
+import resource
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -47,7 +48,8 @@ class EpisodeResult:
     control_steps: pa.Table
     checkpoint: bytes
     train_losses: list[float] = field(default_factory=list)
-    timings: dict[str, float] = field(default_factory=dict)  # seconds: physics, decide, fit, total
+    # seconds: physics, decide, fit, total; and peak_rss_mb, the process's peak resident memory so far
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 def configure_determinism() -> None:
@@ -112,5 +114,6 @@ def _run_episode(spec: JobSpec, episode: int, env: KukaEnv, strategy, history: H
         control_steps=control_table(spec.run_id, episode, t_episode, config.control_step_s, positions, velocities, commanded),
         checkpoint=pickle.dumps(strategy.state_dict()),
         train_losses=update.train_losses,
-        timings={"physics": physics, "decide": decide, "fit": update.fit_seconds, "total": time.perf_counter() - start},
+        timings={"physics": physics, "decide": decide, "fit": update.fit_seconds, "total": time.perf_counter() - start,
+                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024},  # Linux: KiB
     )

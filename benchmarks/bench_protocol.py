@@ -1,0 +1,169 @@
+"""Wall time of a whole protocol through the service: `sanex serve` with embedded workers, one experiment.
+
+Not a test: prints progress and figures and writes JSON (default benchmarks/results/bench_protocol.json).
+
+    .venv/bin/python benchmarks/bench_protocol.py [--preset thesis] [--search lean] [--workers 2]
+
+It starts a real `sanex serve --workers N` on a loopback port with a fresh DuckDB file, submits
+the preset (``--episodes`` / ``--steps`` shrink it for a smoke run), follows it to its end and
+stops the service. Wall time runs from the submission to the experiment's last stored episode.
+Per run: its duration and worker; per worker process: its peak RSS (``getrusage`` maximum,
+reported with every episode, ``peak_rss_mb`` of ``GET /runs/{id}``); the service process's own
+peak (VmHWM of /proc, Linux) at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from service.client import PRESETS  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+SANEX = str(Path(sys.executable).with_name("sanex"))
+ACTIVE = ("queued", "running")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def peak_rss_mib(pid: int) -> float:
+    """The peak resident set of a live process (Linux: VmHWM in /proc/PID/status), MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmHWM for process {pid}")
+
+
+def wait_until_up(client: httpx.Client, proc: subprocess.Popen, log: Path, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"sanex serve exited with {proc.returncode}: {log.read_text()[-2000:]}")
+        try:
+            if all(w["pid"] for w in client.get("/health").json()["workers"]):
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.5)
+    raise SystemExit(f"sanex serve did not come up within {timeout:.0f} s: {log}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="thesis")
+    parser.add_argument("--search", choices=["cma", "lean"], default="lean", help="the config's search (default lean)")
+    parser.add_argument("--workers", type=int, default=2, help="embedded worker processes (default 2)")
+    parser.add_argument("--episodes", type=int, help="override the preset's episodes (a smoke run)")
+    parser.add_argument("--steps", type=int, help="override the preset's steps_per_episode (a smoke run)")
+    parser.add_argument("--poll", type=float, default=10.0, help="seconds between progress lines (default 10)")
+    parser.add_argument("--data-dir", type=Path, help="keep the DuckDB file here (default: a temporary directory, removed)")
+    parser.add_argument("--out", type=Path, default=RESULTS / "bench_protocol.json")
+    args = parser.parse_args(argv)
+    if args.workers < 1 or args.poll <= 0 or (args.episodes is not None and args.episodes < 1) \
+            or (args.steps is not None and args.steps < 1):
+        parser.error("--workers, --episodes and --steps must be >= 1, --poll > 0")
+
+    body = json.loads(json.dumps(PRESETS[args.preset]))
+    body["config"] = {**body["config"], "search": args.search}
+    if args.episodes:
+        body["config"]["episodes"] = args.episodes
+    if args.steps:
+        body["config"]["steps_per_episode"] = args.steps
+    body["force"] = True
+
+    data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="sanex-protocol-"))
+    data_dir.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    log = data_dir / "serve.log"
+    with open(log, "ab") as log_file:
+        proc = subprocess.Popen([SANEX, "serve", "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir),
+                                 "--workers", str(args.workers)], stdout=log_file, stderr=subprocess.STDOUT)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60.0) as client:
+            wait_until_up(client, proc, log)
+            print(f"sanex serve --workers {args.workers} up on port {port}; submitting {args.preset} "
+                  f"({len(body['variants'])} variants x {len(body['seeds'])} seeds, config {body['config']})", flush=True)
+            started_at = dt.datetime.now(dt.timezone.utc)
+            start = time.monotonic()
+            response = client.post("/experiments", json=body)
+            response.raise_for_status()
+            experiment = response.json()
+            while True:
+                experiment = client.get(f"/experiments/{experiment['id']}").json()
+                elapsed = time.monotonic() - start
+                running = sum(r["status"] == "running" for r in experiment["runs"])
+                print(f"  {elapsed / 60:6.1f} min  {experiment['episodes_done']:>5}/{experiment['episodes_total']} episodes"
+                      f"  {running} running  status {experiment['status']}", flush=True)
+                if experiment["status"] not in ACTIVE:
+                    break
+                time.sleep(args.poll)
+            runs = [client.get(f"/runs/{r['id']}").json() for r in experiment["runs"]]
+            service_rss_peak = peak_rss_mib(proc.pid)
+        last_finish = max(dt.datetime.fromisoformat(r["finished_at"]) for r in runs if r["finished_at"])
+        wall_s = (last_finish - started_at).total_seconds()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        if args.data_dir is None:
+            shutil.rmtree(data_dir, ignore_errors=True)
+
+    workers: dict[str, float] = {}
+    for r in runs:
+        if r["worker"] and r["peak_rss_mb"] is not None:
+            workers[r["worker"]] = max(workers.get(r["worker"], 0.0), r["peak_rss_mb"])
+    by_variant: dict[str, list[float]] = {}
+    for r in runs:
+        by_variant.setdefault(r["variant"], []).append(r["duration_s"])
+
+    print()
+    print(f"{args.preset} preset, search={args.search}, {args.workers} workers on {os.cpu_count()} cores: "
+          f"status {experiment['status']}, wall time {wall_s / 60:.1f} min ({wall_s:.0f} s), "
+          f"{experiment['episodes_done']} episodes")
+    for variant, durations in by_variant.items():
+        print(f"  {variant:<12} {len(durations)} runs, {min(durations) / 60:.1f}-{max(durations) / 60:.1f} min each "
+              f"(sum {sum(durations) / 60:.1f} min)")
+    for worker, rss in sorted(workers.items()):
+        print(f"  worker {worker}: peak RSS {rss:.0f} MiB")
+    print(f"  service process: peak RSS {service_rss_peak:.0f} MiB")
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "date": started_at.isoformat(),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+        "preset": args.preset, "body": body, "workers": args.workers, "status": experiment["status"],
+        "wall_s": wall_s, "episodes_done": experiment["episodes_done"],
+        "runs": [{k: r[k] for k in ("id", "variant", "seed", "status", "worker", "started_at", "finished_at",
+                                    "duration_s", "peak_rss_mb", "timings")} for r in runs],
+        "worker_peak_rss_mb": workers, "service_peak_rss_mb": service_rss_peak,
+    }, indent=1))
+    print(f"wrote {args.out}")
+    return 0 if experiment["status"] == "succeeded" else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
