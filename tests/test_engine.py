@@ -9,6 +9,7 @@ import pyarrow as pa
 import pytest
 
 from workers.config import ExperimentConfig
+from workers.encoders import AutoencoderEncoder, PCAEncoder
 from workers.env import KukaEnv
 from workers.runner import JobSpec, ResumeState, run_job
 from workers.strategies import History, make_strategy
@@ -79,6 +80,25 @@ def test_switching_collision_detection_off_changes_no_bit():
     finally:
         env.close()
         with_defaults.close()
+
+
+@pytest.mark.parametrize("standardize", [False, True])
+def test_candidate_encoders_give_the_codes_of_the_whole_pairs(standardize):
+    """The search encodes (state, a) with a per-state encoder; it must give encode()'s codes:
+    the autoencoder's bit for bit (same float32 forward pass), PCA's to rounding (it is affine)."""
+    config = ExperimentConfig(standardize=standardize)
+    rng = np.random.default_rng(5)
+    data = rng.normal(size=(600, 21)) * rng.uniform(0.1, 3.0, 21) + rng.normal(size=21)
+    pca, ae = PCAEncoder(config), AutoencoderEncoder(config, seed=3)
+    pca.fit(data)
+    ae.train(data, seed=4)
+    state = rng.normal(size=14)
+    by_state = {pca: pca.candidate_encoder(state), ae: ae.candidate_encoder(state)}
+    for rows in (16, 5, 1, 9, 40):
+        actions = rng.uniform(-LIMIT, LIMIT, (rows, 7))
+        pairs = np.hstack([np.tile(state, (rows, 1)), actions])
+        np.testing.assert_array_equal(by_state[ae](actions), ae.encode(pairs))
+        np.testing.assert_allclose(by_state[pca](actions), pca.encode(pairs), rtol=0, atol=1e-12)
 
 
 def _history_of_baseline(config, episodes=2):

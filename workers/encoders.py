@@ -136,20 +136,34 @@ class AutoencoderEncoder:
 
     def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
         """Codes of (``state``, a) for the actions a of one search: ``encode``'s float32 forward
-        pass, bit for bit, called as the three functional ops the encoder's modules run (half
-        the per-call cost of going through the modules, 50 times per decision step)."""
+        pass, bit for bit, at half its per-call cost (it runs 50 times per decision step). The
+        float32 input rows are kept in one buffer whose state columns are filled once per search
+        (standardising is per column, so they hold the same bits as in ``encode``), and the
+        encoder runs as the three functional ops its modules call."""
         linear_in, prelu, linear_out = self.net.encoder
-        params = [t.detach() for t in (linear_in.weight, linear_in.bias, prelu.weight, linear_out.weight, linear_out.bias)]
-        w_in, b_in, slope, w_out, b_out = params
+        w_in, b_in, slope, w_out, b_out = (t.detach() for t in (linear_in.weight, linear_in.bias, prelu.weight,
+                                                                  linear_out.weight, linear_out.bias))
+        s_dim = state.size
+        state_row = self._standardize_columns(state, slice(0, s_dim)).astype(np.float32)
+        rows = np.empty((0, PAIR_DIM), dtype=np.float32)
 
         def encode_actions(actions: np.ndarray) -> np.ndarray:
-            pairs = self.standardizer(np.hstack([np.broadcast_to(state, (len(actions), state.size)), actions]))
+            nonlocal rows
+            if len(actions) > len(rows):  # once per search: a population is at most cma_popsize
+                rows = np.empty((max(len(actions), self.config.cma_popsize), PAIR_DIM), dtype=np.float32)
+                rows[:, :s_dim] = state_row
+            x = rows[: len(actions)]
+            x[:, s_dim:] = self._standardize_columns(actions, slice(s_dim, PAIR_DIM))  # float64 -> float32
             with torch.inference_mode():
-                x = torch.from_numpy(pairs.astype(np.float32))
-                hidden = F.prelu(F.linear(x, w_in, b_in), slope)
+                hidden = F.prelu(F.linear(torch.from_numpy(x), w_in, b_in), slope)
                 return F.linear(hidden, w_out, b_out).numpy().astype(np.float64)
 
         return encode_actions
+
+    def _standardize_columns(self, values: np.ndarray, columns: slice) -> np.ndarray:
+        """The standardiser on some of a pair's columns (the identity when it is off)."""
+        st = self.standardizer
+        return (values - st.mean[columns]) / st.scale[columns] if st.enabled else values
 
     @torch.inference_mode()
     def reconstruct(self, pairs: np.ndarray) -> np.ndarray:

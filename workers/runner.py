@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 import torch
+from threadpoolctl import threadpool_limits
 
 from workers.config import N_JOINTS, ExperimentConfig
 from workers.env import KukaEnv
@@ -53,9 +54,12 @@ class EpisodeResult:
 
 
 def configure_determinism() -> None:
-    """One intra-op thread: torch's reductions then add in one order, process after process."""
+    """One intra-op thread: torch's reductions then add in one order, process after process.
+    BLAS (numpy's OpenBLAS) gets one thread too: a worker is one process per core, and BLAS
+    threads of two workers on two cores only wait on each other."""
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
+    threadpool_limits(1)
 
 
 def run_job(spec: JobSpec, resume: ResumeState | None = None,

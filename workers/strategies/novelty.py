@@ -34,7 +34,7 @@ SEED_BOUND = 2**31 - 1  # seeds drawn for pycma and torch lie in [1, SEED_BOUND)
 
 def constraint_penalty(actions: np.ndarray, limit: float, penalty: float) -> np.ndarray:
     """Eq. A.1's first case per candidate: B + the total excess over the box; 0 where feasible."""
-    excess = np.clip(np.abs(actions) - limit, 0.0, None).sum(axis=1)
+    excess = np.maximum(np.abs(actions) - limit, 0.0).sum(axis=1)
     return np.where(excess > 0, penalty + excess, 0.0)
 
 
