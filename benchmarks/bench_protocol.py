@@ -55,6 +55,12 @@ def peak_rss_mib(pid: int) -> float:
     raise RuntimeError(f"no VmHWM for process {pid}")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process so far (Linux: /proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
 def wait_until_up(client: httpx.Client, proc: subprocess.Popen, log: Path, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -104,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
             wait_until_up(client, proc, log)
             print(f"sanex serve --workers {args.workers} up on port {port}; submitting {args.preset} "
                   f"({len(body['variants'])} variants x {len(body['seeds'])} seeds, config {body['config']})", flush=True)
+            health = client.get("/health").json()
+            cpu_at_submit = {"service": cpu_seconds(proc.pid),
+                             **{w["pid"]: cpu_seconds(w["pid"]) for w in health["workers"] if w["pid"]}}
             started_at = dt.datetime.now(dt.timezone.utc)
             start = time.monotonic()
             response = client.post("/experiments", json=body)
@@ -120,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(args.poll)
             runs = [client.get(f"/runs/{r['id']}").json() for r in experiment["runs"]]
             service_rss_peak = peak_rss_mib(proc.pid)
+            cpu = {"service": cpu_seconds(proc.pid) - cpu_at_submit["service"]}
+            for worker in (w for w in health["workers"] if w["pid"]):
+                cpu[f"worker pid {worker['pid']}"] = cpu_seconds(worker["pid"]) - cpu_at_submit.get(worker["pid"], 0.0)
         last_finish = max(dt.datetime.fromisoformat(r["finished_at"]) for r in runs if r["finished_at"])
         wall_s = (last_finish - started_at).total_seconds()
     finally:
@@ -149,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     for worker, rss in sorted(workers.items()):
         print(f"  worker {worker}: peak RSS {rss:.0f} MiB")
     print(f"  service process: peak RSS {service_rss_peak:.0f} MiB")
+    print("  CPU time from submission to the end: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in cpu.items())
+          + f" (of {args.workers} x {wall_s / 60:.1f} min of wall time on the workers)")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
@@ -159,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": wall_s, "episodes_done": experiment["episodes_done"],
         "runs": [{k: r[k] for k in ("id", "variant", "seed", "status", "worker", "started_at", "finished_at",
                                     "duration_s", "peak_rss_mb", "timings")} for r in runs],
-        "worker_peak_rss_mb": workers, "service_peak_rss_mb": service_rss_peak,
+        "worker_peak_rss_mb": workers, "service_peak_rss_mb": service_rss_peak, "cpu_s": cpu,
     }, indent=1))
     print(f"wrote {args.out}")
     return 0 if experiment["status"] == "succeeded" else 1
