@@ -6,8 +6,11 @@
     the exploration they produce must come from the same distribution. Criterion, per
     statistic: Welch's two-sided t-test between the per-run values of the pycma runs and the
     lean runs (SEEDS runs each; a run is one seed, the independent unit) must NOT reject
-    equality at alpha = 0.01. Four statistics at 0.01 keep the chance of a false alarm, were
-    the two searches equivalent, below 4 %. A non-rejection only means something if the test
+    equality at alpha = 0.01. The statistics: coverage (joint grid cells, workspace voxels),
+    the k-NN entropy of the pairs, mean |a|, and two densities (Eq. 5.2 under a PCA fitted on
+    the run, and the mean log density of the chosen pairs under the search's own KDE window).
+    Six statistics at 0.01 keep the chance of a false alarm, were the two searches equivalent,
+    below 6 %. A non-rejection only means something if the test
     can see a real difference: the same t-test, with the same number of runs, must reject
     equality between the lean novelty runs and the baseline (p < 0.01) for mean |a| and for
     the k-NN entropy. It also rejects the tutorial's older positive-weights-only CMA-ES, whose
@@ -25,6 +28,7 @@ from scipy import stats
 
 from workers import metrics
 from workers.config import ExperimentConfig
+from workers.encoders import PCAEncoder
 from workers.env import KukaEnv
 from workers.runner import JobSpec, run_job
 from workers.search import SEARCHES, cma_search, lean_search
@@ -89,7 +93,8 @@ def test_the_config_chooses_the_search():
 # -- (b) the exploration it produces ---------------------------------------------------------
 SEEDS = range(1, 9)
 EPISODES, STEPS = 4, 20
-STATISTICS = ("joint_grid_cells", "workspace_voxels", "knn_entropy", "mean_abs_action_deg")
+STATISTICS = ("joint_grid_cells", "workspace_voxels", "knn_entropy", "mean_abs_action_deg", "mean_density",
+              "chosen_log_density")
 
 
 def exploration_statistics(variant, search, seed):
@@ -110,7 +115,17 @@ def exploration_statistics(variant, search, seed):
         "knn_entropy": metrics.knn_entropy(pairs),
         # Over the searched episodes: episode 0 draws the baseline in every run.
         "mean_abs_action_deg": float(np.degrees(np.abs(pairs[STEPS:, 14:])).mean()),
+        # Eq. 5.2 on the run's pairs under a PCA (Table A.5) fitted on them, and the density the
+        # search itself reached: the log density of each chosen pair under its KDE window.
+        "mean_density": metrics.mean_kde_density(fitted_pca(config, pairs).encode(pairs), config.kde_bandwidth),
+        "chosen_log_density": float(np.mean(table.column("log_density").to_numpy()[STEPS:])),
     }
+
+
+def fitted_pca(config, pairs):
+    encoder = PCAEncoder(config)
+    encoder.fit(pairs)
+    return encoder
 
 
 def welch_p(a, b):

@@ -4,9 +4,8 @@ Exact: every query is scored against every window point; the result is the defin
 floating-point rounding (tests/test_density.py checks it against a brute-force log-sum-exp).
 sklearn's ``KernelDensity(kernel="gaussian").score_samples`` agrees within about 1e-8 in the
 log at 4,000 points, except for queries whose kernels all underflow, where its tree is far off.
-The window side is prepared once (``GaussianKDE``): the novelty
-search scores 50 populations per decision step against a window that changes only at
-episode ends.
+The window side is prepared once (``GaussianKDE``): the novelty search scores 50 populations
+per decision step against a window that changes only at episode ends.
 
 The log kernels -|x - y|^2 / 2h^2 come out of one matrix product of augmented vectors,
 |x - y|^2 = |x|^2 + |y|^2 - 2 x.y, after centring both sets on the window's mean so that the
