@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from service.cli import search_choices  # noqa: E402
 from service.client import PRESETS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -78,7 +79,7 @@ def wait_until_up(client: httpx.Client, proc: subprocess.Popen, log: Path, timeo
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="thesis")
-    parser.add_argument("--search", choices=["cma", "lean"], default="lean", help="the config's search (default lean)")
+    parser.add_argument("--search", choices=search_choices(), default="lean", help="the config's search (default lean)")
     parser.add_argument("--workers", type=int, default=2, help="embedded worker processes (default 2)")
     parser.add_argument("--episodes", type=int, help="override the preset's episodes (a smoke run)")
     parser.add_argument("--steps", type=int, help="override the preset's steps_per_episode (a smoke run)")

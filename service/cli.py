@@ -8,7 +8,7 @@ import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, get_args
 
 from pydantic import ValidationError
 
@@ -206,6 +206,13 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def search_choices() -> tuple[str, ...]:
+    """The config's ``search`` values (workers.config), for --search."""
+    from workers.config import ExperimentConfig
+
+    return get_args(ExperimentConfig.model_fields["search"].annotation)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sanex", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -216,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=int, help="M decision steps per episode (default 200)")
     run.add_argument("--seed", type=int, help="the run's seed (default 0)")
     run.add_argument("--config", help="a JSON file of config fields")
-    run.add_argument("--search", choices=["cma", "lean"], help="the action search: pycma (default) or the lean CMA-ES")
+    run.add_argument("--search", choices=search_choices(), help="the action search: pycma (default) or the lean CMA-ES")
     run.add_argument("--db", default="runs.duckdb", help="the DuckDB file to write (default runs.duckdb)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
@@ -241,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed")
     submit.add_argument("--seeds", help="comma-separated integers")
     submit.add_argument("--config", help="a JSON file of config overrides")
-    submit.add_argument("--search", choices=["cma", "lean"], help="the action search: pycma (default) or the lean CMA-ES")
+    submit.add_argument("--search", choices=search_choices(), help="the action search: pycma (default) or the lean CMA-ES")
     submit.add_argument("--name", help="the experiment's name")
     submit.add_argument("--force", action="store_true", help="a new experiment even if the same one exists")
     submit.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")

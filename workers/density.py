@@ -72,15 +72,13 @@ class GaussianKDE:
             if lowest[start : start + block].min() < _LOG_KERNEL_FLOOR:
                 np.maximum(log_kernel, _LOG_KERNEL_FLOOR, out=log_kernel)
             total = np.exp(log_kernel, out=log_kernel) @ self._ones  # exp <= 1 up to rounding
+            log_sum = out[start : start + block]
+            np.log(np.maximum(total, _TINY), out=log_sum)
             low = total < _TINY
             if low.any():  # log-sum-exp shifted by the row maximum, for the far-away queries
                 lk = qa[low] @ self._augmented_t
                 peak = lk.max(axis=1, keepdims=True)
-                total[low] = 1.0
-                out[start : start + block] = np.log(total)
-                out[start : start + block][low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))
-            else:
-                np.log(total, out=out[start : start + block])
+                log_sum[low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))
         out -= self._log_norm
         return out
 

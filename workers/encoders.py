@@ -16,7 +16,7 @@ from sklearn.decomposition import PCA
 from torch import nn
 from torch.nn import functional as F
 
-from workers.config import N_JOINTS, PAIR_DIM, ExperimentConfig
+from workers.config import PAIR_DIM, ExperimentConfig
 
 CandidateEncoder = Callable[[np.ndarray], np.ndarray]  # actions (n, 7) -> codes (n, latent) in one state
 
@@ -60,7 +60,7 @@ class PCAEncoder:
     def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
         """Codes of (``state``, a) for the actions a of one search. PCA is affine, so the
         state's share, (s - mean_s) W_s, is computed once per decision step, not per population."""
-        s_dim = 2 * N_JOINTS
+        s_dim = state.size
         pair = np.concatenate([state, np.zeros(PAIR_DIM - s_dim)])
         centred = self.standardizer(pair) - self._mean  # its action half: (0 - m_a) / sc_a - mean_a
         offset = centred[:s_dim] @ self._projection[:s_dim] + centred[s_dim:] @ self._projection[s_dim:]
