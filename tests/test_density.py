@@ -58,7 +58,11 @@ def test_kernels_that_underflow_beside_ones_that_do_not_equal_the_definition():
     points = np.vstack([rng.normal(size=(300, 5)), rng.normal(size=(300, 5)) + [30.0, 0, 0, 0, 0]])
     queries = np.vstack([rng.normal(size=(4, 5)), rng.normal(size=(4, 5)) + [30.0, 0, 0, 0, 0]])
     kde = GaussianKDE(points, bandwidth=0.5)
-    # The guard's bound uses the window's radius about its centre (here about 18).
-    assert kde._radius == pytest.approx(np.linalg.norm(points - points.mean(axis=0), axis=1).max(), rel=1e-12)
+    # The guard is on for these queries: its bound uses the window's radius about its centre
+    # (here about 18), and a kernel can fall below exp(-700) once |q - c| + radius > sqrt(700 / s).
+    centred = points - points.mean(axis=0)
+    radius = np.linalg.norm(centred, axis=1).max()
+    assert kde._floor_norm2 == pytest.approx((np.sqrt(700.0 / 2.0) - radius) ** 2, rel=1e-9)
+    assert (np.sum((queries - points.mean(axis=0)) ** 2, axis=1) > kde._floor_norm2).all()
     np.testing.assert_allclose(kde.log_density(queries), reference_log_density(queries, points, 0.5),
                                rtol=1e-12, atol=0)

@@ -1,4 +1,4 @@
-"""The lean numpy CMA-ES (workers.search.lean_search, config ``search="lean"``).
+"""The lean CMA-ES (workers.search.lean_search, config ``search="lean"``).
 
 (a) As an optimiser: it minimises a sphere and a rotated ill-conditioned ellipsoid in 7-D, as
     fast as pycma, and keeps ``cma_search``'s contract.

@@ -85,7 +85,7 @@ class ExperimentConfig(BaseModel):
     cma_maxiter: Count = 50
     constraint_penalty: NonNegative = 10.0  # B
     # Not in the thesis: "cma" = pycma (A.3); "lean" = workers.search.lean_search, a compact
-    # numpy CMA-ES (other random stream, so other but statistically equivalent actions).
+    # CMA-ES compiled with numba (other random stream, so other but statistically equivalent actions).
     search: Literal["cma", "lean"] = "cma"
 
     # Autoencoder (A.4, Tables A.3, A.4). Hidden width 16; batch size is not in the thesis.

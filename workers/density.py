@@ -43,49 +43,48 @@ class GaussianKDE:
         self._augmented_t = np.ascontiguousarray(
             np.hstack([2 * s * p, np.full((n, 1), -s), -s * np.einsum("nd,nd->n", p, p)[:, None]]).T)
         self._log_norm = np.log(n) + 0.5 * d * np.log(2.0 * np.pi * bandwidth * bandwidth)
-        self._s = s
-        self._radius = float(np.sqrt(np.min(self._augmented_t[-1]) / -s))  # max |p - c|
+        # A row's log kernels are >= -s (|q - c| + max |p - c|)^2, so none can fall below the floor
+        # while |q - c|^2 <= _floor_norm2 (-1: some always may).
+        reach = np.sqrt(-_LOG_KERNEL_FLOOR / s) - np.sqrt(np.min(self._augmented_t[-1]) / -s)
+        self._floor_norm2 = reach * reach if reach > 0 else -1.0
         self._ones = np.ones(n)  # row sums as one matrix-vector product
-        self._kernel: np.ndarray | None = None  # the reused kernel-matrix buffer (see log_density)
+        self._kernel = np.empty((0, n))  # the reused kernel-matrix buffer (see log_density)
 
     def log_density(self, queries: np.ndarray) -> np.ndarray:
         """log f_h(x) for each row x of ``queries``.
 
         The kernel matrix of a block is written into one buffer kept between calls: a fresh
         (16 x 4,000) array each of the 50 populations of a search costs more in page faults
-        than its exponentials. So one instance serves one thread.
+        than its exponentials. So one instance serves one thread. The common case -- one block,
+        no floor, no underflow -- is a dozen numpy calls: at 8 x 4,000 kernels each one counts.
         """
-        q = np.atleast_2d(np.asarray(queries, dtype=np.float64)) - self.centre
-        m, d = q.shape
+        queries = np.atleast_2d(np.asarray(queries, dtype=np.float64))
+        m, d = queries.shape
         augmented = np.empty((m, d + 2))
-        augmented[:, :d] = q
-        q_norm2 = np.einsum("qd,qd->q", q, q, out=augmented[:, d])
+        q = np.subtract(queries, self.centre, out=augmented[:, :d])
+        q_norm2 = np.add.reduce(q * q, axis=1, out=augmented[:, d])
         augmented[:, d + 1] = 1.0
-        # -s (|q - c| + max |p - c|)^2 bounds a row's log kernels from below: no floor needed above it.
-        lowest = -self._s * (np.sqrt(q_norm2) + self._radius) ** 2
         out = np.empty(m)
         block = max(1, _BLOCK_ELEMENTS // self.n)
         for start in range(0, m, block):
             qa = augmented[start : start + block]
-            log_kernel = self._buffer(len(qa))
-            np.matmul(qa, self._augmented_t, out=log_kernel)
-            if lowest[start : start + block].min() < _LOG_KERNEL_FLOOR:
+            if len(self._kernel) < len(qa):
+                self._kernel = np.empty((len(qa), self.n))
+            log_kernel = np.matmul(qa, self._augmented_t, out=self._kernel[: len(qa)])
+            if q_norm2[start : start + block].max() > self._floor_norm2:
                 np.maximum(log_kernel, _LOG_KERNEL_FLOOR, out=log_kernel)
             total = np.exp(log_kernel, out=log_kernel) @ self._ones  # exp <= 1 up to rounding
             log_sum = out[start : start + block]
-            np.log(np.maximum(total, _TINY), out=log_sum)
-            low = total < _TINY
-            if low.any():  # log-sum-exp shifted by the row maximum, for the far-away queries
+            if total.min() >= _TINY:
+                np.log(total, out=log_sum)
+            else:  # log-sum-exp shifted by the row maximum, for the far-away queries
+                np.log(np.maximum(total, _TINY), out=log_sum)
+                low = total < _TINY
                 lk = qa[low] @ self._augmented_t
                 peak = lk.max(axis=1, keepdims=True)
                 log_sum[low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))
         out -= self._log_norm
         return out
-
-    def _buffer(self, rows: int) -> np.ndarray:
-        if self._kernel is None or len(self._kernel) < rows:
-            self._kernel = np.empty((rows, self.n))
-        return self._kernel[:rows]
 
 
 def gaussian_kde_log_density(queries: np.ndarray, points: np.ndarray, bandwidth: float) -> np.ndarray:

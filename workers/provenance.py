@@ -7,7 +7,8 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
-PACKAGES = ("sanex", "numpy", "torch", "pybullet", "cma", "scikit-learn", "pyarrow", "duckdb", "fastapi", "pydantic", "rerun-sdk")
+PACKAGES = ("sanex", "numpy", "scipy", "numba", "torch", "pybullet", "cma", "scikit-learn", "pyarrow", "duckdb", "fastapi",
+            "pydantic", "rerun-sdk")
 
 
 @functools.cache

@@ -1,4 +1,4 @@
-"""The action search (A.3, Table A.2): pycma in our own ask/tell loop, or a lean numpy CMA-ES.
+"""The action search (A.3, Table A.2): pycma in our own ask/tell loop, or a lean compiled CMA-ES.
 
 The caller owns the loop, as in pycma's own examples: each iteration asks for a whole
 population, evaluates it in one call, tells, and the loop records why it stopped. Both
@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import cma
+import numba
 import numpy as np
-from scipy.linalg.lapack import dsyevd as syevd
 
 Objective = Callable[[np.ndarray], np.ndarray]  # (popsize, dim) -> (popsize,), lower is better
 
@@ -58,7 +58,8 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     n / ||C^-1/2 y||^2); cumulative step-size adaptation (c_sigma, d_sigma); rank-one (c_c,
     c_1, with the h_sigma stall) and rank-mu (c_mu) covariance updates; an eigendecomposition
     of C every iteration (cheap at dimension 7). The best candidate of all iterations is
-    returned, as by ``cma_search``.
+    returned, as by ``cma_search``. Sampling and the update are compiled (``_ask``, ``_tell``,
+    numba): at dimension 7 and popsize 16 numpy's per-call overhead was most of their cost.
 
     How it differs from pycma (``cma_search``):
 
@@ -96,44 +97,103 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     c_mu = min(1 - c_1, 2 * (mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff))
     alpha_neg = min(1 + c_1 / c_mu, 1 + 2 * mu_eff_neg / (mu_eff + 2), (1 - c_1 - c_mu) / (n * c_mu)) if c_mu > 0 else 0.0
     weights = np.concatenate([w_pos / w_pos.sum(), alpha_neg * w_neg / -w_neg.sum() if w_neg.size else w_neg])
-    w = weights[:mu]  # recombination (c_m = 1)
     chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))  # E||N(0, I)||
-    sqrt_cs, sqrt_cc = math.sqrt(c_sigma * (2 - c_sigma) * mu_eff), math.sqrt(c_c * (2 - c_c) * mu_eff)
+    constants = _Constants(
+        c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, math.sqrt(c_sigma * (2 - c_sigma) * mu_eff),
+        math.sqrt(c_c * (2 - c_c) * mu_eff), (1.4 + 2 / (n + 1)) * chi_n, float(weights.sum()))
 
-    sigma = float(sigma0)
-    C, B, BD_t = np.eye(n), np.eye(n), np.eye(n)  # C = B diag(D)^2 B^T; BD_t = (B diag(D))^T
+    # The state: mean m, step size sigma, C = B diag(D)^2 B^T, BD_t = (B diag(D))^T, the paths.
+    sigma = np.array([float(sigma0)])
+    C, B, BD_t = np.eye(n), np.eye(n), np.eye(n)
     p_sigma, p_c = np.zeros(n), np.zeros(n)
-    w_neg_n = weights[mu:] * n
+    y, candidates = np.empty((lam, n)), np.empty((lam, n))
     best, best_value = m.copy(), math.inf
     zs = rng.standard_normal((maxiter, lam, n))  # the same stream as one (lam, n) draw per iteration
     for g in range(maxiter):
-        z = zs[g]
-        y = z @ BD_t  # y = B D z ~ N(0, C), and C^(-1/2) y = B z
-        candidates = m + sigma * y
+        _ask(zs[g], m, sigma[0], BD_t, y, candidates)  # y = B D z ~ N(0, C), candidates m + sigma y
         values = np.asarray(objective(candidates), dtype=np.float64)
-        order = np.argsort(values, kind="stable")
-        if values[order[0]] < best_value:
-            best, best_value = candidates[order[0]].copy(), float(values[order[0]])
-        y_ranked, z_ranked = y[order], z[order]
-        y_w = w @ y_ranked[:mu]
-        m = m + sigma * y_w  # c_m = 1
-        p_sigma = (1 - c_sigma) * p_sigma + sqrt_cs * (B @ (w @ z_ranked[:mu]))  # C^(-1/2) y_w
-        norm_ps = math.sqrt(p_sigma @ p_sigma)
-        h_sigma = norm_ps / math.sqrt(1 - (1 - c_sigma) ** (2 * (g + 1))) < (1.4 + 2 / (n + 1)) * chi_n
-        p_c = (1 - c_c) * p_c + sqrt_cc * y_w if h_sigma else (1 - c_c) * p_c
-        delta_h = 0.0 if h_sigma else c_c * (2 - c_c)
-        # Rank-mu with all lambda weights; a negative weight is rescaled by n / ||C^(-1/2) y||^2.
-        z_norm2 = np.einsum("ij,ij->i", z_ranked[mu:], z_ranked[mu:])
-        w_circ = np.concatenate([w, w_neg_n / np.maximum(z_norm2, 1e-300)])
-        C = ((1 + c_1 * delta_h - c_1 - c_mu * weights.sum()) * C + c_1 * np.outer(p_c, p_c)
-             + (c_mu * (y_ranked.T * w_circ)) @ y_ranked)
-        sigma *= math.exp((c_sigma / d_sigma) * (norm_ps / chi_n - 1))
-        # LAPACK's syevd reads C's lower triangle only, so C needs no symmetrising.
-        eigenvalues, B, info = syevd(C, lower=1)
-        if info:
-            raise np.linalg.LinAlgError(f"the eigendecomposition of C failed (LAPACK info {info})")
-        BD_t = (B * np.sqrt(np.maximum(eigenvalues, 1e-300))).T
+        first = _tell(zs[g], y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
+        if values[first] < best_value:
+            best, best_value = candidates[first].copy(), float(values[first])
     return SearchResult(best, best_value, maxiter, maxiter * lam, "maxiter")
+
+
+class _Constants(NamedTuple):
+    c_sigma: float
+    d_sigma: float
+    c_c: float
+    c_1: float
+    c_mu: float
+    chi_n: float
+    sqrt_cs: float  # sqrt(c_sigma (2 - c_sigma) mu_eff)
+    sqrt_cc: float  # sqrt(c_c (2 - c_c) mu_eff)
+    h_sigma_bound: float  # (1.4 + 2 / (n + 1)) E||N(0, I)||
+    weights_sum: float
+
+
+@numba.njit(cache=True)
+def _ask(z, m, sigma, BD_t, y, candidates):  # pragma: no cover - compiled
+    lam, n = z.shape
+    for k in range(lam):
+        for j in range(n):
+            acc = 0.0
+            for i in range(n):
+                acc += z[k, i] * BD_t[i, j]
+            y[k, j] = acc
+            candidates[k, j] = m[j] + sigma * acc
+
+
+@numba.njit(cache=True)
+def _tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):  # pragma: no cover - compiled
+    """One update of the tutorial's Fig. 6 from the population (z, y) and its values, in place
+    on m, sigma[0], C, B, BD_t and the paths; returns the index of the population's best."""
+    lam, n = z.shape
+    order = np.argsort(values, kind="mergesort")  # stable: ties keep the population's order
+    y_w, z_w = np.zeros(n), np.zeros(n)
+    for r in range(mu):
+        for j in range(n):
+            y_w[j] += weights[r] * y[order[r], j]
+            z_w[j] += weights[r] * z[order[r], j]
+    s = sigma[0]
+    for j in range(n):
+        m[j] += s * y_w[j]  # c_m = 1
+    norm2 = 0.0
+    for i in range(n):  # p_sigma gets C^(-1/2) y_w = B z_w
+        acc = 0.0
+        for j in range(n):
+            acc += B[i, j] * z_w[j]
+        p_sigma[i] = (1 - k.c_sigma) * p_sigma[i] + k.sqrt_cs * acc
+        norm2 += p_sigma[i] * p_sigma[i]
+    norm_ps = math.sqrt(norm2)
+    h_sigma = norm_ps / math.sqrt(1 - (1 - k.c_sigma) ** (2 * (g + 1))) < k.h_sigma_bound
+    for j in range(n):
+        p_c[j] = (1 - k.c_c) * p_c[j] + (k.sqrt_cc * y_w[j] if h_sigma else 0.0)
+    delta_h = 0.0 if h_sigma else k.c_c * (2 - k.c_c)
+    # Rank-mu with all lambda weights; a negative weight is rescaled by n / ||C^(-1/2) y||^2.
+    w_circ = np.empty(lam)
+    for r in range(lam):
+        if r < mu:
+            w_circ[r] = weights[r]
+        else:
+            z_norm2 = 0.0
+            for j in range(n):
+                z_norm2 += z[order[r], j] * z[order[r], j]
+            w_circ[r] = weights[r] * n / max(z_norm2, 1e-300)
+    decay = 1 + k.c_1 * delta_h - k.c_1 - k.c_mu * k.weights_sum
+    for i in range(n):
+        for j in range(i + 1):  # C stays exactly symmetric: the lower triangle, mirrored
+            rank_mu = 0.0
+            for r in range(lam):
+                rank_mu += w_circ[r] * y[order[r], i] * y[order[r], j]
+            C[i, j] = C[j, i] = decay * C[i, j] + k.c_1 * p_c[i] * p_c[j] + k.c_mu * rank_mu
+    sigma[0] = s * math.exp((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1))
+    eigenvalues, vectors = np.linalg.eigh(C)  # raises if LAPACK fails
+    for j in range(n):  # column j of B is the eigenvector of eigenvalue D_j^2
+        d = math.sqrt(max(eigenvalues[j], 1e-300))
+        for i in range(n):
+            B[i, j] = vectors[i, j]
+            BD_t[j, i] = vectors[i, j] * d
+    return order[0]
 
 
 Search = Callable[[Objective, np.ndarray, float, int, int, int], SearchResult]
