@@ -31,7 +31,7 @@ from workers.config import ExperimentConfig
 from workers.encoders import PCAEncoder
 from workers.env import KukaEnv
 from workers.runner import JobSpec, run_job
-from workers.search import SEARCHES, cma_search, lean_search
+from workers.search import SEARCHES, _ask, _tell, _tutorial_constants, cma_search, lean_search
 
 DIM = 7
 
@@ -75,6 +75,61 @@ def test_lean_search_keeps_the_contract_of_cma_search():
     with pytest.raises(ValueError):
         lean_search(sphere, np.zeros(DIM), 0.25, 16, 50, 0)
     assert SEARCHES == {"cma": cma_search, "lean": lean_search}
+
+
+def reference_update(z, values, g, m, sigma, C, B, p_sigma, p_c, n, lam):
+    """One iteration of the tutorial's Fig. 6 in plain numpy, the equations as written."""
+    weights, mu, k = _tutorial_constants(n, lam)
+    eigenvalues, vectors = np.linalg.eigh(C)
+    assert np.allclose(vectors, B)
+    y = z @ (B * np.sqrt(eigenvalues)).T
+    order = np.argsort(values, kind="stable")
+    y_r, z_r = y[order], z[order]
+    y_w = weights[:mu] @ y_r[:mu]
+    m = m + sigma * y_w
+    p_sigma = (1 - k.c_sigma) * p_sigma + k.sqrt_cs * (B @ (weights[:mu] @ z_r[:mu]))
+    norm_ps = np.linalg.norm(p_sigma)
+    h_sigma = norm_ps / np.sqrt(1 - (1 - k.c_sigma) ** (2 * (g + 1))) < k.h_sigma_bound
+    p_c = (1 - k.c_c) * p_c + (k.sqrt_cc * y_w if h_sigma else 0.0)
+    delta_h = 0.0 if h_sigma else k.c_c * (2 - k.c_c)
+    w_circ = weights.copy()
+    w_circ[mu:] *= n / np.sum(z_r[mu:] ** 2, axis=1)
+    C = ((1 + k.c_1 * delta_h - k.c_1 - k.c_mu * weights.sum()) * C + k.c_1 * np.outer(p_c, p_c)
+         + k.c_mu * sum(w * np.outer(v, v) for w, v in zip(w_circ, y_r)))
+    sigma = sigma * np.exp((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1))
+    return y, order[0], m, sigma, C, p_sigma, p_c, h_sigma
+
+
+@pytest.mark.parametrize("stalled", [False, True])
+def test_the_compiled_update_is_the_tutorials(stalled):
+    """``_ask`` and ``_tell`` against the equations in numpy, from a random state (an SPD C, paths
+    off zero); ``stalled`` makes |p_sigma| large, so h_sigma = 0 takes the other branch."""
+    rng = np.random.default_rng(5)
+    n, lam, g = DIM, 16, 3
+    weights, mu, constants = _tutorial_constants(n, lam)
+    a = rng.normal(size=(n, n))
+    C = a @ a.T / n + 0.1 * np.eye(n)
+    eigenvalues, B = np.linalg.eigh(C)
+    BD_t = (B * np.sqrt(eigenvalues)).T
+    m, sigma = rng.normal(size=n), np.array([0.3])
+    p_sigma, p_c = rng.normal(size=n) * (20.0 if stalled else 0.3), rng.normal(size=n) * 0.1
+    z, values = rng.standard_normal((lam, n)), rng.normal(size=lam)
+    want = reference_update(z, values, g, m, sigma[0], C, B, p_sigma, p_c, n, lam)
+    assert bool(want[-1]) is not stalled
+
+    y, candidates = np.empty((lam, n)), np.empty((lam, n))
+    _ask(z, m, sigma[0], BD_t, y, candidates)
+    np.testing.assert_allclose(y, want[0], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(candidates, m + sigma[0] * want[0], rtol=1e-12, atol=1e-14)
+    first = _tell(z, y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
+    assert first == want[1] == int(np.argmin(values))
+    for got, expected in zip((m, sigma[0], C, p_sigma, p_c), want[2:7]):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-14)
+    assert np.array_equal(C, C.T)  # exactly symmetric
+    # B and BD_t are the eigendecomposition of the new C.
+    np.testing.assert_allclose(B.T @ B, np.eye(n), atol=1e-12)
+    np.testing.assert_allclose(BD_t.T @ BD_t, C, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(B @ np.diag(np.linalg.eigvalsh(C)) @ B.T, C, rtol=1e-12, atol=1e-14)
 
 
 def test_the_config_chooses_the_search():

@@ -83,24 +83,7 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     rng = np.random.default_rng(seed)
     m = np.array(mean, dtype=np.float64)
     n, lam = m.size, int(popsize)
-    mu = lam // 2
-    # Table 1 of the tutorial: log-linear raw weights for all lambda ranks, the best mu
-    # positive (summing to 1, the recombination weights), the rest negative (active CMA).
-    w_raw = math.log((lam + 1) / 2) - np.log(np.arange(1, lam + 1))
-    w_pos, w_neg = w_raw[:mu], w_raw[mu:]
-    mu_eff = float(w_pos.sum() ** 2 / np.sum(w_pos * w_pos))
-    mu_eff_neg = float(w_neg.sum() ** 2 / np.sum(w_neg * w_neg)) if w_neg.size else 0.0
-    c_sigma = (mu_eff + 2) / (n + mu_eff + 5)
-    d_sigma = 1 + 2 * max(0.0, math.sqrt((mu_eff - 1) / (n + 1)) - 1) + c_sigma
-    c_c = (4 + mu_eff / n) / (n + 4 + 2 * mu_eff / n)
-    c_1 = 2 / ((n + 1.3) ** 2 + mu_eff)
-    c_mu = min(1 - c_1, 2 * (mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff))
-    alpha_neg = min(1 + c_1 / c_mu, 1 + 2 * mu_eff_neg / (mu_eff + 2), (1 - c_1 - c_mu) / (n * c_mu)) if c_mu > 0 else 0.0
-    weights = np.concatenate([w_pos / w_pos.sum(), alpha_neg * w_neg / -w_neg.sum() if w_neg.size else w_neg])
-    chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))  # E||N(0, I)||
-    constants = _Constants(
-        c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, math.sqrt(c_sigma * (2 - c_sigma) * mu_eff),
-        math.sqrt(c_c * (2 - c_c) * mu_eff), (1.4 + 2 / (n + 1)) * chi_n, float(weights.sum()))
+    weights, mu, constants = _tutorial_constants(n, lam)
 
     # The state: mean m, step size sigma, C = B diag(D)^2 B^T, BD_t = (B diag(D))^T, the paths.
     sigma = np.array([float(sigma0)])
@@ -110,7 +93,7 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     best, best_value = m.copy(), math.inf
     zs = rng.standard_normal((maxiter, lam, n))  # the same stream as one (lam, n) draw per iteration
     for g in range(maxiter):
-        _ask(zs[g], m, sigma[0], BD_t, y, candidates)  # y = B D z ~ N(0, C), candidates m + sigma y
+        _ask(zs[g], m, sigma[0], BD_t, y, candidates)
         values = np.asarray(objective(candidates), dtype=np.float64)
         first = _tell(zs[g], y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
         if values[first] < best_value:
@@ -131,8 +114,31 @@ class _Constants(NamedTuple):
     weights_sum: float
 
 
+def _tutorial_constants(n: int, lam: int) -> tuple[np.ndarray, int, _Constants]:
+    """The tutorial's default constants for dimension n and population lam: weights, mu, the rest."""
+    mu = lam // 2
+    # Table 1 of the tutorial: log-linear raw weights for all lambda ranks, the best mu
+    # positive (summing to 1, the recombination weights), the rest negative (active CMA).
+    w_raw = math.log((lam + 1) / 2) - np.log(np.arange(1, lam + 1))
+    w_pos, w_neg = w_raw[:mu], w_raw[mu:]
+    mu_eff = float(w_pos.sum() ** 2 / np.sum(w_pos * w_pos))
+    mu_eff_neg = float(w_neg.sum() ** 2 / np.sum(w_neg * w_neg)) if w_neg.size else 0.0
+    c_sigma = (mu_eff + 2) / (n + mu_eff + 5)
+    d_sigma = 1 + 2 * max(0.0, math.sqrt((mu_eff - 1) / (n + 1)) - 1) + c_sigma
+    c_c = (4 + mu_eff / n) / (n + 4 + 2 * mu_eff / n)
+    c_1 = 2 / ((n + 1.3) ** 2 + mu_eff)
+    c_mu = min(1 - c_1, 2 * (mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff))
+    alpha_neg = min(1 + c_1 / c_mu, 1 + 2 * mu_eff_neg / (mu_eff + 2), (1 - c_1 - c_mu) / (n * c_mu)) if c_mu > 0 else 0.0
+    weights = np.concatenate([w_pos / w_pos.sum(), alpha_neg * w_neg / -w_neg.sum() if w_neg.size else w_neg])
+    chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))  # E||N(0, I)||
+    return weights, mu, _Constants(
+        c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, math.sqrt(c_sigma * (2 - c_sigma) * mu_eff),
+        math.sqrt(c_c * (2 - c_c) * mu_eff), (1.4 + 2 / (n + 1)) * chi_n, float(weights.sum()))
+
+
 @numba.njit(cache=True)
-def _ask(z, m, sigma, BD_t, y, candidates):  # pragma: no cover - compiled
+def _ask(z, m, sigma, BD_t, y, candidates):
+    """The population from the standard normals z: y = z BD_t (y ~ N(0, C)), candidates m + sigma y."""
     lam, n = z.shape
     for k in range(lam):
         for j in range(n):
@@ -144,7 +150,7 @@ def _ask(z, m, sigma, BD_t, y, candidates):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):  # pragma: no cover - compiled
+def _tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
     """One update of the tutorial's Fig. 6 from the population (z, y) and its values, in place
     on m, sigma[0], C, B, BD_t and the paths; returns the index of the population's best."""
     lam, n = z.shape
