@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pyarrow as pa
+import pybullet
 import pytest
 
 from workers.config import ExperimentConfig
@@ -14,6 +15,7 @@ from workers.env import KukaEnv
 from workers.runner import JobSpec, ResumeState, run_job
 from workers.strategies import History, make_strategy
 from workers.strategies.baseline import sample_baseline_action
+from workers.strategies.novelty import constraint_penalty
 
 LIMIT = np.radians(10.0)
 
@@ -67,10 +69,10 @@ def test_switching_collision_detection_off_changes_no_bit():
     env.reset()
     with_defaults = KukaEnv(config)
     with_defaults.reset()
-    c, robot = with_defaults._client, with_defaults._robot
-    for link in range(-1, c.getNumJoints(robot)):  # back to PyBullet's defaults: group 1, mask all
-        c.setCollisionFilterGroupMask(robot, link, collisionFilterGroup=1, collisionFilterMask=-1)
-    assert c.getNumJoints(robot) == 7 and c.getNumBodies() == 1  # the arm alone
+    robot, on_client = with_defaults._robot, {"physicsClientId": with_defaults.client_id}
+    for link in range(-1, pybullet.getNumJoints(robot, **on_client)):  # back to PyBullet's defaults: group 1, mask all
+        pybullet.setCollisionFilterGroupMask(robot, link, collisionFilterGroup=1, collisionFilterMask=-1, **on_client)
+    assert pybullet.getNumJoints(robot, **on_client) == 7 and pybullet.getNumBodies(**on_client) == 1  # the arm alone
     actions = np.full((60, 7), LIMIT) * np.sign(np.sin(np.arange(60)[:, None] / 7 + np.arange(7)))
     try:
         for action in actions:
@@ -80,6 +82,20 @@ def test_switching_collision_detection_off_changes_no_bit():
     finally:
         env.close()
         with_defaults.close()
+
+
+def test_constraint_penalty_is_eq_a1_first_case():
+    """B + the total excess over the box where some |a_i| > a_c, else 0; by hand, and against the
+    same sum written in numpy on random populations (bit for bit: it is the same left-to-right sum)."""
+    actions = np.array([[0.1, -0.2, 0.0, 0.3, -0.5, 0.5, 0.2],  # on the boundary: feasible
+                        [0.7, 0.0, 0.0, 0.0, 0.0, 0.0, -0.6],  # 0.2 + 0.1 over
+                        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(constraint_penalty(actions, 0.5, 10.0), [0.0, 10.3, 0.0], rtol=0, atol=1e-15)
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        population = rng.normal(0.0, rng.uniform(0.05, 1.0), (int(rng.integers(1, 20)), 7))
+        excess = np.maximum(np.abs(population) - 0.5, 0.0).sum(axis=1)
+        np.testing.assert_array_equal(constraint_penalty(population, 0.5, 10.0), np.where(excess > 0, 10.0 + excess, 0.0))
 
 
 @pytest.mark.parametrize("standardize", [False, True])

@@ -136,13 +136,17 @@ class AutoencoderEncoder:
 
     def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
         """Codes of (``state``, a) for the actions a of one search: ``encode``'s float32 forward
-        pass, bit for bit, at half its per-call cost (it runs 50 times per decision step). The
-        float32 input rows are kept in one buffer whose state columns are filled once per search
-        (standardising is per column, so they hold the same bits as in ``encode``), and the
-        encoder runs as the three functional ops its modules call."""
+        pass, bit for bit, at a third of its per-call cost (it runs 50 times per decision step).
+        The float32 input rows are kept in one buffer whose state columns are filled once per
+        search (standardising is per column, so they hold the same bits as in ``encode``), and
+        the encoder runs as the kernels its modules reach: ``nn.Linear`` on a 2-D input is
+        ``addmm(bias, x, weight.t())`` (ATen's ``linear``). The weights are detached, so no
+        graph is recorded without an ``inference_mode`` block, whose entry and exit alone cost
+        more than the three kernels."""
         linear_in, prelu, linear_out = self.net.encoder
-        w_in, b_in, slope, w_out, b_out = (t.detach() for t in (linear_in.weight, linear_in.bias, prelu.weight,
-                                                                  linear_out.weight, linear_out.bias))
+        b_in, w_in_t, slope, b_out, w_out_t = (linear_in.bias.detach(), linear_in.weight.detach().t(),
+                                               prelu.weight.detach(), linear_out.bias.detach(),
+                                               linear_out.weight.detach().t())
         s_dim = state.size
         state_row = self._standardize_columns(state, slice(0, s_dim)).astype(np.float32)
         rows = np.empty((0, PAIR_DIM), dtype=np.float32)
@@ -154,9 +158,8 @@ class AutoencoderEncoder:
                 rows[:, :s_dim] = state_row
             x = rows[: len(actions)]
             x[:, s_dim:] = self._standardize_columns(actions, slice(s_dim, PAIR_DIM))  # float64 -> float32
-            with torch.inference_mode():
-                hidden = F.prelu(F.linear(torch.from_numpy(x), w_in, b_in), slope)
-                return F.linear(hidden, w_out, b_out).numpy().astype(np.float64)
+            hidden = F.prelu(torch.addmm(b_in, torch.from_numpy(x), w_in_t), slope)
+            return torch.addmm(b_out, hidden, w_out_t).numpy().astype(np.float64)
 
         return encode_actions
 

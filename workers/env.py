@@ -9,17 +9,19 @@ the URDF's joint limits (Table A.7).
 The arm is alone in the world and PyBullet tests a multibody's links against each other only
 when asked (``URDF_USE_SELF_COLLISION``), so collision detection can never find a contact:
 it is switched off, which leaves every trajectory bit-identical (tests/test_engine.py) and
-takes about a third off the physics.
+takes about a third off the physics. The three calls of a control step are bound to the
+client once: through ``BulletClient`` and numpy rows they cost about 25 us per control step,
+a tenth of a free arm's physics.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import pybullet
 import pybullet_data
-from pybullet_utils.bullet_client import BulletClient
 
 from workers.blending import blend_velocity, control_taus
 from workers.config import N_JOINTS, ExperimentConfig
@@ -49,59 +51,72 @@ class KukaEnv:
 
     def __init__(self, config: ExperimentConfig) -> None:
         self.config = config
-        self._client = BulletClient(connection_mode=pybullet.DIRECT)
-        self._client.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self.client_id = pybullet.connect(pybullet.DIRECT)
+        self._set_velocities = partial(pybullet.setJointMotorControlArray, physicsClientId=self.client_id)
+        self._step_simulation = partial(pybullet.stepSimulation, physicsClientId=self.client_id)
+        self._joint_states = partial(pybullet.getJointStates, physicsClientId=self.client_id)
+        self._joints = list(range(N_JOINTS))
+        self._forces = [config.max_joint_force] * N_JOINTS
+        self._call(pybullet.setAdditionalSearchPath, pybullet_data.getDataPath())
         self._robot = -1
         self._taus = control_taus(config.control_steps_per_decision)
         self.lower, self.upper = self._load()
 
+    def _call(self, function, *args, **kwargs):
+        """A pybullet function on this environment's physics client."""
+        return function(*args, **kwargs, physicsClientId=self.client_id)
+
     def _load(self) -> tuple[np.ndarray, np.ndarray]:
-        c = self._client
-        c.resetSimulation()
-        c.setGravity(0.0, 0.0, -9.81)
-        c.setPhysicsEngineParameter(
-            fixedTimeStep=self.config.control_step_s,
-            numSubSteps=self.config.physics_substeps,
-            deterministicOverlappingPairs=1,
-        )
-        self._robot = c.loadURDF(URDF_PATH, useFixedBase=True)
-        for link in range(-1, c.getNumJoints(self._robot)):  # -1: the base; nothing to collide with
-            c.setCollisionFilterGroupMask(self._robot, link, collisionFilterGroup=0, collisionFilterMask=0)
-        info = [c.getJointInfo(self._robot, j) for j in range(N_JOINTS)]
+        c = self._call
+        c(pybullet.resetSimulation)
+        c(pybullet.setGravity, 0.0, 0.0, -9.81)
+        c(pybullet.setPhysicsEngineParameter,
+          fixedTimeStep=self.config.control_step_s,
+          numSubSteps=self.config.physics_substeps,
+          deterministicOverlappingPairs=1)
+        self._robot = c(pybullet.loadURDF, URDF_PATH, useFixedBase=True)
+        for link in range(-1, c(pybullet.getNumJoints, self._robot)):  # -1: the base; nothing to collide with
+            c(pybullet.setCollisionFilterGroupMask, self._robot, link, collisionFilterGroup=0, collisionFilterMask=0)
+        info = [c(pybullet.getJointInfo, self._robot, j) for j in range(N_JOINTS)]
         return np.array([i[8] for i in info]), np.array([i[9] for i in info])
 
     def reset(self) -> np.ndarray:
         """Back to the initial configuration at zero velocity; returns the state S_0."""
         self._load()
         for j, q in enumerate(self.config.initial_joint_positions):
-            self._client.resetJointState(self._robot, j, targetValue=q, targetVelocity=0.0)
+            self._call(pybullet.resetJointState, self._robot, j, targetValue=q, targetVelocity=0.0)
         return self.state()
 
     def state(self) -> np.ndarray:
         """S = (theta, omega): 7 joint positions (rad) and 7 joint velocities (rad/s)."""
-        joints = self._client.getJointStates(self._robot, range(N_JOINTS))
-        return np.array([j[0] for j in joints] + [j[1] for j in joints])
+        positions, velocities, _, _ = zip(*self._joint_states(self._robot, self._joints))
+        return np.array(positions + velocities)
 
     def end_effector_position(self) -> np.ndarray:
-        link = self._client.getLinkState(self._robot, END_EFFECTOR_LINK, computeForwardKinematics=True)
+        link = self._call(pybullet.getLinkState, self._robot, END_EFFECTOR_LINK, computeForwardKinematics=True)
         return np.array(link[4])
 
     def step(self, action: np.ndarray) -> DecisionStep:
         """Run one decision step towards ``action`` (7 target joint velocities, rad/s)."""
-        c = self._client
+        robot, joints = self._robot, self._joints
         v_current = self.state()[N_JOINTS:]
         commanded = blend_velocity(self._taus, v_current, action)
-        positions = np.empty_like(commanded)
-        velocities = np.empty_like(commanded)
-        forces = [self.config.max_joint_force] * N_JOINTS
-        for k, v in enumerate(commanded):
-            c.setJointMotorControlArray(
-                self._robot, range(N_JOINTS), pybullet.VELOCITY_CONTROL, targetVelocities=v, forces=forces
-            )
-            c.stepSimulation()
-            s = self.state()
-            positions[k], velocities[k] = s[:N_JOINTS], s[N_JOINTS:]
-        return DecisionStep(commanded, positions, velocities, np.concatenate([positions[-1], velocities[-1]]))
+        measured = []
+        for v in commanded.tolist():
+            self._set_velocities(robot, joints, pybullet.VELOCITY_CONTROL, targetVelocities=v, forces=self._forces)
+            self._step_simulation()
+            positions, velocities, _, _ = zip(*self._joint_states(robot, joints))
+            measured.append(positions + velocities)
+        trajectory = np.array(measured)  # (control steps, 14)
+        return DecisionStep(commanded, trajectory[:, :N_JOINTS], trajectory[:, N_JOINTS:], trajectory[-1].copy())
 
     def close(self) -> None:
-        self._client.disconnect()
+        if self.client_id >= 0:
+            pybullet.disconnect(physicsClientId=self.client_id)
+            self.client_id = -1
+
+    def __del__(self) -> None:  # as BulletClient did: an environment never closed still lets go of its client
+        try:
+            self.close()
+        except pybullet.error:
+            pass

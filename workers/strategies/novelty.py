@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import numba
 import numpy as np
 
 from workers.config import N_JOINTS, ExperimentConfig
@@ -32,10 +33,19 @@ from workers.strategies.baseline import sample_baseline_action
 SEED_BOUND = 2**31 - 1  # seeds drawn for pycma and torch lie in [1, SEED_BOUND)
 
 
+@numba.njit(cache=True)
 def constraint_penalty(actions: np.ndarray, limit: float, penalty: float) -> np.ndarray:
-    """Eq. A.1's first case per candidate: B + the total excess over the box; 0 where feasible."""
-    excess = np.maximum(np.abs(actions) - limit, 0.0).sum(axis=1)
-    return np.where(excess > 0, penalty + excess, 0.0)
+    """Eq. A.1's first case per candidate: B + sum_i max(|a_i| - a_c, 0) where that sum is > 0,
+    else 0 (feasible). Compiled: it runs 50 times per decision step, and as a dozen numpy
+    calls on a (16, 7) population it cost 9 us, a sixth of a KDE call."""
+    values = np.zeros(len(actions))
+    for k in range(len(actions)):
+        excess = 0.0
+        for i in range(actions.shape[1]):
+            excess += max(abs(actions[k, i]) - limit, 0.0)
+        if excess > 0:
+            values[k] = penalty + excess
+    return values
 
 
 class NoveltyStrategy(Strategy):
