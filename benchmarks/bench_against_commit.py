@@ -9,8 +9,8 @@ different times cannot tell whether a change made the engine faster. This checks
 into a temporary git worktree and runs both trees alternately, round after round, each in a
 fresh child process: the strategy of ``bench_decision_step.setup`` (engine, ``search: lean``,
 K = 20, L = 50, on the cached baseline history), 3 unmeasured steps, then ``--steps`` measured
-decision steps (decide + physics, CPU time). The child reports its last state, so the table
-also says whether both trees computed the same trajectory.
+decision steps (``measure_steps``: decide + physics, wall time). The child reports its actions,
+so the table also says whether both trees computed the same trajectory.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,26 +29,14 @@ WARMUP = 3
 
 
 def child(tree: str, variant: str, steps: int, history_path: str) -> None:
-    """One measurement with ``tree``'s code (its packages come first on sys.path)."""
+    """One measurement with ``tree``'s code (its packages come first on sys.path): its own
+    ``bench_decision_step.setup`` and ``measure_steps``."""
     sys.path.insert(0, tree)
-    from benchmarks.bench_decision_step import setup
-    from workers.env import KukaEnv
+    from benchmarks.bench_decision_step import measure_steps, setup
 
-    strategy, config, history, _, _ = setup(variant, "engine", history_path, 50, 20, 1)
-    strategy.config = config.model_copy(update={"search": "lean"})
-    env = KukaEnv(strategy.config)
-    state = env.reset()
-    decide = physics = 0.0
-    for step in range(WARMUP + steps):
-        t0 = time.process_time()
-        action = strategy.choose_action(state, history).action
-        t1 = time.process_time()
-        state = env.step(action).next_state
-        if step >= WARMUP:
-            decide, physics = decide + t1 - t0, physics + time.process_time() - t1
-    env.close()
-    print(json.dumps({"decide_ms": decide / steps * 1e3, "physics_ms": physics / steps * 1e3,
-                      "last_state": state.tolist()}))
+    strategy, config, history, _, _ = setup(variant, "fast-lean", history_path, 50, 20, 1)
+    row = measure_steps(strategy, config, history, steps, WARMUP, 0.0)
+    print(json.dumps({k: row[k] for k in ("decide", "physics", "actions")}))
 
 
 def measure(tree: Path, variant: str, steps: int, history_path: Path) -> dict:
@@ -93,8 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                     for name, tree in ((rev[:7], other), ("this tree", ROOT)):
                         r = measure(tree, variant, args.steps, history_path)
                         rows.append({"variant": variant, "round": round_, "tree": name, **r})
-                        print(f"{variant:12} round {round_}  {name:10} decide {r['decide_ms']:6.2f} ms"
-                              f"  physics {r['physics_ms']:6.2f} ms", flush=True)
+                        print(f"{variant:12} round {round_}  {name:10} decide {r['decide']:6.2f} ms"
+                              f"  physics {r['physics']:6.2f} ms", flush=True)
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
 
@@ -105,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = []
     for variant in args.variants:
         mine = [r for r in rows if r["variant"] == variant]
-        theirs, ours = ([r["decide_ms"] + r["physics_ms"] for r in mine if r["tree"] == t] for t in (rev[:7], "this tree"))
-        same = len({json.dumps(r["last_state"]) for r in mine}) == 1
+        theirs, ours = ([r["decide"] + r["physics"] for r in mine if r["tree"] == t] for t in (rev[:7], "this tree"))
+        same = len({json.dumps(r["actions"]) for r in mine}) == 1
         (a, b), (c, d) = (statistics.median(theirs), statistics.median(ours)), (min(theirs), min(ours))
         summary.append({"variant": variant, "rev_median_ms": a, "this_median_ms": b, "rev_min_ms": c, "this_min_ms": d,
                         "same_trajectory": same})

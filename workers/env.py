@@ -89,8 +89,12 @@ class KukaEnv:
 
     def state(self) -> np.ndarray:
         """S = (theta, omega): 7 joint positions (rad) and 7 joint velocities (rad/s)."""
+        return np.array(self._measure())
+
+    def _measure(self) -> tuple[float, ...]:
+        """The 7 joint positions, then the 7 joint velocities, as PyBullet reports them."""
         positions, velocities, _, _ = zip(*self._joint_states(self._robot, self._joints))
-        return np.array(positions + velocities)
+        return positions + velocities
 
     def end_effector_position(self) -> np.ndarray:
         link = self._call(pybullet.getLinkState, self._robot, END_EFFECTOR_LINK, computeForwardKinematics=True)
@@ -98,15 +102,14 @@ class KukaEnv:
 
     def step(self, action: np.ndarray) -> DecisionStep:
         """Run one decision step towards ``action`` (7 target joint velocities, rad/s)."""
-        robot, joints = self._robot, self._joints
         v_current = self.state()[N_JOINTS:]
         commanded = blend_velocity(self._taus, v_current, action)
         measured = []
         for v in commanded.tolist():
-            self._set_velocities(robot, joints, pybullet.VELOCITY_CONTROL, targetVelocities=v, forces=self._forces)
+            self._set_velocities(self._robot, self._joints, pybullet.VELOCITY_CONTROL, targetVelocities=v,
+                                 forces=self._forces)
             self._step_simulation()
-            positions, velocities, _, _ = zip(*self._joint_states(robot, joints))
-            measured.append(positions + velocities)
+            measured.append(self._measure())
         trajectory = np.array(measured)  # (control steps, 14)
         return DecisionStep(commanded, trajectory[:, :N_JOINTS], trajectory[:, N_JOINTS:], trajectory[-1].copy())
 
