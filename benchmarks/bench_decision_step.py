@@ -21,13 +21,14 @@ Split of a decision step (ms):
            (engine: the PCA fit or the autoencoder's training, then prepare_window: the
            window's codes and the GaussianKDE on them, once per episode)
   encode   codes of the candidates (and, naive, of the KDE window every step)
-  density  the KDE evaluation (engine: workers.density.GaussianKDE.log_density on the
-           prepared window; naive: sklearn's KernelDensity.score_samples)
+  density  the KDE evaluation (engine: workers.density.GaussianKDE.near, once per search,
+           and log_density on the prepared window; naive: sklearn's KernelDensity.score_samples)
   search   the rest of the decision: pycma's or the lean search's own bookkeeping
   decide   choose_action as a whole = (fit inside the step) + encode + density + search
   total    decide + physics + amortised episode-end fit
 The ratio naive/fast is given on "decide" and on "total". "queries" = candidates scored by the
-KDE per decision step (the feasible ones).
+KDE per decision step (the feasible ones); "kernels" = query x point kernels computed per
+decision step (naive: every query against the whole window).
 
 Also: the cost per decision step vs the KDE window K = 5, 10, 20, 40 (K = 40 reuses the
 cached 50 episodes); the autoencoder's end-of-episode training time vs the number of pairs
@@ -136,14 +137,25 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
     """Decision steps in PyBullet from the initial state; ms per step, split as in the module doc."""
     naive = hasattr(strategy, "timings")
     density = encode = kde = None
+    views: list[GaussianKDE] = []
     if is_engine_novelty(strategy):
         # The window (and its KDE) was prepared at the episode end; no episode ends here, so
-        # the one prepared GaussianKDE serves every measured call. Timed on the instance, as is
-        # each decision step's candidate encoder (made once per search, called per population).
+        # the one prepared GaussianKDE serves every measured search: each one orders it about
+        # its candidates (GaussianKDE.near) and scores them on that copy. Both count as
+        # density, timed on the instance, as is each decision step's candidate encoder (made
+        # once per search, called per population).
         kde = strategy.kde
         if not isinstance(kde, GaussianKDE):
             raise RuntimeError(f"{type(strategy).__name__} has no prepared GaussianKDE (kde = {kde!r})")
-        density = kde.log_density = Timer(kde.log_density)
+        density, ordering, near = Timer(), Timer(count_rows=False), kde.near
+
+        def timed_near(reference):
+            view = ordering.run(near, reference)
+            view.log_density = density.wrap(view.log_density)
+            views.append(view)
+            return view
+
+        kde.near = timed_near
         encode = Timer()
         make_encoder = strategy.encoder.candidate_encoder
         strategy.encoder.candidate_encoder = lambda state: encode.wrap(make_encoder(state))
@@ -159,9 +171,9 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
                 if naive:
                     strategy.timings.clear()
                     strategy.queries = 0
-                for t in (density, encode):
-                    if t is not None:
-                        t.seconds, t.rows = 0.0, 0
+                for t in (density, ordering, encode) if kde is not None else ():
+                    t.seconds, t.rows = 0.0, 0
+                views.clear()
             t0 = time.perf_counter()
             choice = strategy.choose_action(state, history)
             t1 = time.perf_counter()
@@ -173,15 +185,19 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
     finally:
         env.close()
         if kde is not None:  # unwrap: the class' methods again
-            del kde.log_density, strategy.encoder.candidate_encoder
+            del kde.near, strategy.encoder.candidate_encoder
     if kde is not None and strategy.kde is not kde:
         raise RuntimeError("the KDE was re-prepared during the measurement: its calls were not all timed")
     if naive:
         fit_in_step, enc, dens = (strategy.timings.get(k, 0.0) for k in ("fit", "encode", "density"))
         queries = strategy.queries
+        window = strategy.window_codes
+        kernels = queries * (len(window) if window is not None else 0)  # every query against the whole window
     else:
-        fit_in_step, enc, dens = 0.0, encode.seconds if encode else 0.0, density.seconds if density else 0.0
+        fit_in_step = 0.0
+        enc, dens = (encode.seconds, density.seconds + ordering.seconds) if kde is not None else (0.0, 0.0)
         queries = density.rows if density else 0
+        kernels = sum(view.kernel_evaluations for view in views)
     per = lambda s: 1e3 * s / steps  # noqa: E731
     amortised_fit = 1e3 * episode_fit_s / config.steps_per_episode
     return {
@@ -195,6 +211,7 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
         "decide": per(decide),
         "total": per(decide + physics) + amortised_fit,
         "queries": queries / steps,
+        "kernels": kernels / steps,
         "episode_end_fit_s": episode_fit_s,
         "steps": steps,
         "load_average": [load_before, os.getloadavg()[0]],
@@ -348,14 +365,15 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"ms per decision step at steady state (K = 20: {by[('pca', 'naive')]['window_points']} KDE points, "
           f"L = 50; popsize 16, 50 iterations; {args.steps} measured steps; {os.cpu_count()} cores)")
-    widths = [12, 22] + [8] * len(PARTS) + [8, 9]
-    print(fmt_row(["variant", "implementation", *PARTS, "queries", "peak RSS"], widths))
+    widths = [12, 22] + [8] * len(PARTS) + [8, 9, 9]
+    print(fmt_row(["variant", "implementation", *PARTS, "queries", "kernels", "peak RSS"], widths))
     for r in rows:
         print(fmt_row([r["variant"], r["impl"], *(f"{r[p]:.2f}" for p in PARTS), f"{r['queries']:.0f}",
-                       f"{r['peak_rss_mb']:.0f} MB"], widths))
+                       f"{r['kernels'] / 1e3:.0f}k", f"{r['peak_rss_mb']:.0f} MB"], widths))
     print("  fit = in-step fits + episode-end fit / 200 (engine: the PCA fit or the autoencoder's training on the"
           " history, + window encoding and GaussianKDE preparation; naive: the autoencoder's training only)")
-    print("  density: engine GaussianKDE.log_density (prepared window), naive sklearn score_samples")
+    print("  density: engine GaussianKDE.near + log_density (prepared window, ordered per search), naive sklearn"
+          " score_samples; kernels: query x point kernels computed per step")
     print()
     print("ratio naive / fast")
     widths = [40, 10, 10, 18]

@@ -66,3 +66,42 @@ def test_kernels_that_underflow_beside_ones_that_do_not_equal_the_definition():
     assert (np.sum((queries - points.mean(axis=0)) ** 2, axis=1) > kde._floor_norm2).all()
     np.testing.assert_allclose(kde.log_density(queries), reference_log_density(queries, points, 0.5),
                                rtol=1e-12, atol=0)
+
+
+def test_near_sums_over_the_points_that_matter_and_equals_the_definition():
+    """``near``: queries in a small cluster, as one search's candidates are, against a window
+    spread widely. Far points are left out (fewer kernels than queries x points), and every
+    density is still the definition within RTOL -- also for queries at the cluster's edge,
+    queries far from everything (underflow) and a reference far from the queries (nothing
+    can be left out then, and nothing may go wrong)."""
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(4000, 5)) * 2.0
+    kde = GaussianKDE(points, bandwidth=0.5)
+    reference = np.array([3.0, 3.0, 0.0, 0.0, 0.0])  # at the window's edge, where novelty is
+    view = kde.near(reference)
+    assert np.all(np.diff(view._distance) >= 0)
+    cluster = reference + rng.uniform(-0.02, 0.02, size=(16, 5))
+    got = view.log_density(cluster)
+    assert view.kernel_evaluations < 16 * 4000 // 2  # more than half the window left out
+    expected = reference_log_density(cluster, points, 0.5)
+    # a density within RTOL relative = its log within RTOL (plus the rounding of large logs)
+    np.testing.assert_allclose(got, expected, rtol=1e-15, atol=2 * density.RTOL)
+    for queries in (reference + rng.normal(size=(8, 5)),  # wider than a search's candidates
+                    np.full((3, 5), 60.0),  # every kernel underflows
+                    np.vstack([cluster[:4], np.full((1, 5), -9.0)])):  # one query far from the rest
+        np.testing.assert_allclose(view.log_density(queries), reference_log_density(queries, points, 0.5),
+                                   rtol=1e-15, atol=2 * density.RTOL)
+    far = kde.near(np.full(5, 50.0))  # a useless reference: every point kept
+    np.testing.assert_allclose(far.log_density(cluster), expected, rtol=1e-12, atol=0)
+    assert far.kernel_evaluations == 16 * 4000
+
+
+def test_near_leaves_the_instance_it_came_from_alone():
+    rng = np.random.default_rng(4)
+    points = rng.normal(size=(500, 3))
+    kde = GaussianKDE(points, bandwidth=0.5)
+    queries = rng.normal(size=(6, 3))
+    before = kde.log_density(queries)
+    kde.near(points[0]).log_density(queries + 5)
+    np.testing.assert_array_equal(kde.log_density(queries), before)
+    assert kde._distance is None and kde.kernel_evaluations == 2 * 6 * 500

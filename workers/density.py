@@ -1,23 +1,38 @@
 """Gaussian kernel density (section 2.4, Eq. 5.2; Table A.6: Gaussian kernel, bandwidth 0.5).
 
-Exact: every query is scored against every window point; the result is the definition up to
-floating-point rounding (tests/test_density.py checks it against a brute-force log-sum-exp).
-sklearn's ``KernelDensity(kernel="gaussian").score_samples`` agrees within about 1e-8 in the
-log at 4,000 points, except for queries whose kernels all underflow, where its tree is far off.
-The window side is prepared once (``GaussianKDE``): the novelty search scores 50 populations
-per decision step against a window that changes only at episode ends.
+Exact: every query is scored against every window point that can matter; the result is the
+definition up to floating-point rounding (tests/test_density.py checks it against a
+brute-force log-sum-exp). sklearn's ``KernelDensity(kernel="gaussian").score_samples`` agrees
+within about 1e-8 in the log at 4,000 points, except for queries whose kernels all underflow,
+where its tree is far off. The window side is prepared once (``GaussianKDE``): the novelty
+search scores 50 populations per decision step against a window that changes only at episode
+ends.
 
 The log kernels -|x - y|^2 / 2h^2 come out of one matrix product of augmented vectors,
 |x - y|^2 = |x|^2 + |y|^2 - 2 x.y, after centring both sets on the window's mean so that the
 expansion does not cancel badly (absolute error about 1e-16 (|x - c|^2 + |y - c|^2)); a query
 whose kernels all underflow (farther than about 38 h from every point) is redone with the
 log-sum-exp shift.
+
+One search's candidates lie close together (they share the state; in the thesis' setting the
+codes of all its candidates differ by about 0.003 (PCA) or 0.03 (autoencoder) while the
+window spans about 10), so ``GaussianKDE.near`` orders the points by their distance from a
+reference code once per decision step, and each call then sums only over the nearest points
+that can matter: a point left out has a kernel below ``RTOL / n`` of the query's largest
+(the bound is in ``near``), so a density changes by less than ``RTOL`` relative. In the
+thesis' setting that leaves out half to three quarters of the window once the arm has left
+its starting region.
 """
 
 from __future__ import annotations
 
+import copy
+import math
+
+import numba
 import numpy as np
 
+RTOL = 1e-12  # the largest relative change of a density that leaving out far points may cause
 _TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it shifted
 # Log kernels are raised to at least this before exp: exp of -708..-745 (subnormal results)
 # costs about 100x a normal one on x86, and novelty candidates sit far from most points. A raised
@@ -25,6 +40,42 @@ _TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it 
 # a relative change below 1e-20.
 _LOG_KERNEL_FLOOR = -700.0
 _BLOCK_ELEMENTS = 4_000_000  # queries x points of one block of the kernel matrix (32 MB)
+
+
+@numba.njit(cache=True)
+def _augment_queries(queries, centre, reference, augmented):
+    """Rows [q - c, |q - c|^2, 1] into ``augmented``; returns the largest |q - c|^2 and the
+    largest |q - r|^2 (``reference`` r is given centred, as r - c). One compiled pass instead
+    of half a dozen numpy calls: it runs 50 times per decision step."""
+    m, d = queries.shape
+    top_centre = top_reference = 0.0
+    for i in range(m):
+        to_centre = to_reference = 0.0
+        for j in range(d):
+            x = queries[i, j] - centre[j]
+            augmented[i, j] = x
+            to_centre += x * x
+            y = x - reference[j]
+            to_reference += y * y
+        augmented[i, d] = to_centre
+        augmented[i, d + 1] = 1.0
+        top_centre = max(top_centre, to_centre)
+        top_reference = max(top_reference, to_reference)
+    return top_centre, top_reference
+
+
+@numba.njit(cache=True)
+def _distances(points, reference):
+    """|p - r| for each row p of ``points``."""
+    n, d = points.shape
+    out = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for j in range(d):
+            x = points[i, j] - reference[j]
+            acc += x * x
+        out[i] = math.sqrt(acc)
+    return out
 
 
 class GaussianKDE:
@@ -37,8 +88,8 @@ class GaussianKDE:
             raise ValueError("a KDE needs at least one point")
         self.n, self.bandwidth = n, bandwidth
         self.centre = points.mean(axis=0)
-        p = points - self.centre
-        s = 0.5 / (bandwidth * bandwidth)
+        self._points = p = points - self.centre
+        self._s = s = 0.5 / (bandwidth * bandwidth)
         # [q, |q|^2, 1] . [2s p, -s, -s |p|^2] = -s |q - p|^2
         self._augmented_t = np.ascontiguousarray(
             np.hstack([2 * s * p, np.full((n, 1), -s), -s * np.einsum("nd,nd->n", p, p)[:, None]]).T)
@@ -48,39 +99,76 @@ class GaussianKDE:
         reach = np.sqrt(-_LOG_KERNEL_FLOOR / s) - np.sqrt(np.min(self._augmented_t[-1]) / -s)
         self._floor_norm2 = reach * reach if reach > 0 else -1.0
         self._ones = np.ones(n)  # row sums as one matrix-vector product
-        self._kernel = np.empty((0, n))  # the reused kernel-matrix buffer (see log_density)
+        self._buffer = np.empty(0)  # the reused kernel-matrix storage (see log_density)
+        # Set on the copies made by ``near``: the reference (centred), the points' distances
+        # from it in ascending order (the columns of _augmented_t in that order), and the
+        # squared-distance margin log(n / RTOL) / s of the bound.
+        self._reference = np.zeros(d)
+        self._distance: np.ndarray | None = None
+        self._margin2 = (math.log(n) - math.log(RTOL)) / s
+        self.kernel_evaluations = 0  # query x point kernels computed so far (the cost of the calls)
+
+    def near(self, reference: np.ndarray) -> GaussianKDE:
+        """This KDE for queries close to ``reference`` (d,): its points in order of distance
+        from it, so that ``log_density`` can sum over a prefix. The bound: let d_0 be the
+        smallest distance, and rho the largest |q - reference| of a call's queries. Every query
+        then has a point within d_0 + rho, i.e. a kernel >= exp(-s (d_0 + rho)^2) (s = 1/2h^2),
+        and a point farther than rho + sqrt((d_0 + rho)^2 + log(n / RTOL) / s) from the
+        reference has a kernel below RTOL / n times that: all of them together change the
+        query's sum by less than RTOL of it. Any reference is correct; a close one leaves more
+        out. Costs one sort of the window, about 0.1 ms at 4,000 points (a search's KDE calls
+        cost 2-3 ms without it)."""
+        view = copy.copy(self)
+        view._reference = r = np.asarray(reference, dtype=np.float64) - self.centre
+        distance = _distances(self._points, r)
+        order = np.argsort(distance)
+        view._distance = distance[order]
+        view._augmented_t = self._augmented_t.take(order, axis=1)
+        view._buffer = np.empty(0)
+        view.kernel_evaluations = 0
+        return view
 
     def log_density(self, queries: np.ndarray) -> np.ndarray:
         """log f_h(x) for each row x of ``queries``.
 
-        The kernel matrix of a block is written into one buffer kept between calls: a fresh
+        The kernel matrix of a block is written into storage kept between calls: a fresh
         (16 x 4,000) array each of the 50 populations of a search costs more in page faults
         than its exponentials. So one instance serves one thread. The common case -- one block,
-        no floor, no underflow -- is a dozen numpy calls: at 8 x 4,000 kernels each one counts.
+        no floor, no underflow -- is a handful of calls: at 8 x 4,000 kernels each one counts.
         """
-        queries = np.atleast_2d(np.asarray(queries, dtype=np.float64))
+        queries = np.asarray(queries, dtype=np.float64)
+        if queries.ndim != 2:
+            queries = queries.reshape(-1, len(self.centre))
         m, d = queries.shape
         augmented = np.empty((m, d + 2))
-        q = np.subtract(queries, self.centre, out=augmented[:, :d])
-        q_norm2 = np.add.reduce(q * q, axis=1, out=augmented[:, d])
-        augmented[:, d + 1] = 1.0
+        top_centre, top_reference = _augment_queries(queries, self.centre, self._reference, augmented)
+        k, floor = self.n, top_centre > self._floor_norm2
+        if self._distance is not None:  # a copy made by near(): sum over the points that can matter
+            rho = math.sqrt(top_reference)
+            reach = rho + math.sqrt((self._distance[0] + rho) ** 2 + self._margin2)
+            k = int(self._distance.searchsorted(reach, side="right"))
+            # every kept point is within reach + rho of each query: no kernel below the floor?
+            floor = floor and self._s * (reach + rho) ** 2 > -_LOG_KERNEL_FLOOR
+        self.kernel_evaluations += m * k
+        columns, ones = self._augmented_t[:, :k], self._ones[:k]
         out = np.empty(m)
-        block = max(1, _BLOCK_ELEMENTS // self.n)
+        block = max(1, _BLOCK_ELEMENTS // k)
         for start in range(0, m, block):
             qa = augmented[start : start + block]
-            if len(self._kernel) < len(qa):
-                self._kernel = np.empty((len(qa), self.n))
-            log_kernel = np.matmul(qa, self._augmented_t, out=self._kernel[: len(qa)])
-            if q_norm2[start : start + block].max() > self._floor_norm2:
+            size = len(qa) * k
+            if self._buffer.size < size:
+                self._buffer = np.empty(size)
+            log_kernel = np.matmul(qa, columns, out=self._buffer[:size].reshape(len(qa), k))
+            if floor:
                 np.maximum(log_kernel, _LOG_KERNEL_FLOOR, out=log_kernel)
-            total = np.exp(log_kernel, out=log_kernel) @ self._ones  # exp <= 1 up to rounding
+            total = np.exp(log_kernel, out=log_kernel) @ ones  # exp <= 1 up to rounding
             log_sum = out[start : start + block]
             if total.min() >= _TINY:
                 np.log(total, out=log_sum)
             else:  # log-sum-exp shifted by the row maximum, for the far-away queries
                 np.log(np.maximum(total, _TINY), out=log_sum)
                 low = total < _TINY
-                lk = qa[low] @ self._augmented_t
+                lk = qa[low] @ columns
                 peak = lk.max(axis=1, keepdims=True)
                 log_sum[low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))
         out -= self._log_norm

@@ -73,15 +73,19 @@ class NoveltyStrategy(Strategy):
     def search_objective(self, state: np.ndarray) -> Objective:
         """Eq. A.1 in ``state``, for whole populations: the penalty if infeasible, else the log
         density of the code. The state is fixed during one search, so what depends on it alone
-        (the encoder's share of it) is prepared here, once per decision step."""
+        (the encoder's share of it, the window's order about the candidates' codes) is prepared
+        here, once per decision step."""
         cfg = self.config
         encode_actions = self.encoder.candidate_encoder(state)
+        # The candidates' codes lie close together, about the code of the search's mean: the
+        # KDE sums over the window points near it that can matter (GaussianKDE.near).
+        kde = self.kde.near(encode_actions(state[None, N_JOINTS:])[0])
 
         def objective(actions: np.ndarray) -> np.ndarray:
             values = constraint_penalty(actions, cfg.velocity_limit, cfg.constraint_penalty)
             feasible = values == 0.0
             if feasible.any():
-                values[feasible] = self.kde.log_density(encode_actions(actions[feasible]))
+                values[feasible] = kde.log_density(encode_actions(actions[feasible]))
             return values
 
         return objective
