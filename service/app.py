@@ -38,7 +38,7 @@ def make_executor(settings: Settings) -> Executor:
 def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        catalog = Catalog(settings.database)
+        catalog = Catalog(settings.database, memory_limit=settings.duckdb_memory_limit)
         live = LiveHub(catalog, settings.host)
         jobs = JobManager(catalog, make_executor(settings), settings.lease_seconds, listeners=[live])
         app.state.settings, app.state.catalog, app.state.jobs, app.state.live = settings, catalog, jobs, live

@@ -103,7 +103,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir),
                                    ("workers", args.workers), ("executor", args.executor),
-                                   ("ray_address", args.ray_address)) if v is not None}
+                                   ("ray_address", args.ray_address),
+                                   ("duckdb_memory_limit", args.duckdb_memory_limit)) if v is not None}
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
@@ -235,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--workers", type=int, help="embedded worker processes (default: one per core)")
     serve.add_argument("--executor", help="local (default) or ray")
     serve.add_argument("--ray-address", help="the Ray cluster to run jobs on, with --executor ray")
+    serve.add_argument("--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 1GiB (default: 80 %% of the RAM)")
     serve.set_defaults(func=cmd_serve)
 
     worker = sub.add_parser("worker", help="a standalone worker taking jobs from a running service over HTTP")

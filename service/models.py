@@ -129,6 +129,7 @@ class Health(BaseModel):
     executor: str
     workers: list[Worker]
     runs: dict[str, int]
+    duckdb_memory_limit: str = Field(description="the catalog's DuckDB buffer-pool cap (SANEX_DUCKDB_MEMORY_LIMIT)")
 
 
 class Error(BaseModel):

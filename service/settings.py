@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+_UNITS = {"B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "TB": 10**12,
+          "KiB": 2**10, "MiB": 2**20, "GiB": 2**30, "TiB": 2**40}
+_SIZE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*(" + "|".join(_UNITS) + r")$")  # a size as DuckDB reads it
+# A floor, not DuckDB's own minimum (10,000 B fails on connecting): a cap far below the working
+# memory of an episode's bulk insert only trades speed for out-of-memory errors. The tests run
+# an experiment at this floor.
+MIN_DUCKDB_MEMORY = 64 * 2**20
 
 
 class Settings(BaseSettings):
@@ -24,6 +33,22 @@ class Settings(BaseSettings):
     lease_seconds: float = Field(120.0, gt=0, description="a worker that stays silent this long has lost its job")
     max_decision_steps: int = Field(
         2_000_000, ge=1, description="cap on variants x seeds x episodes x steps of one experiment")
+    duckdb_memory_limit: str | None = Field(
+        None,
+        description="cap on DuckDB's buffer pool for the catalog, e.g. '1GiB' (default: DuckDB's, 80 % of the RAM)."
+                    " Over a protocol's 2 GB file the service otherwise grows to about 2.7 GiB")
+
+    @field_validator("duckdb_memory_limit")
+    @classmethod
+    def _a_size_duckdb_can_run_in(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        match = _SIZE.match(value.strip())
+        if match is None:
+            raise ValueError(f"a size such as 512MiB or 2GB (units {', '.join(_UNITS)}), not {value!r}")
+        if float(match[1]) * _UNITS[match[2]] < MIN_DUCKDB_MEMORY:
+            raise ValueError(f"at least 64MiB (the catalog's bulk inserts need working memory), not {value}")
+        return value.strip()
 
     @property
     def database(self) -> Path:

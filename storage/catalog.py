@@ -134,10 +134,12 @@ def _run(row: tuple) -> RunRecord:
 
 
 class Catalog:
-    def __init__(self, path: str | Path, *, read_only: bool = False) -> None:
+    def __init__(self, path: str | Path, *, read_only: bool = False, memory_limit: str | None = None) -> None:
+        """``memory_limit`` caps DuckDB's buffer pool (a size such as "1GiB"; None: DuckDB's default)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._con = duckdb.connect(str(self.path), read_only=read_only)
+        config = {"memory_limit": memory_limit} if memory_limit is not None else {}
+        self._con = duckdb.connect(str(self.path), read_only=read_only, config=config)
         self._write = threading.Lock()
         self._local = threading.local()
         if not read_only:
@@ -167,6 +169,10 @@ class Catalog:
 
     def close(self) -> None:
         self._con.close()
+
+    def memory_limit(self) -> str:
+        """DuckDB's buffer-pool cap on this connection, as DuckDB prints it."""
+        return self._cursor().execute("SELECT current_setting('memory_limit')").fetchall()[0][0]
 
     # -- experiments and runs --------------------------------------------------------------
     def create_experiment(self, name: str | None, spec: dict[str, Any], spec_hash: str, runs: list[NewRun],

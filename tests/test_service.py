@@ -7,6 +7,7 @@ import io
 import json
 import os
 import signal
+import subprocess
 import threading
 
 import httpx
@@ -15,7 +16,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
-from tests.server import Server, wait_for
+from tests.server import Server, free_port, wait_for
 from workers.config import ExperimentConfig
 from workers.runner import JobSpec, run_job
 from workers.strategies import DEAREST_FIRST, STRATEGIES
@@ -236,3 +237,28 @@ def test_a_sigkilled_service_loses_no_stored_episode(tmp_path):
             assert served_pairs(c, run_id).equals(reference_pairs("baseline", config, 4))
     finally:
         server.stop()
+
+
+def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_it(tmp_path):
+    """SANEX_DUCKDB_MEMORY_LIMIT (or --duckdb-memory-limit) caps DuckDB's buffer pool; /health
+    shows the cap in force, and an experiment runs to the same pairs under the smallest one
+    allowed."""
+    server = Server(tmp_path / "capped", workers=1, env={"SANEX_DUCKDB_MEMORY_LIMIT": "64MiB"}).start()
+    try:
+        with server.client() as c:
+            assert c.get("/health").json()["duckdb_memory_limit"] == "64.0 MiB"
+            exp = c.post("/experiments", json={"variants": ["pca"], "seeds": [2], "config": SMALL}).json()
+            done = wait_experiment(c, exp["id"])
+            assert done["status"] == "succeeded"
+            assert served_pairs(c, done["runs"][0]["id"]).equals(reference_pairs("pca", SMALL, 2))
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("value, message", [("lots", "a size such as 512MiB"), ("1MiB", "at least 64MiB"),
+                                            ("2 PB", "a size such as")])
+def test_a_bad_duckdb_memory_cap_exits_2_naming_the_setting_and_writes_nothing(tmp_path, sanex_cmd, value, message):
+    proc = subprocess.run([sanex_cmd, "serve", "--port", str(free_port()), "--data-dir", str(tmp_path / "d"),
+                           "--workers", "0", "--duckdb-memory-limit", value], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "duckdb_memory_limit" in proc.stderr and message in proc.stderr, proc.stderr
+    assert not (tmp_path / "d").exists()

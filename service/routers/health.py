@@ -15,4 +15,5 @@ def health(request: Request, catalog: CatalogDep, settings: SettingsDep) -> Heal
     for run in catalog.list_runs():
         counts[run.status] = counts.get(run.status, 0) + 1
     workers = [Worker(**w) for w in request.app.state.jobs.executor.workers()]
-    return Health(status="ok", version=code_version(), executor=settings.executor, workers=workers, runs=counts)
+    return Health(status="ok", version=code_version(), executor=settings.executor, workers=workers, runs=counts,
+                  duckdb_memory_limit=catalog.memory_limit())
