@@ -2,7 +2,7 @@
 
 Not a test: prints tables and writes JSON (default benchmarks/results/bench_decision_step.json).
 
-    .venv/bin/python benchmarks/bench_decision_step.py [--steps 30] [--sweep-steps 15] [--out FILE]
+    .venv/bin/python benchmarks/bench_decision_step.py [--steps 200] [--sweep-steps 15] [--out FILE]
 
 (``--training-sizes`` and ``--episode-indices`` shorten the autoencoder tables for a smoke run.)
 
@@ -13,7 +13,8 @@ cached under benchmarks/results/. Each configuration then runs in a fresh proces
 (its peak RSS is its own): it hears one episode end on that history (the engine fits PCA /
 trains the autoencoder, encodes its KDE window and prepares the KDE on it; the naive
 reference only trains the autoencoder), then takes ``--warmup`` unmeasured and ``--steps`` measured decision steps in
-PyBullet from the initial configuration.
+PyBullet from the initial configuration: by default a whole episode (M = 200), since the
+physics of a step grows as the arm drives joints into their limits later in an episode.
 
 Split of a decision step (ms):
   physics  env.step: 20 control steps x 12 substeps
@@ -26,7 +27,8 @@ Split of a decision step (ms):
   search   the rest of the decision: pycma's or the lean search's own bookkeeping
   decide   choose_action as a whole = (fit inside the step) + encode + density + search
   total    decide + physics + amortised episode-end fit
-The ratio naive/fast is given on "decide" and on "total". "queries" = candidates scored by the
+The ratio naive/fast is given on "decide" and on "total"; "ceiling" is the total ratio a
+decision of zero cost would reach: naive total / (fast physics + fast fit). "queries" = candidates scored by the
 KDE per decision step (the feasible ones); "kernels" = query x point kernels computed per
 decision step (naive: every query against the whole window).
 
@@ -311,7 +313,8 @@ def fmt_row(cells, widths):
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=30, help="measured decision steps per configuration (main table)")
+    parser.add_argument("--steps", type=int, default=ExperimentConfig().steps_per_episode,
+                        help="measured decision steps per configuration (main table; default one episode, M)")
     parser.add_argument("--sweep-steps", type=int, default=15, help="measured decision steps per point of the sweeps")
     parser.add_argument("--warmup", type=int, default=2, help="unmeasured decision steps first")
     parser.add_argument("--seed", type=int, default=1)
@@ -355,11 +358,12 @@ def main(argv: list[str] | None = None) -> int:
         for fast in ("fast-cma", "fast-lean"):
             f = by[(variant, fast)]
             ratios[f"{variant} naive/{fast}"] = {"decide": naive["decide"] / f["decide"], "total": naive["total"] / f["total"],
+                                                 "ceiling": naive["total"] / (f["physics"] + f["fit"]),
                                                  "identical_actions": naive["actions"] == f["actions"]}
-        per_call = by[(variant, "naive (KDE per call)")]
+        per_call, lean = by[(variant, "naive (KDE per call)")], by[(variant, "fast-lean")]
         ratios[f"{variant} naive(KDE per call)/fast-lean"] = {
-            "decide": per_call["decide"] / by[(variant, "fast-lean")]["decide"],
-            "total": per_call["total"] / by[(variant, "fast-lean")]["total"], "identical_actions": None}
+            "decide": per_call["decide"] / lean["decide"], "total": per_call["total"] / lean["total"],
+            "ceiling": per_call["total"] / (lean["physics"] + lean["fit"]), "identical_actions": None}
 
     # -- print --
     print()
@@ -376,11 +380,12 @@ def main(argv: list[str] | None = None) -> int:
           " score_samples; kernels: query x point kernels computed per step")
     print()
     print("ratio naive / fast")
-    widths = [40, 10, 10, 18]
-    print(fmt_row(["", "decide", "total", "identical actions"], widths))
+    widths = [40, 10, 10, 10, 18]
+    print(fmt_row(["", "decide", "total", "ceiling", "identical actions"], widths))
     for k, r in ratios.items():
         ident = "-" if r["identical_actions"] is None else ("yes" if r["identical_actions"] else "NO")
-        print(fmt_row([k, f"{r['decide']:.1f}x", f"{r['total']:.1f}x", ident], widths))
+        print(fmt_row([k, f"{r['decide']:.1f}x", f"{r['total']:.1f}x", f"{r['ceiling']:.1f}x", ident], widths))
+    print("  ceiling: the total ratio at a decision of zero cost, naive total / (fast physics + fast fit)")
     print()
     print(f"ms per decision step vs the KDE window K (decide only; {args.sweep_steps} steps each)")
     widths = [12, 4, 7, 9, 9, 9, 10, 10]
