@@ -352,18 +352,18 @@ def main(argv: list[str] | None = None) -> int:
     per_episode = in_child(task_autoencoder_episodes, hp, s, args.sweep_steps, w, args.episode_indices)
 
     by = {(r["variant"], r["impl"]): r for r in rows}
+    def ratio(slow: dict, fast: dict, compare_actions: bool = True) -> dict:
+        return {"decide": slow["decide"] / fast["decide"], "total": slow["total"] / fast["total"],
+                "ceiling": slow["total"] / (fast["physics"] + fast["fit"]),
+                "identical_actions": slow["actions"] == fast["actions"] if compare_actions else None}
+
     ratios = {}
     for variant in ("pca", "autoencoder"):
         naive = by[(variant, "naive")]
         for fast in ("fast-cma", "fast-lean"):
-            f = by[(variant, fast)]
-            ratios[f"{variant} naive/{fast}"] = {"decide": naive["decide"] / f["decide"], "total": naive["total"] / f["total"],
-                                                 "ceiling": naive["total"] / (f["physics"] + f["fit"]),
-                                                 "identical_actions": naive["actions"] == f["actions"]}
-        per_call, lean = by[(variant, "naive (KDE per call)")], by[(variant, "fast-lean")]
-        ratios[f"{variant} naive(KDE per call)/fast-lean"] = {
-            "decide": per_call["decide"] / lean["decide"], "total": per_call["total"] / lean["total"],
-            "ceiling": per_call["total"] / (lean["physics"] + lean["fit"]), "identical_actions": None}
+            ratios[f"{variant} naive/{fast}"] = ratio(naive, by[(variant, fast)])
+        ratios[f"{variant} naive(KDE per call)/fast-lean"] = ratio(
+            by[(variant, "naive (KDE per call)")], by[(variant, "fast-lean")], compare_actions=False)
 
     # -- print --
     print()
