@@ -8,7 +8,7 @@ This VM's speed drifts by 20-30 % from one hour to the next, so two figures meas
 different times cannot tell whether a change made the engine faster. This checks ``REV`` out
 into a temporary git worktree and runs both trees alternately, round after round, each in a
 fresh child process: the strategy of ``bench_decision_step.setup`` (engine, ``search: lean``,
-K = 20, L = 50, on the cached baseline history), 3 unmeasured steps, then ``--steps`` measured
+K = 20, L = 50, on the variant's own cached history), 3 unmeasured steps, then ``--steps`` measured
 decision steps (``measure_steps``: decide + physics, wall time). The child reports its actions,
 so the table also says whether both trees computed the same trajectory.
 """
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT))
     from benchmarks.bench_decision_step import load_history
 
-    _, history_path = load_history(50, 1)
+    histories = {variant: load_history(variant, 50, 1)[1] for variant in args.variants}
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="sanex-ab-") as tmp:
         other = Path(tmp) / "tree"
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             for variant in args.variants:
                 for round_ in range(args.rounds):
                     for name, tree in ((rev[:7], other), ("this tree", ROOT)):
-                        r = measure(tree, variant, args.steps, history_path)
+                        r = measure(tree, variant, args.steps, histories[variant])
                         rows.append({"variant": variant, "round": round_, "tree": name, **r})
                         print(f"{variant:12} round {round_}  {name:10} decide {r['decide']:6.2f} ms"
                               f"  physics {r['physics']:6.2f} ms", flush=True)

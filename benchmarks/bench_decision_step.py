@@ -8,8 +8,13 @@ Not a test: prints tables and writes JSON (default benchmarks/results/bench_deci
 
 Setting: the thesis' config (K = 20, L = 50, M = 200, popsize 16, 50 iterations, sigma0 0.25,
 bandwidth 0.5) at steady state, i.e. with full windows: the history is 50 episodes x 200
-decision steps of the engine's baseline, recorded once in PyBullet (about a minute) and
-cached under benchmarks/results/. Each configuration then runs in a fresh process
+decision steps of the variant's own run in the engine (novelty variants with ``search: lean``),
+recorded once per variant in PyBullet (1-3 min each) and cached under benchmarks/results/, so
+that the windows hold what they hold in a real run at episode 50. (``--history-from baseline``
+fills every variant's windows with the baseline's run instead, the setting of the figures
+before 2026-12-14: it flatters pca's KDE, whose bound then leaves out more of the window, and
+burdens its physics, the search driving the arm into limits the baseline never reached.)
+Each configuration then runs in a fresh process
 (its peak RSS is its own): it hears one episode end on that history (the engine fits PCA /
 trains the autoencoder, encodes its KDE window and prepares the KDE on it; the naive
 reference only trains the autoencoder), then takes ``--warmup`` unmeasured and ``--steps`` measured decision steps in
@@ -27,8 +32,12 @@ Split of a decision step (ms):
   search   the rest of the decision: pycma's or the lean search's own bookkeeping
   decide   choose_action as a whole = (fit inside the step) + encode + density + search
   total    decide + physics + amortised episode-end fit
-The ratio naive/fast is given on "decide" and on "total"; "ceiling" is the total ratio a
-decision of zero cost would reach: naive total / (fast physics + fast fit). "queries" = candidates scored by the
+The ratio naive/fast is given on "decide" and on "total"; "equal physics" is the total ratio
+had the fast engine's trajectory the naive one's physics, naive total / (naive physics + fast
+fit + fast decide): physics depends on the trajectory, not the implementation, and where the
+actions differ (``search: lean``) one episode's trajectories can differ in physics by half;
+"ceiling" is the total ratio a decision of zero cost would reach: naive total / (fast physics
++ fast fit). "queries" = candidates scored by the
 KDE per decision step (the feasible ones); "kernels" = query x point kernels computed per
 decision step (naive: every query against the whole window).
 
@@ -60,7 +69,7 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from benchmarks.naive import make_naive_strategy  # noqa: E402
-from workers.config import ExperimentConfig  # noqa: E402
+from workers.config import NOVELTY_VARIANTS, ExperimentConfig  # noqa: E402
 from workers.density import GaussianKDE  # noqa: E402
 from workers.encoders import AutoencoderEncoder  # noqa: E402
 from workers.env import KukaEnv  # noqa: E402
@@ -75,18 +84,22 @@ PARTS = ("physics", "fit", "encode", "density", "search", "decide", "total")
 
 
 # -- the history --------------------------------------------------------------------------
-def load_history(episodes: int, seed: int) -> tuple[np.ndarray, Path]:
-    """(episodes, 200, 21) pairs of the engine's baseline in PyBullet, cached as .npy."""
-    config = ExperimentConfig(episodes=episodes, seed=seed)
-    path = RESULTS / f"history_baseline_e{episodes}_m{config.steps_per_episode}_seed{seed}.npy"
+def load_history(variant: str, episodes: int, seed: int) -> tuple[np.ndarray, Path]:
+    """(episodes, 200, 21) pairs of the engine's run of ``variant`` in PyBullet (a novelty
+    variant with ``search: lean``), cached as .npy."""
+    config = ExperimentConfig(episodes=episodes, seed=seed, search="lean")
+    search = "_lean" if variant in NOVELTY_VARIANTS else ""
+    path = RESULTS / f"history_{variant}{search}_e{episodes}_m{config.steps_per_episode}_seed{seed}.npy"
     if path.exists():
         return np.load(path), path
     RESULTS.mkdir(parents=True, exist_ok=True)
-    print(f"recording {episodes} baseline episodes x {config.steps_per_episode} steps in PyBullet -> {path}", flush=True)
+    print(f"recording {episodes} {variant} episodes x {config.steps_per_episode} steps in PyBullet -> {path}", flush=True)
     start = time.perf_counter()
     episodes_pairs = []
-    for result in run_job(JobSpec("bench-history", "baseline", config)):
+    for result in run_job(JobSpec("bench-history", variant, config)):
         episodes_pairs.append(np.column_stack([result.pairs.column(c).to_numpy() for c in PAIR_COLUMNS]))
+        if len(episodes_pairs) % 10 == 0:
+            print(f"  {len(episodes_pairs)}/{episodes} episodes, {time.perf_counter() - start:.0f} s", flush=True)
     pairs = np.stack(episodes_pairs)
     tmp = path.with_suffix(".tmp.npy")
     np.save(tmp, pairs)
@@ -318,7 +331,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sweep-steps", type=int, default=15, help="measured decision steps per point of the sweeps")
     parser.add_argument("--warmup", type=int, default=2, help="unmeasured decision steps first")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--history-episodes", type=int, default=50, help="baseline episodes recorded for the history (L = 50)")
+    parser.add_argument("--history-episodes", type=int, default=50, help="episodes recorded for the history (L = 50)")
+    parser.add_argument("--history-from", choices=("own", "baseline"), default="own",
+                        help="whose run fills the windows: each variant's own (default) or the baseline's")
     parser.add_argument("--training-sizes", type=int, nargs="+", default=[200, 2_000, 4_000, 10_000, 20_000, 40_000],
                         metavar="PAIRS", help="pair counts of the autoencoder training table")
     parser.add_argument("--episode-indices", type=int, nargs="+", default=[1, 5, 10, 20, 50, 100, 200],
@@ -331,8 +346,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--training-sizes and --episode-indices must be >= 1")
 
     started = time.perf_counter()
-    _, history_path = load_history(args.history_episodes, args.seed)
-    hp, e, s, w = str(history_path), args.history_episodes, args.seed, args.warmup
+    e, s, w = args.history_episodes, args.seed, args.warmup
+    hp = {v: str(load_history(v if args.history_from == "own" else "baseline", e, s)[1])
+          for v in ("baseline", "pca", "autoencoder")}
 
     # 1. Steady state, thesis windows.
     plan = [("baseline", "engine", "step")] + [(v, i, "step") for v in ("pca", "autoencoder") for i in IMPLS]
@@ -340,20 +356,23 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for variant, impl, refit in plan:
         print(f"measuring {variant} / {impl}{' (KDE per call)' if refit == 'call' else ''} ...", flush=True)
-        rows.append(in_child(task_row, variant, "fast-cma" if impl == "engine" else impl, hp, e, s, args.steps, w, refit))
+        rows.append(in_child(task_row, variant, "fast-cma" if impl == "engine" else impl, hp[variant], e, s, args.steps,
+                             w, refit))
         if impl == "engine":
             rows[-1]["impl"] = "engine"
     # 2. Window sweep, 3. autoencoder training sizes and cost per episode.
     print("measuring the KDE window sweep ...", flush=True)
-    sweep = [r for v in ("pca", "autoencoder") for r in in_child(task_window_sweep, v, hp, e, s, args.sweep_steps, w, [5, 10, 20, 40])]
+    sweep = [r for v in ("pca", "autoencoder")
+             for r in in_child(task_window_sweep, v, hp[v], e, s, args.sweep_steps, w, [5, 10, 20, 40])]
     print("measuring autoencoder training sizes ...", flush=True)
-    training = in_child(task_training_sizes, hp, s, args.training_sizes)
+    training = in_child(task_training_sizes, hp["autoencoder"], s, args.training_sizes)
     print("measuring the autoencoder's cost per episode ...", flush=True)
-    per_episode = in_child(task_autoencoder_episodes, hp, s, args.sweep_steps, w, args.episode_indices)
+    per_episode = in_child(task_autoencoder_episodes, hp["autoencoder"], s, args.sweep_steps, w, args.episode_indices)
 
     by = {(r["variant"], r["impl"]): r for r in rows}
     def ratio(slow: dict, fast: dict, compare_actions: bool = True) -> dict:
         return {"decide": slow["decide"] / fast["decide"], "total": slow["total"] / fast["total"],
+                "equal_physics": slow["total"] / (slow["physics"] + fast["fit"] + fast["decide"]),
                 "ceiling": slow["total"] / (fast["physics"] + fast["fit"]),
                 "identical_actions": slow["actions"] == fast["actions"] if compare_actions else None}
 
@@ -380,11 +399,15 @@ def main(argv: list[str] | None = None) -> int:
           " score_samples; kernels: query x point kernels computed per step")
     print()
     print("ratio naive / fast")
-    widths = [40, 10, 10, 10, 18]
-    print(fmt_row(["", "decide", "total", "ceiling", "identical actions"], widths))
+    widths = [40, 10, 10, 14, 10, 18]
+    print(fmt_row(["", "decide", "total", "equal physics", "ceiling", "identical actions"], widths))
     for k, r in ratios.items():
         ident = "-" if r["identical_actions"] is None else ("yes" if r["identical_actions"] else "NO")
-        print(fmt_row([k, f"{r['decide']:.1f}x", f"{r['total']:.1f}x", f"{r['ceiling']:.1f}x", ident], widths))
+        print(fmt_row([k, f"{r['decide']:.1f}x", f"{r['total']:.1f}x", f"{r['equal_physics']:.1f}x",
+                       f"{r['ceiling']:.1f}x", ident], widths))
+    print("  equal physics: the total ratio had the fast engine's trajectory cost the naive one's physics,"
+          " naive total / (naive physics + fast fit + fast decide): where the actions differ (lean), so do the"
+          " trajectories and their physics")
     print("  ceiling: the total ratio at a decision of zero cost, naive total / (fast physics + fast fit)")
     print()
     print(f"ms per decision step vs the KDE window K (decide only; {args.sweep_steps} steps each)")
@@ -420,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
         "settings": {"steps": args.steps, "sweep_steps": args.sweep_steps, "warmup": args.warmup, "seed": args.seed,
-                     "history": str(history_path), "history_episodes": args.history_episodes,
+                     "history_from": args.history_from, "histories": hp, "history_episodes": args.history_episodes,
                      "training_sizes": args.training_sizes, "episode_indices": args.episode_indices},
         "steady_state_ms_per_step": rows, "ratios": ratios, "window_sweep": sweep,
         "autoencoder_training": training, "autoencoder_per_episode": per_episode, "elapsed_s": elapsed,

@@ -14,14 +14,15 @@ expansion does not cancel badly (absolute error about 1e-16 (|x - c|^2 + |y - c|
 whose kernels all underflow (farther than about 38 h from every point) is redone with the
 log-sum-exp shift.
 
-One search's candidates lie close together (they share the state; in the thesis' setting the
-codes of all its candidates differ by about 0.003 (PCA) or 0.03 (autoencoder) while the
-window spans about 10), so ``GaussianKDE.near`` orders the points by their distance from a
-reference code once per decision step, and each call then sums only over the nearest points
-that can matter: a point left out has a kernel below ``RTOL / n`` of the query's largest
-(the bound is in ``near``), so a density changes by less than ``RTOL`` relative. In the
-thesis' setting that leaves out half to three quarters of the window once the arm has left
-its starting region.
+One search's candidates lie close together (they share the state: in a variant's own run at
+steady state a population's farthest code lies a median 0.04-0.34 from the code of the
+search's mean, while the window spans about 10), so ``GaussianKDE.near`` orders the points by
+their distance from a reference code once per decision step, and each call then sums only
+over the nearest points that can matter: a point left out has a kernel below ``RTOL / n`` of
+the query's largest (the bound is in ``near``), so a density changes by less than ``RTOL``
+relative. How much that leaves out depends on where the state's code lies: in its own windows
+about a fifth of the window for pca, whose state lies inside its recent history, and nine
+tenths for the autoencoder (benchmarks/bench_decision_step.py).
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ SearchResult``; ``SEARCHES`` maps the config's ``search`` field to them.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
@@ -114,8 +115,10 @@ class _Constants(NamedTuple):
     weights_sum: float
 
 
+@functools.lru_cache(maxsize=None)
 def _tutorial_constants(n: int, lam: int) -> tuple[np.ndarray, int, _Constants]:
-    """The tutorial's default constants for dimension n and population lam: weights, mu, the rest."""
+    """The tutorial's default constants for dimension n and population lam: weights (read-only:
+    one array serves every search), mu, the rest."""
     mu = lam // 2
     # Table 1 of the tutorial: log-linear raw weights for all lambda ranks, the best mu
     # positive (summing to 1, the recombination weights), the rest negative (active CMA).
@@ -130,6 +133,7 @@ def _tutorial_constants(n: int, lam: int) -> tuple[np.ndarray, int, _Constants]:
     c_mu = min(1 - c_1, 2 * (mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff))
     alpha_neg = min(1 + c_1 / c_mu, 1 + 2 * mu_eff_neg / (mu_eff + 2), (1 - c_1 - c_mu) / (n * c_mu)) if c_mu > 0 else 0.0
     weights = np.concatenate([w_pos / w_pos.sum(), alpha_neg * w_neg / -w_neg.sum() if w_neg.size else w_neg])
+    weights.setflags(write=False)
     chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))  # E||N(0, I)||
     return weights, mu, _Constants(
         c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, math.sqrt(c_sigma * (2 - c_sigma) * mu_eff),
