@@ -2,7 +2,7 @@
 
 Not a test: prints tables and writes JSON (default benchmarks/results/bench_decision_step.json).
 
-    .venv/bin/python benchmarks/bench_decision_step.py [--steps 200] [--sweep-steps 15] [--out FILE]
+    .venv/bin/python benchmarks/bench_decision_step.py [--steps 200] [--rounds 3] [--sweep-steps 15] [--out FILE]
 
 (``--training-sizes`` and ``--episode-indices`` shorten the autoencoder tables for a smoke run.)
 
@@ -19,7 +19,11 @@ Each configuration then runs in a fresh process
 trains the autoencoder, encodes its KDE window and prepares the KDE on it; the naive
 reference only trains the autoencoder), then takes ``--warmup`` unmeasured and ``--steps`` measured decision steps in
 PyBullet from the initial configuration: by default a whole episode (M = 200), since the
-physics of a step grows as the arm drives joints into their limits later in an episode.
+physics of a step grows as the arm drives joints into their limits later in an episode. The
+main table runs ``--rounds`` times (default 3), round r measuring the episode of seed + r, and
+shows each configuration's mean, with the total ratio of every round: this VM's speed drifts by
+20-30 % within minutes, and physics depends on the trajectory, so one episode per
+configuration is a noisy sample.
 
 Split of a decision step (ms):
   physics  env.step: 20 control steps x 12 substeps
@@ -56,6 +60,7 @@ import json
 import os
 import platform
 import resource
+import statistics
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -315,6 +320,22 @@ def task_training_sizes(history_path: str, seed: int, sizes: list[int]) -> list[
 
 
 # -- the parent: run everything, print, write JSON -------------------------------------------
+def mean_row(rounds: list[dict]) -> dict:
+    """One configuration over the rounds: ms per step and counts averaged (every round measures
+    the same number of steps), the largest peak RSS, the load averages' range; the rounds
+    themselves under "per_round" and their actions, round by round, under "actions"."""
+    row = dict(rounds[0])
+    for key in (*PARTS, "fit_in_step", "fit_episode_end_amortised", "queries", "kernels", "episode_end_fit_s",
+                "window_prepare_s"):
+        row[key] = statistics.fmean(r[key] for r in rounds)
+    row["peak_rss_mb"] = max(r["peak_rss_mb"] for r in rounds)
+    loads = [x for r in rounds for x in r["load_average"]]
+    row["load_average"] = [min(loads), max(loads)]
+    row["actions"] = [r["actions"] for r in rounds]
+    row["per_round"] = rounds
+    return row
+
+
 def in_child(fn, *args, **kwargs):
     with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"), max_tasks_per_child=1) as pool:
         return pool.submit(fn, *args, **kwargs).result()
@@ -331,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sweep-steps", type=int, default=15, help="measured decision steps per point of the sweeps")
     parser.add_argument("--warmup", type=int, default=2, help="unmeasured decision steps first")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="rounds of the main table, one after the other; round r measures the episode of seed "
+                             "seed + r (the histories stay those of seed)")
     parser.add_argument("--history-episodes", type=int, default=50, help="episodes recorded for the history (L = 50)")
     parser.add_argument("--history-from", choices=("own", "baseline"), default="own",
                         help="whose run fills the windows: each variant's own (default) or the baseline's")
@@ -340,8 +364,8 @@ def main(argv: list[str] | None = None) -> int:
                         metavar="E", help="episode indices of the autoencoder's cost-per-episode table")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_decision_step.json")
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.sweep_steps < 1 or args.history_episodes < 40:
-        parser.error("--steps and --sweep-steps must be >= 1, --history-episodes >= 40 (the K = 40 point)")
+    if args.steps < 1 or args.sweep_steps < 1 or args.rounds < 1 or args.history_episodes < 40:
+        parser.error("--steps, --sweep-steps and --rounds must be >= 1, --history-episodes >= 40 (the K = 40 point)")
     if min(args.training_sizes) < 1 or min(args.episode_indices) < 1:
         parser.error("--training-sizes and --episode-indices must be >= 1")
 
@@ -353,13 +377,17 @@ def main(argv: list[str] | None = None) -> int:
     # 1. Steady state, thesis windows.
     plan = [("baseline", "engine", "step")] + [(v, i, "step") for v in ("pca", "autoencoder") for i in IMPLS]
     plan += [(v, "naive", "call") for v in ("pca", "autoencoder")]
-    rows = []
-    for variant, impl, refit in plan:
-        print(f"measuring {variant} / {impl}{' (KDE per call)' if refit == 'call' else ''} ...", flush=True)
-        rows.append(in_child(task_row, variant, "fast-cma" if impl == "engine" else impl, hp[variant], e, s, args.steps,
-                             w, refit))
-        if impl == "engine":
-            rows[-1]["impl"] = "engine"
+    measured: dict[tuple[str, str], list[dict]] = {}
+    for round_ in range(args.rounds):
+        for variant, impl, refit in plan:
+            print(f"round {round_ + 1}/{args.rounds}: measuring {variant} / {impl}"
+                  f"{' (KDE per call)' if refit == 'call' else ''} ...", flush=True)
+            row = in_child(task_row, variant, "fast-cma" if impl == "engine" else impl, hp[variant], e, s + round_,
+                           args.steps, w, refit)
+            if impl == "engine":
+                row["impl"] = "engine"
+            measured.setdefault((variant, row["impl"]), []).append(row)
+    rows = [mean_row(r) for r in measured.values()]
     # 2. Window sweep, 3. autoencoder training sizes and cost per episode.
     print("measuring the KDE window sweep ...", flush=True)
     sweep = [r for v in ("pca", "autoencoder")
@@ -372,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     by = {(r["variant"], r["impl"]): r for r in rows}
     def ratio(slow: dict, fast: dict, compare_actions: bool = True) -> dict:
         return {"decide": slow["decide"] / fast["decide"], "total": slow["total"] / fast["total"],
+                "total_per_round": [a["total"] / b["total"] for a, b in zip(slow["per_round"], fast["per_round"])],
                 "equal_physics": slow["total"] / (slow["physics"] + fast["fit"] + fast["decide"]),
                 "ceiling": slow["total"] / (fast["physics"] + fast["fit"]),
                 "identical_actions": slow["actions"] == fast["actions"] if compare_actions else None}
@@ -387,7 +416,8 @@ def main(argv: list[str] | None = None) -> int:
     # -- print --
     print()
     print(f"ms per decision step at steady state (K = 20: {by[('pca', 'naive')]['window_points']} KDE points, "
-          f"L = 50; popsize 16, 50 iterations; {args.steps} measured steps; {os.cpu_count()} cores)")
+          f"L = 50; popsize 16, 50 iterations; {args.steps} measured steps; {os.cpu_count()} cores), the mean of "
+          f"{args.rounds} round(s) (seeds {s}-{s + args.rounds - 1})")
     widths = [12, 22] + [8] * len(PARTS) + [8, 9, 9]
     print(fmt_row(["variant", "implementation", *PARTS, "queries", "kernels", "peak RSS"], widths))
     for r in rows:
@@ -399,12 +429,12 @@ def main(argv: list[str] | None = None) -> int:
           " score_samples; kernels: query x point kernels computed per step")
     print()
     print("ratio naive / fast")
-    widths = [40, 10, 10, 14, 10, 18]
-    print(fmt_row(["", "decide", "total", "equal physics", "ceiling", "identical actions"], widths))
+    widths = [40, 10, 10, 22, 14, 10, 18]
+    print(fmt_row(["", "decide", "total", "total, per round", "equal physics", "ceiling", "identical actions"], widths))
     for k, r in ratios.items():
         ident = "-" if r["identical_actions"] is None else ("yes" if r["identical_actions"] else "NO")
-        print(fmt_row([k, f"{r['decide']:.1f}x", f"{r['total']:.1f}x", f"{r['equal_physics']:.1f}x",
-                       f"{r['ceiling']:.1f}x", ident], widths))
+        print(fmt_row([k, f"{r['decide']:.1f}x", f"{r['total']:.1f}x", " ".join(f"{x:.1f}x" for x in r["total_per_round"]),
+                       f"{r['equal_physics']:.1f}x", f"{r['ceiling']:.1f}x", ident], widths))
     print("  equal physics: the total ratio had the fast engine's trajectory cost the naive one's physics,"
           " naive total / (naive physics + fast fit + fast decide): where the actions differ (lean), so do the"
           " trajectories and their physics")
@@ -439,11 +469,14 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for r in rows:
         r.pop("actions")
+        for one in r["per_round"]:
+            one.pop("actions")
     args.out.write_text(json.dumps({
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
         "settings": {"steps": args.steps, "sweep_steps": args.sweep_steps, "warmup": args.warmup, "seed": args.seed,
-                     "history_from": args.history_from, "histories": hp, "history_episodes": args.history_episodes,
+                     "rounds": args.rounds, "history_from": args.history_from, "histories": hp,
+                     "history_episodes": args.history_episodes,
                      "training_sizes": args.training_sizes, "episode_indices": args.episode_indices},
         "steady_state_ms_per_step": rows, "ratios": ratios, "window_sweep": sweep,
         "autoencoder_training": training, "autoencoder_per_episode": per_episode, "elapsed_s": elapsed,
