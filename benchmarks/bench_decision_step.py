@@ -345,6 +345,16 @@ def fmt_row(cells, widths):
     return "  ".join(str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
 
 
+def ratio(slow: dict, fast: dict, compare_actions: bool = True) -> dict:
+    """slow / fast for two ``mean_row`` rows (module doc: decide, total, equal physics, ceiling),
+    the total ratio of each round, and whether their actions were the same in every round."""
+    return {"decide": slow["decide"] / fast["decide"], "total": slow["total"] / fast["total"],
+            "total_per_round": [a["total"] / b["total"] for a, b in zip(slow["per_round"], fast["per_round"])],
+            "equal_physics": slow["total"] / (slow["physics"] + fast["fit"] + fast["decide"]),
+            "ceiling": slow["total"] / (fast["physics"] + fast["fit"]),
+            "identical_actions": slow["actions"] == fast["actions"] if compare_actions else None}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=ExperimentConfig().steps_per_episode,
@@ -398,13 +408,6 @@ def main(argv: list[str] | None = None) -> int:
     per_episode = in_child(task_autoencoder_episodes, hp["autoencoder"], s, args.sweep_steps, w, args.episode_indices)
 
     by = {(r["variant"], r["impl"]): r for r in rows}
-    def ratio(slow: dict, fast: dict, compare_actions: bool = True) -> dict:
-        return {"decide": slow["decide"] / fast["decide"], "total": slow["total"] / fast["total"],
-                "total_per_round": [a["total"] / b["total"] for a, b in zip(slow["per_round"], fast["per_round"])],
-                "equal_physics": slow["total"] / (slow["physics"] + fast["fit"] + fast["decide"]),
-                "ceiling": slow["total"] / (fast["physics"] + fast["fit"]),
-                "identical_actions": slow["actions"] == fast["actions"] if compare_actions else None}
-
     ratios = {}
     for variant in ("pca", "autoencoder"):
         naive = by[(variant, "naive")]
