@@ -73,7 +73,7 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from benchmarks.naive import make_naive_strategy  # noqa: E402
+from benchmarks.naive import AutogradAutoencoder, make_naive_strategy  # noqa: E402
 from workers.config import NOVELTY_VARIANTS, ExperimentConfig  # noqa: E402
 from workers.density import GaussianKDE  # noqa: E402
 from workers.encoders import AutoencoderEncoder  # noqa: E402
@@ -240,7 +240,7 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
 
 
 def setup(variant: str, impl: str, history_path: str, episodes: int, kde_window: int, seed: int,
-          kde_refit: str = "step", trained_from=None):
+          kde_refit: str = "step"):
     """A strategy that has just heard the end of episode ``episodes - 1`` of the cached history.
 
     Returns (strategy, config, history, seconds of the episode end, seconds of it in
@@ -254,10 +254,7 @@ def setup(variant: str, impl: str, history_path: str, episodes: int, kde_window:
         prepare = strategy.prepare_window = Timer(strategy.prepare_window, count_rows=False)
     start = time.perf_counter()
     try:
-        if trained_from is not None:  # reuse a trained autoencoder: same weights, no second training
-            strategy.load_state_dict(trained_from, history)
-        else:
-            strategy.end_episode(history)  # includes prepare_window
+        strategy.end_episode(history)  # includes prepare_window
     finally:
         if prepare is not None:
             del strategy.prepare_window
@@ -288,16 +285,14 @@ def task_window_sweep(variant: str, history_path: str, episodes: int, seed: int,
 
 
 def task_autoencoder_episodes(history_path: str, seed: int, steps: int, warmup: int, indices: list[int]) -> list[dict]:
-    """Cost of episode e (e episodes already in the history): M decision steps + the training at its end."""
+    """Cost of episode e (e episodes already in the history): M decision steps + the training at its
+    end, each implementation training its own way (the naive reference by autograd; the weights
+    are the same bit for bit)."""
     rows = []
     for e in indices:
-        strategy, config, history, train_s, _ = setup("autoencoder", "fast-cma", history_path, e, 20, seed)
-        trained = strategy.state_dict()
-        m = config.steps_per_episode
         for impl in IMPLS:
-            if impl != "fast-cma":
-                strategy, config, history, _, _ = setup("autoencoder", impl, history_path, e, 20, seed,
-                                                        trained_from=trained)
+            strategy, config, history, train_s, _ = setup("autoencoder", impl, history_path, e, 20, seed)
+            m = config.steps_per_episode
             row = measure_steps(strategy, config, history, steps, warmup, 0.0)
             rows.append({
                 "episode_index": e, "impl": impl, "pairs_trained": e * m, "train_s": train_s,
@@ -308,14 +303,17 @@ def task_autoencoder_episodes(history_path: str, seed: int, steps: int, warmup: 
 
 
 def task_training_sizes(history_path: str, seed: int, sizes: list[int]) -> list[dict]:
+    """The autoencoder's training at each size: the naive reference's (autograd, Adam.step) and the
+    engine's (the same kernels by hand), from the same initial weights."""
     configure_determinism()
     pairs = np.concatenate(tiled(np.load(history_path), max(sizes) // 200 + 1))
     config = ExperimentConfig(seed=seed)
     rows = []
     for n in sizes:
-        encoder = AutoencoderEncoder(config, seed=seed + 1)
-        _, seconds = encoder.train(pairs[:n], seed=seed + 2)
-        rows.append({"pairs": n, "train_s": seconds})
+        seconds = {}
+        for name, cls in (("naive_train_s", AutogradAutoencoder), ("train_s", AutoencoderEncoder)):
+            _, seconds[name] = cls(config, seed=seed + 1).train(pairs[:n], seed=seed + 2)
+        rows.append({"pairs": n, **seconds})
     return rows
 
 
@@ -452,17 +450,18 @@ def main(argv: list[str] | None = None) -> int:
             print(fmt_row([variant, k, k * 200, *(f"{d[i]:.2f}" for i in IMPLS),
                            *(f"{d['naive'] / d[i]:.1f}x" for i in ("fast-cma", "fast-lean"))], widths))
     print()
-    print("autoencoder end-of-episode training (20 epochs, batch 256)")
+    print("autoencoder end-of-episode training (20 epochs, batch 256): naive (autograd, Adam.step) / engine")
     for r in training:
-        print(f"  {r['pairs']:>6} pairs: {r['train_s']:.2f} s")
+        print(f"  {r['pairs']:>6} pairs: {r['naive_train_s']:.2f} s / {r['train_s']:.2f} s"
+              f" ({r['naive_train_s'] / r['train_s']:.1f}x)")
     print()
     print("autoencoder: seconds per episode vs episode index e (M = 200 steps with a window of min(e, 20) "
-          "episodes + physics + training on e x 200 pairs)")
-    widths = [6, 8, 9, 10, 10, 10]
+          "episodes + physics + training on e x 200 pairs; train: naive / engine)")
+    widths = [6, 8, 13, 10, 10, 10]
     print(fmt_row(["e", "pairs", "train", *IMPLS], widths))
     for e_ in sorted({r["episode_index"] for r in per_episode}):
         d = {r["impl"]: r for r in per_episode if r["episode_index"] == e_}
-        print(fmt_row([e_, d["naive"]["pairs_trained"], f"{d['naive']['train_s']:.2f}",
+        print(fmt_row([e_, d["naive"]["pairs_trained"], f"{d['naive']['train_s']:.2f} / {d['fast-lean']['train_s']:.2f}",
                        *(f"{d[i]['episode_s']:.2f}" for i in IMPLS)], widths))
     elapsed = time.perf_counter() - started
     loads = [x for r in rows for x in r["load_average"]]

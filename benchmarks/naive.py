@@ -15,8 +15,9 @@ Thesis lines cited as ``thesis.txt:N`` (../shared/seed/thesis.txt):
   feasible candidates with one ``score_samples`` call. The best candidate of all iterations
   is chosen (thesis.txt:418, 253).
 - Variant I's autoencoder (A.4, thesis.txt:700-716) in torch, trained at every episode end on
-  all pairs (Algorithm 3, line 12, thesis.txt:433): ``workers.encoders.AutoencoderEncoder``, so the weights are
-  the engine's.
+  all pairs (Algorithm 3, line 12, thesis.txt:433): ``workers.encoders.AutoencoderEncoder`` with
+  each minibatch stepped by torch's autograd and ``optimizer.step()`` (``AutogradAutoencoder``),
+  where the engine runs the same kernels by hand: the weights are the engine's, bit for bit.
 
 The naive strategies subclass the engine's (``workers.strategies.novelty``) and replace only
 what the naive tools do slowly: the per-step refits and sklearn's KDE. Everything else -- the
@@ -37,15 +38,18 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+import torch
 from sklearn.neighbors import KernelDensity
+from torch import nn
 
 from workers.config import N_JOINTS, ExperimentConfig
+from workers.encoders import AutoencoderEncoder
 from workers.env import KukaEnv
 from workers.runner import configure_determinism
 from workers.search import Objective
@@ -141,8 +145,27 @@ class NaivePCANovelty(NaiveNovelty, PCANovelty):
         return encoder.pca.transform(encoder.standardizer(pairs))  # sklearn's own transform
 
 
+class AutogradAutoencoder(AutoencoderEncoder):
+    """The engine's autoencoder, each minibatch stepped as torch's tutorials do."""
+
+    @contextmanager
+    def _minibatch_steps(self) -> Iterator[Callable[[torch.Tensor], torch.Tensor]]:
+        loss_fn = nn.MSELoss()
+
+        def step(xb: torch.Tensor) -> torch.Tensor:
+            self.optimizer.zero_grad()
+            loss = loss_fn(self.net(xb), xb)
+            loss.backward()
+            self.optimizer.step()
+            return loss
+
+        yield step
+
+
 class NaiveAutoencoderNovelty(NaiveNovelty, AutoencoderNovelty):
-    """Variant I: the engine's autoencoder (torch), the window re-encoded at every decision step."""
+    """Variant I: the autoencoder trained by autograd, the window re-encoded at every decision step."""
+
+    encoder_class = AutogradAutoencoder
 
 
 def make_naive_strategy(variant: str, config: ExperimentConfig, rng: np.random.Generator,

@@ -7,7 +7,8 @@ Both take an optional standardisation of the pairs (not in the thesis; off by de
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -86,6 +87,48 @@ class AutoencoderNet(nn.Module):
         return self.decoder(self.encoder(x))
 
 
+_MEAN = 1  # torch's reduction enum for "mean" (torch.nn._reduction.get_enum("mean"))
+
+
+class _FusedAdam:
+    """``torch.optim.Adam(fused=True).step()`` on given gradients: the state it would create, the
+    step it would count, its fused kernel with the group's settings. The state stays the
+    optimiser's (its ``state_dict`` checkpoints a run as before). All parameters share one step
+    count, so it is counted once per minibatch and written back to each one's on ``close``."""
+
+    def __init__(self, optimizer: torch.optim.Adam) -> None:
+        (group,) = optimizer.param_groups
+        if not group["fused"] or group["amsgrad"] or group["weight_decay"] or group["maximize"]:
+            raise ValueError("only fused Adam without amsgrad, weight decay or maximize is written out")
+        self.group, self.params = group, group["params"]
+        for p in self.params:
+            state = optimizer.state[p]
+            if not state:  # Adam's _init_group for a fused optimiser
+                state["step"] = torch.zeros((), dtype=torch.float32)
+                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        states = [optimizer.state[p] for p in self.params]
+        self.exp_avgs = [st["exp_avg"] for st in states]
+        self.exp_avg_sqs = [st["exp_avg_sq"] for st in states]
+        self._steps = [st["step"] for st in states]
+        if any(not torch.equal(step, self._steps[0]) for step in self._steps):
+            raise ValueError("the parameters' Adam step counts differ")
+        self.step_count = self._steps[0].clone()
+
+    def step(self, grads: list[torch.Tensor]) -> None:
+        """One Adam step with ``grads``, in the order of the optimiser's parameters."""
+        g = self.group
+        self.step_count.add_(1)
+        torch._fused_adam_(self.params, grads, self.exp_avgs, self.exp_avg_sqs, [],
+                           [self.step_count] * len(self.params), amsgrad=False, lr=g["lr"],
+                           beta1=g["betas"][0], beta2=g["betas"][1], weight_decay=0.0, eps=g["eps"],
+                           maximize=False, grad_scale=None, found_inf=None)
+
+    def close(self) -> None:
+        for step in self._steps:
+            step.copy_(self.step_count)
+
+
 class AutoencoderEncoder:
     """The autoencoder with its Adam optimiser, trained on all pairs at each episode end."""
 
@@ -110,24 +153,69 @@ class AutoencoderEncoder:
         self.standardizer.fit(pairs)
         x = torch.from_numpy(self.standardizer(pairs).astype(np.float32))
         generator = torch.Generator().manual_seed(seed)
-        loss_fn = nn.MSELoss()
         batch = self.config.ae_batch_size
         losses = []
         self.net.train()
-        for _ in range(self.config.ae_epochs):
-            shuffled = x[torch.randperm(len(x), generator=generator)]  # one gather per epoch
-            total = 0.0
-            for i in range(0, len(x), batch):
-                xb = shuffled[i : i + batch]
-                self.optimizer.zero_grad()
-                loss = loss_fn(self.net(xb), xb)
-                loss.backward()
-                self.optimizer.step()
-                total += loss.item() * len(xb)
-            losses.append(total / len(x))
+        with self._minibatch_steps() as minibatch_step:
+            for _ in range(self.config.ae_epochs):
+                shuffled = x[torch.randperm(len(x), generator=generator)]  # one gather per epoch
+                total = 0.0
+                for i in range(0, len(x), batch):
+                    xb = shuffled[i : i + batch]
+                    total += minibatch_step(xb).item() * len(xb)
+                losses.append(total / len(x))
         self.net.eval()
         self.trained = True
         return losses, time.perf_counter() - start
+
+    @contextmanager
+    def _minibatch_steps(self) -> Iterator[Callable[[torch.Tensor], torch.Tensor]]:
+        """Yields the step xb -> loss: one Adam step on MSE(net(xb), xb).
+
+        It is the textbook step (``zero_grad``; ``loss_fn(net(xb), xb).backward()``;
+        ``optimizer.step()``: benchmarks/naive.py's ``AutogradAutoencoder``) written out as the
+        kernels that step runs, bit for bit (tests/test_encoders.py), without the autograd graph
+        and ``Adam.step``'s per-call Python, which were half of a minibatch's cost. Forward:
+        ``nn.Linear`` on a 2-D input is ``addmm(b, h, W^T)``, ``nn.PReLU`` is ``_prelu_kernel``,
+        ``nn.MSELoss`` is ``mse_loss``. Backward (ATen's derivatives.yaml, W^T column-major, h
+        row-major): dW = g^T h, db = g summed to b's shape, dh = g W; PReLU's backward kernel,
+        the slope's gradient summed to its shape; MSE's ``mse_loss_backward`` of 1."""
+        modules = [*self.net.encoder, *self.net.decoder]
+        if any(not isinstance(m, (nn.Linear, nn.PReLU)) for m in modules):
+            raise TypeError("the hand-written backward covers nn.Linear and nn.PReLU")
+        layers = [(m.weight, m.weight.t(), m.bias) if isinstance(m, nn.Linear) else (m.weight,) for m in modules]
+        adam = _FusedAdam(self.optimizer)
+        index = {p: i for i, p in enumerate(adam.params)}
+        slots = [[index[p] for p in layer if p in index] for layer in layers]  # weight (, bias)
+        mse, mse_backward, prelu_backward = torch._C._nn.mse_loss, torch.ops.aten.mse_loss_backward, \
+            torch.ops.aten._prelu_kernel_backward
+        grads: list[torch.Tensor | None] = [None] * len(adam.params)
+
+        def step(xb: torch.Tensor) -> torch.Tensor:
+            inputs, h = [], xb
+            for layer in layers:
+                inputs.append(h)
+                h = torch.addmm(layer[2], h, layer[1]) if len(layer) == 3 else torch._prelu_kernel(h, layer[0])
+            loss = mse(h, xb, _MEAN)
+            grad = mse_backward(torch.ones_like(loss), h, xb, _MEAN)
+            for layer, h, slot in zip(reversed(layers), reversed(inputs), reversed(slots)):
+                if len(layer) == 3:
+                    weight, _, bias = layer
+                    grads[slot[0]] = grad.t().mm(h)
+                    grads[slot[1]] = grad.sum_to_size(bias.shape)
+                    if h is not xb:  # the input needs no gradient
+                        grad = grad.mm(weight)
+                else:
+                    grad, slope = prelu_backward(grad, h, layer[0])
+                    grads[slot[0]] = slope.sum_to_size(layer[0].shape)
+            adam.step(grads)
+            return loss
+
+        try:
+            with torch.no_grad():
+                yield step
+        finally:
+            adam.close()
 
     @torch.inference_mode()
     def encode(self, pairs: np.ndarray) -> np.ndarray:

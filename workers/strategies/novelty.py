@@ -152,10 +152,11 @@ class AutoencoderNovelty(NoveltyStrategy):
     collected so far (Algorithm 3, line 12)."""
 
     name = "autoencoder"
+    encoder_class = AutoencoderEncoder
 
     def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
         super().__init__(config, rng)
-        self.encoder = AutoencoderEncoder(config, seed=int(rng.integers(1, SEED_BOUND)))
+        self.encoder = self.encoder_class(config, seed=int(rng.integers(1, SEED_BOUND)))
 
     def encode(self, pairs: np.ndarray) -> np.ndarray:
         return self.encoder.encode(pairs)

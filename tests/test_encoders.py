@@ -1,0 +1,70 @@
+"""The autoencoder's training: the engine's kernels by hand = torch's autograd and Adam.step."""
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.naive import AutogradAutoencoder
+from workers.config import ExperimentConfig
+from workers.encoders import AutoencoderEncoder
+from workers.runner import configure_determinism
+
+
+def pairs(rows: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(rows, 21)) * rng.uniform(0.05, 3.0, 21) + rng.normal(size=21)
+
+
+def assert_same_tensors(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], dict):
+            assert_same_tensors(a[key], b[key])
+        elif isinstance(a[key], torch.Tensor):
+            assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+            assert torch.equal(a[key], b[key]), key  # bit for bit (no NaNs here)
+        else:
+            assert a[key] == b[key], key
+
+
+@pytest.mark.parametrize("overrides", [
+    {},  # the thesis' net and batch
+    {"standardize": True, "ae_hidden": 9, "latent_dim": 3, "ae_batch_size": 64, "ae_learning_rate": 3e-3},
+])
+def test_hand_written_training_is_autograd_and_adam_bit_for_bit(overrides):
+    """Two episode ends in a row (Adam's state carries over), batches that leave a remainder of
+    one row and of many: the same losses, weights and optimiser state, bit for bit."""
+    configure_determinism()
+    config = ExperimentConfig(ae_epochs=3, **overrides)
+    engine, naive = AutoencoderEncoder(config, seed=7), AutogradAutoencoder(config, seed=7)
+    assert_same_tensors(engine.net.state_dict(), naive.net.state_dict())
+    steps = 0
+    for episode, rows in enumerate((config.ae_batch_size * 2 + 1, 1_000)):
+        data = pairs(rows, seed=episode)
+        engine_losses, _ = engine.train(data, seed=10 + episode)
+        naive_losses, _ = naive.train(data, seed=10 + episode)
+        assert engine_losses == naive_losses
+        assert engine_losses[-1] < engine_losses[0]  # it does learn
+        assert_same_tensors(engine.net.state_dict(), naive.net.state_dict())
+        engine_opt, naive_opt = engine.optimizer.state_dict(), naive.optimizer.state_dict()
+        assert engine_opt["param_groups"] == naive_opt["param_groups"]
+        assert_same_tensors(engine_opt["state"], naive_opt["state"])
+        steps += config.ae_epochs * -(-rows // config.ae_batch_size)  # minibatches so far
+        assert [float(s["step"]) for s in engine_opt["state"].values()] == [steps] * 10
+        np.testing.assert_array_equal(engine.encode(data), naive.encode(data))
+
+
+def test_training_continues_bit_for_bit_from_a_checkpoint():
+    """A checkpoint taken between two episode ends (pickled, as the runner stores it) trains on
+    to the weights and optimiser state of the uninterrupted encoder."""
+    configure_determinism()
+    config = ExperimentConfig(ae_epochs=2)
+    straight, resumed = AutoencoderEncoder(config, seed=3), AutoencoderEncoder(config, seed=99)
+    straight.train(pairs(600, seed=1), seed=5)
+    resumed.load_state_dict(pickle.loads(pickle.dumps(straight.state_dict())))
+    for encoder in (straight, resumed):
+        encoder.train(pairs(900, seed=2), seed=6)
+    assert_same_tensors(straight.net.state_dict(), resumed.net.state_dict())
+    assert_same_tensors(straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"])
