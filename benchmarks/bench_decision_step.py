@@ -308,10 +308,13 @@ def task_training_sizes(history_path: str, seed: int, sizes: list[int]) -> list[
     configure_determinism()
     pairs = np.concatenate(tiled(np.load(history_path), max(sizes) // 200 + 1))
     config = ExperimentConfig(seed=seed)
+    implementations = (("naive_train_s", AutogradAutoencoder), ("train_s", AutoencoderEncoder))
+    for _, cls in implementations:  # warm-up: torch's first calls in a process cost about 0.3 s
+        cls(config, seed=seed).train(pairs[:config.ae_batch_size], seed=seed)
     rows = []
     for n in sizes:
         seconds = {}
-        for name, cls in (("naive_train_s", AutogradAutoencoder), ("train_s", AutoencoderEncoder)):
+        for name, cls in implementations:
             _, seconds[name] = cls(config, seed=seed + 1).train(pairs[:n], seed=seed + 2)
         rows.append({"pairs": n, **seconds})
     return rows
