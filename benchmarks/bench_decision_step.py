@@ -17,7 +17,8 @@ burdens its physics, the search driving the arm into limits the baseline never r
 Each configuration then runs in a fresh process
 (its peak RSS is its own): it hears one episode end on that history (the engine fits PCA /
 trains the autoencoder, encodes its KDE window and prepares the KDE on it; the naive
-reference only trains the autoencoder), then takes ``--warmup`` unmeasured and ``--steps`` measured decision steps in
+reference only trains the autoencoder; a throwaway instance hears one on two episodes first,
+so that the process's one-time costs are not counted as fitting), then takes ``--warmup`` unmeasured and ``--steps`` measured decision steps in
 PyBullet from the initial configuration: by default a whole episode (M = 200), since the
 physics of a step grows as the arm drives joints into their limits later in an episode. The
 main table runs ``--rounds`` times (default 3), round r measuring the episode of seed + r, and
@@ -247,8 +248,12 @@ def setup(variant: str, impl: str, history_path: str, episodes: int, kde_window:
     prepare_window: the engine's window codes + GaussianKDE; 0 for the naive reference)."""
     configure_determinism()
     config = ExperimentConfig(seed=seed, kde_window_episodes=kde_window)
+    recorded = np.load(history_path)
+    # Warm-up on another instance: a process's first episode end pays once what a run pays
+    # once (imports, numba's cache, torch's first calls: up to 0.3 s), not at every episode end.
+    make(variant, impl, config, kde_refit).end_episode(History(tiled(recorded, 2)))
     strategy = make(variant, impl, config, kde_refit)
-    history = History(tiled(np.load(history_path), episodes))
+    history = History(tiled(recorded, episodes))
     prepare = None
     if is_engine_novelty(strategy):
         prepare = strategy.prepare_window = Timer(strategy.prepare_window, count_rows=False)

@@ -181,34 +181,33 @@ class AutoencoderEncoder:
         row-major): dW = g^T h, db = g summed to b's shape, dh = g W; PReLU's backward kernel,
         the slope's gradient summed to its shape; MSE's ``mse_loss_backward`` of 1."""
         modules = [*self.net.encoder, *self.net.decoder]
-        if any(not isinstance(m, (nn.Linear, nn.PReLU)) for m in modules):
-            raise TypeError("the hand-written backward covers nn.Linear and nn.PReLU")
-        layers = [(m.weight, m.weight.t(), m.bias) if isinstance(m, nn.Linear) else (m.weight,) for m in modules]
+        if any(not (isinstance(m, nn.PReLU) or isinstance(m, nn.Linear) and m.bias is not None) for m in modules):
+            raise TypeError("the hand-written backward covers nn.Linear with a bias and nn.PReLU")
+        # (weight, its transpose, bias) of a Linear, (slope, None, None) of a PReLU
+        layers = [(m.weight, m.weight.t(), m.bias) if isinstance(m, nn.Linear) else (m.weight, None, None)
+                  for m in modules]
         adam = _FusedAdam(self.optimizer)
-        index = {p: i for i, p in enumerate(adam.params)}
-        slots = [[index[p] for p in layer if p in index] for layer in layers]  # weight (, bias)
         mse, mse_backward, prelu_backward = torch._C._nn.mse_loss, torch.ops.aten.mse_loss_backward, \
             torch.ops.aten._prelu_kernel_backward
-        grads: list[torch.Tensor | None] = [None] * len(adam.params)
 
         def step(xb: torch.Tensor) -> torch.Tensor:
             inputs, h = [], xb
-            for layer in layers:
+            for weight, weight_t, bias in layers:
                 inputs.append(h)
-                h = torch.addmm(layer[2], h, layer[1]) if len(layer) == 3 else torch._prelu_kernel(h, layer[0])
+                h = torch._prelu_kernel(h, weight) if bias is None else torch.addmm(bias, h, weight_t)
             loss = mse(h, xb, _MEAN)
             grad = mse_backward(torch.ones_like(loss), h, xb, _MEAN)
-            for layer, h, slot in zip(reversed(layers), reversed(inputs), reversed(slots)):
-                if len(layer) == 3:
-                    weight, _, bias = layer
-                    grads[slot[0]] = grad.t().mm(h)
-                    grads[slot[1]] = grad.sum_to_size(bias.shape)
+            grads = {}
+            for (weight, _, bias), h in zip(reversed(layers), reversed(inputs)):
+                if bias is None:
+                    grad, slope = prelu_backward(grad, h, weight)
+                    grads[weight] = slope.sum_to_size(weight.shape)
+                else:
+                    grads[weight] = grad.t().mm(h)
+                    grads[bias] = grad.sum_to_size(bias.shape)
                     if h is not xb:  # the input needs no gradient
                         grad = grad.mm(weight)
-                else:
-                    grad, slope = prelu_backward(grad, h, layer[0])
-                    grads[slot[0]] = slope.sum_to_size(layer[0].shape)
-            adam.step(grads)
+            adam.step([grads[p] for p in adam.params])
             return loss
 
         try:
