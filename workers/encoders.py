@@ -189,6 +189,7 @@ class AutoencoderEncoder:
         adam = _FusedAdam(self.optimizer)
         mse, mse_backward, prelu_backward = torch._C._nn.mse_loss, torch.ops.aten.mse_loss_backward, \
             torch.ops.aten._prelu_kernel_backward
+        d_loss = torch.ones((), dtype=layers[0][0].dtype)  # backward()'s seed, ones_like(loss)
 
         def step(xb: torch.Tensor) -> torch.Tensor:
             inputs, h = [], xb
@@ -196,7 +197,7 @@ class AutoencoderEncoder:
                 inputs.append(h)
                 h = torch._prelu_kernel(h, weight) if bias is None else torch.addmm(bias, h, weight_t)
             loss = mse(h, xb, _MEAN)
-            grad = mse_backward(torch.ones_like(loss), h, xb, _MEAN)
+            grad = mse_backward(d_loss, h, xb, _MEAN)
             grads = {}
             for (weight, _, bias), h in zip(reversed(layers), reversed(inputs)):
                 if bias is None:
