@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
@@ -77,7 +78,7 @@ import numpy as np  # noqa: E402
 from benchmarks.naive import AutogradAutoencoder, make_naive_strategy  # noqa: E402
 from workers.config import NOVELTY_VARIANTS, ExperimentConfig  # noqa: E402
 from workers.density import GaussianKDE  # noqa: E402
-from workers.encoders import AutoencoderEncoder  # noqa: E402
+from workers.encoders import AutoencoderEncoder, CandidateEncoder  # noqa: E402
 from workers.env import KukaEnv  # noqa: E402
 from workers.runner import JobSpec, configure_determinism, run_job  # noqa: E402
 from workers.strategies import History, make_strategy  # noqa: E402
@@ -87,6 +88,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 PAIR_COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
 IMPLS = ("naive", "fast-cma", "fast-lean")
 PARTS = ("physics", "fit", "encode", "density", "search", "decide", "total")
+SUFFIX = {"call": "KDE per call", "split": "split"}  # task_row's kde_refit -> the row's label
 
 
 # -- the history --------------------------------------------------------------------------
@@ -154,8 +156,13 @@ def is_engine_novelty(strategy) -> bool:
 
 
 def measure_steps(strategy, config: ExperimentConfig, history: History, steps: int, warmup: int,
-                  episode_fit_s: float) -> dict:
-    """Decision steps in PyBullet from the initial state; ms per step, split as in the module doc."""
+                  episode_fit_s: float, split: bool = False) -> dict:
+    """Decision steps in PyBullet from the initial state; ms per step, split as in the module doc.
+
+    The engine's search runs compiled, encoding and KDE included (workers.kernels), so its
+    encode and density are not measured (NaN) unless ``split``: then the candidates' encoder and
+    the KDE are timed wrappers, which the objective cannot compile, and the search runs the same
+    steps from Python (the same actions: tests/test_engine.py)."""
     naive = hasattr(strategy, "timings")
     density = encode = kde = None
     views: list[GaussianKDE] = []
@@ -172,14 +179,16 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
 
         def timed_near(reference):
             view = ordering.run(near, reference)
-            view.log_density = density.wrap(view.log_density)
+            if split:
+                view.log_density = density.wrap(view.log_density)
             views.append(view)
             return view
 
         kde.near = timed_near
         encode = Timer()
-        make_encoder = strategy.encoder.candidate_encoder
-        strategy.encoder.candidate_encoder = lambda state: encode.wrap(make_encoder(state))
+        if split:
+            make_encoder = strategy.encoder.candidate_encoder
+            strategy.encoder.candidate_encoder = lambda state: CandidateEncoder(encode.wrap(make_encoder(state)))
     load_before = os.getloadavg()[0]
     env = KukaEnv(config)
     state = env.reset()
@@ -206,7 +215,9 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
     finally:
         env.close()
         if kde is not None:  # unwrap: the class' methods again
-            del kde.near, strategy.encoder.candidate_encoder
+            del kde.near
+            if split:
+                del strategy.encoder.candidate_encoder
     if kde is not None and strategy.kde is not kde:
         raise RuntimeError("the KDE was re-prepared during the measurement: its calls were not all timed")
     if naive:
@@ -217,7 +228,9 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
     else:
         fit_in_step = 0.0
         enc, dens = (encode.seconds, density.seconds + ordering.seconds) if kde is not None else (0.0, 0.0)
-        queries = density.rows if density else 0
+        if kde is not None and not split:
+            enc = dens = math.nan
+        queries = sum(view.queries for view in views)
         kernels = sum(view.kernel_evaluations for view in views)
     per = lambda s: 1e3 * s / steps  # noqa: E731
     amortised_fit = 1e3 * episode_fit_s / config.steps_per_episode
@@ -228,7 +241,7 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
         "fit_episode_end_amortised": amortised_fit,
         "encode": per(enc),
         "density": per(dens),
-        "search": per(decide - fit_in_step - enc - dens),
+        "search": per(decide - fit_in_step - enc - dens),  # NaN where encode and density are
         "decide": per(decide),
         "total": per(decide + physics) + amortised_fit,
         "queries": queries / steps,
@@ -268,9 +281,13 @@ def setup(variant: str, impl: str, history_path: str, episodes: int, kde_window:
 
 def task_row(variant: str, impl: str, history_path: str, episodes: int, seed: int, steps: int, warmup: int,
              kde_refit: str = "step") -> dict:
-    strategy, config, history, fit_s, prepare_s = setup(variant, impl, history_path, episodes, 20, seed, kde_refit)
-    row = measure_steps(strategy, config, history, steps, warmup, fit_s)
-    row.update(variant=variant, impl=impl if kde_refit == "step" else f"{impl} (KDE per call)",
+    """One configuration; ``kde_refit`` "call" refits the naive reference's KDE per call,
+    "split" measures the engine's split (measure_steps)."""
+    split = kde_refit == "split"
+    strategy, config, history, fit_s, prepare_s = setup(variant, impl, history_path, episodes, 20, seed,
+                                                        "step" if split else kde_refit)
+    row = measure_steps(strategy, config, history, steps, warmup, fit_s, split=split)
+    row.update(variant=variant, impl=impl if kde_refit == "step" else f"{impl} ({SUFFIX[kde_refit]})",
                kde_refit=kde_refit, window_points=len(history.window(config.kde_window_episodes)),
                window_prepare_s=prepare_s,
                peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
@@ -392,12 +409,12 @@ def main(argv: list[str] | None = None) -> int:
 
     # 1. Steady state, thesis windows.
     plan = [("baseline", "engine", "step")] + [(v, i, "step") for v in ("pca", "autoencoder") for i in IMPLS]
-    plan += [(v, "naive", "call") for v in ("pca", "autoencoder")]
+    plan += [(v, "naive", "call") for v in ("pca", "autoencoder")] + [(v, "fast-lean", "split") for v in ("pca", "autoencoder")]
     measured: dict[tuple[str, str], list[dict]] = {}
     for round_ in range(args.rounds):
         for variant, impl, refit in plan:
             print(f"round {round_ + 1}/{args.rounds}: measuring {variant} / {impl}"
-                  f"{' (KDE per call)' if refit == 'call' else ''} ...", flush=True)
+                  f"{f' ({SUFFIX[refit]})' if refit in SUFFIX else ''} ...", flush=True)
             row = in_child(task_row, variant, "fast-cma" if impl == "engine" else impl, hp[variant], e, s + round_,
                            args.steps, w, refit)
             if impl == "engine":
@@ -421,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
             ratios[f"{variant} naive/{fast}"] = ratio(naive, by[(variant, fast)])
         ratios[f"{variant} naive(KDE per call)/fast-lean"] = ratio(
             by[(variant, "naive (KDE per call)")], by[(variant, "fast-lean")], compare_actions=False)
+        # the uncompiled run of the same search: what compiling it saves (and the same actions)
+        ratios[f"{variant} fast-lean(split)/fast-lean"] = ratio(by[(variant, "fast-lean (split)")], by[(variant, "fast-lean")])
 
     # -- print --
     print()
@@ -436,6 +455,8 @@ def main(argv: list[str] | None = None) -> int:
           " history, + window encoding and GaussianKDE preparation; naive: the autoencoder's training only)")
     print("  density: engine GaussianKDE.near + log_density (prepared window, ordered per search), naive sklearn"
           " score_samples; kernels: query x point kernels computed per step")
+    print("  engine rows: the search runs compiled with the encoding and the KDE (nan: not separable); the"
+          " '(split)' row runs the same lean search from Python with each part timed (the same actions)")
     print()
     print("ratio naive / fast")
     widths = [40, 10, 10, 22, 14, 10, 18]

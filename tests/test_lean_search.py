@@ -31,7 +31,9 @@ from workers.config import ExperimentConfig
 from workers.encoders import PCAEncoder
 from workers.env import KukaEnv
 from workers.runner import JobSpec, run_job
-from workers.search import SEARCHES, _ask, _tell, _tutorial_constants, cma_search, lean_search
+from workers.kernels import ask as _ask
+from workers.kernels import tell as _tell
+from workers.search import SEARCHES, _tutorial_constants, cma_search, lean_search
 
 DIM = 7
 

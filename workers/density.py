@@ -12,7 +12,9 @@ The log kernels -|x - y|^2 / 2h^2 come out of one matrix product of augmented ve
 |x - y|^2 = |x|^2 + |y|^2 - 2 x.y, after centring both sets on the window's mean so that the
 expansion does not cancel badly (absolute error about 1e-16 (|x - c|^2 + |y - c|^2)); a query
 whose kernels all underflow (farther than about 38 h from every point) is redone with the
-log-sum-exp shift.
+log-sum-exp shift. That runs in blocks through BLAS and numpy's exp for the whole window (the
+metrics), and compiled, one query at a time, for a ``near`` copy (workers.kernels), where a
+search's 50 calls of about 8 queries cost more in numpy's per-call overhead than in arithmetic.
 
 One search's candidates lie close together (they share the state: in a variant's own run at
 steady state a population's farthest code lies a median 0.04-0.34 from the code of the
@@ -30,53 +32,16 @@ from __future__ import annotations
 import copy
 import math
 
-import numba
 import numpy as np
 
+from workers.kernels import LOG_KERNEL_FLOOR, TINY, augment_queries, distances, near_log_density
+
 RTOL = 1e-12  # the largest relative change of a density that leaving out far points may cause
-_TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it shifted
-# Log kernels are raised to at least this before exp: exp of -708..-745 (subnormal results)
-# costs about 100x a normal one on x86, and novelty candidates sit far from most points. A raised
-# term adds at most n e^-700 ~ 4e-301 to a sum that is >= _TINY (else it is redone shifted):
-# a relative change below 1e-20.
-_LOG_KERNEL_FLOOR = -700.0
+# Log kernels are raised to at least LOG_KERNEL_FLOOR (-700) before exp: exp of -708..-745
+# (subnormal results) costs about 100x a normal one on x86, and novelty candidates sit far from
+# most points. A raised term adds at most n e^-700 ~ 4e-301 to a sum that is >= TINY (1e-280;
+# a smaller sum has lost digits to underflow and is redone shifted): a relative change below 1e-20.
 _BLOCK_ELEMENTS = 4_000_000  # queries x points of one block of the kernel matrix (32 MB)
-
-
-@numba.njit(cache=True)
-def _augment_queries(queries, centre, reference, augmented):
-    """Rows [q - c, |q - c|^2, 1] into ``augmented``; returns the largest |q - c|^2 and the
-    largest |q - r|^2 (``reference`` r is given centred, as r - c). One compiled pass instead
-    of half a dozen numpy calls: it runs 50 times per decision step."""
-    m, d = queries.shape
-    top_centre = top_reference = 0.0
-    for i in range(m):
-        to_centre = to_reference = 0.0
-        for j in range(d):
-            x = queries[i, j] - centre[j]
-            augmented[i, j] = x
-            to_centre += x * x
-            y = x - reference[j]
-            to_reference += y * y
-        augmented[i, d] = to_centre
-        augmented[i, d + 1] = 1.0
-        top_centre = max(top_centre, to_centre)
-        top_reference = max(top_reference, to_reference)
-    return top_centre, top_reference
-
-
-@numba.njit(cache=True)
-def _distances(points, reference):
-    """|p - r| for each row p of ``points``."""
-    n, d = points.shape
-    out = np.empty(n)
-    for i in range(n):
-        acc = 0.0
-        for j in range(d):
-            x = points[i, j] - reference[j]
-            acc += x * x
-        out[i] = math.sqrt(acc)
-    return out
 
 
 class GaussianKDE:
@@ -97,7 +62,7 @@ class GaussianKDE:
         self._log_norm = np.log(n) + 0.5 * d * np.log(2.0 * np.pi * bandwidth * bandwidth)
         # A row's log kernels are >= -s (|q - c| + max |p - c|)^2, so none can fall below the floor
         # while |q - c|^2 <= _floor_norm2 (-1: some always may).
-        reach = np.sqrt(-_LOG_KERNEL_FLOOR / s) - np.sqrt(np.min(self._augmented_t[-1]) / -s)
+        reach = np.sqrt(-LOG_KERNEL_FLOOR / s) - np.sqrt(np.min(self._augmented_t[-1]) / -s)
         self._floor_norm2 = reach * reach if reach > 0 else -1.0
         self._ones = np.ones(n)  # row sums as one matrix-vector product
         self._buffer = np.empty(0)  # the reused kernel-matrix storage (see log_density)
@@ -108,6 +73,7 @@ class GaussianKDE:
         self._distance: np.ndarray | None = None
         self._margin2 = (math.log(n) - math.log(RTOL)) / s
         self.kernel_evaluations = 0  # query x point kernels computed so far (the cost of the calls)
+        self.queries = 0  # queries scored so far
 
     def near(self, reference: np.ndarray) -> GaussianKDE:
         """This KDE for queries close to ``reference`` (d,): its points in order of distance
@@ -121,38 +87,45 @@ class GaussianKDE:
         cost 2-3 ms without it)."""
         view = copy.copy(self)
         view._reference = r = np.asarray(reference, dtype=np.float64) - self.centre
-        distance = _distances(self._points, r)
+        distance = distances(self._points, r)
         order = np.argsort(distance)
         view._distance = distance[order]
         view._augmented_t = self._augmented_t.take(order, axis=1)
-        view._buffer = np.empty(0)
-        view.kernel_evaluations = 0
+        view._work = np.empty((2, self.n))  # near_log_density's scratch (so one copy, one thread)
+        view.kernel_evaluations = view.queries = 0
         return view
+
+    @property
+    def kernel_args(self) -> tuple:
+        """A ``near`` copy's arrays as workers.kernels.near_log_density takes them."""
+        if self._distance is None:
+            raise ValueError("only a copy made by near() sums over a prefix")
+        return self.centre, self._reference, self._augmented_t, self._distance, self._margin2, self._log_norm
 
     def log_density(self, queries: np.ndarray) -> np.ndarray:
         """log f_h(x) for each row x of ``queries``.
 
-        The kernel matrix of a block is written into storage kept between calls: a fresh
-        (16 x 4,000) array each of the 50 populations of a search costs more in page faults
-        than its exponentials. So one instance serves one thread. The common case -- one block,
-        no floor, no underflow -- is a handful of calls: at 8 x 4,000 kernels each one counts.
+        A copy made by ``near`` sums each query over the points that can matter, in one compiled
+        call (workers.kernels.near_log_density). Otherwise the kernel matrix goes in blocks
+        through BLAS and numpy's exp (the metrics' whole-run densities), written into storage
+        kept between calls. So one instance serves one thread.
         """
         queries = np.asarray(queries, dtype=np.float64)
         if queries.ndim != 2:
             queries = queries.reshape(-1, len(self.centre))
         m, d = queries.shape
-        augmented = np.empty((m, d + 2))
-        top_centre, top_reference = _augment_queries(queries, self.centre, self._reference, augmented)
-        k, floor = self.n, top_centre > self._floor_norm2
-        if self._distance is not None:  # a copy made by near(): sum over the points that can matter
-            rho = math.sqrt(top_reference)
-            reach = rho + math.sqrt((self._distance[0] + rho) ** 2 + self._margin2)
-            k = int(self._distance.searchsorted(reach, side="right"))
-            # every kept point is within reach + rho of each query: no kernel below the floor?
-            floor = floor and self._s * (reach + rho) ** 2 > -_LOG_KERNEL_FLOOR
-        self.kernel_evaluations += m * k
-        columns, ones = self._augmented_t[:, :k], self._ones[:k]
         out = np.empty(m)
+        if self._distance is not None:
+            k = near_log_density(queries, *self.kernel_args, out, self._work)
+            self.kernel_evaluations += m * k
+            self.queries += m
+            return out
+        augmented = np.empty((m, d + 2))
+        top_centre, _ = augment_queries(queries, self.centre, self._reference, augmented)
+        k, floor = self.n, top_centre > self._floor_norm2
+        self.kernel_evaluations += m * k
+        self.queries += m
+        columns, ones = self._augmented_t, self._ones
         block = max(1, _BLOCK_ELEMENTS // k)
         for start in range(0, m, block):
             qa = augmented[start : start + block]
@@ -161,14 +134,14 @@ class GaussianKDE:
                 self._buffer = np.empty(size)
             log_kernel = np.matmul(qa, columns, out=self._buffer[:size].reshape(len(qa), k))
             if floor:
-                np.maximum(log_kernel, _LOG_KERNEL_FLOOR, out=log_kernel)
+                np.maximum(log_kernel, LOG_KERNEL_FLOOR, out=log_kernel)
             total = np.exp(log_kernel, out=log_kernel) @ ones  # exp <= 1 up to rounding
             log_sum = out[start : start + block]
-            if total.min() >= _TINY:
+            if total.min() >= TINY:
                 np.log(total, out=log_sum)
             else:  # log-sum-exp shifted by the row maximum, for the far-away queries
-                np.log(np.maximum(total, _TINY), out=log_sum)
-                low = total < _TINY
+                np.log(np.maximum(total, TINY), out=log_sum)
+                low = total < TINY
                 lk = qa[low] @ columns
                 peak = lk.max(axis=1, keepdims=True)
                 log_sum[low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))

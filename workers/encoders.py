@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -17,9 +18,31 @@ from sklearn.decomposition import PCA
 from torch import nn
 from torch.nn import functional as F
 
-from workers.config import PAIR_DIM, ExperimentConfig
+from workers.config import N_JOINTS, PAIR_DIM, STATE_DIM, ExperimentConfig
+from workers.kernels import autoencoder_candidates, pca_candidates
 
-CandidateEncoder = Callable[[np.ndarray], np.ndarray]  # actions (n, 7) -> codes (n, latent) in one state
+
+
+@dataclass(frozen=True)
+class CandidateEncoder:
+    """Codes of (state, a) for the actions a (n, 7) of one search in one state -> (n, latent).
+    ``kernel_args``, where there are any, are the same map for workers.kernels'
+    ``encode_candidates``, so that a whole search can run compiled."""
+
+    encode: Callable[[np.ndarray], np.ndarray]
+    kernel_args: tuple | None = None
+
+    def __call__(self, actions: np.ndarray) -> np.ndarray:
+        return self.encode(actions)
+
+
+def _compiled(kernel: Callable, args: tuple, latent: int) -> CandidateEncoder:
+    """A CandidateEncoder that calls ``kernel(*args, actions, out)``."""
+    def encode(actions: np.ndarray) -> np.ndarray:
+        out = np.empty((len(actions), latent))
+        kernel(*args, np.ascontiguousarray(actions, dtype=np.float64), out)
+        return out
+    return CandidateEncoder(encode, args)
 
 
 class Standardizer:
@@ -65,8 +88,8 @@ class PCAEncoder:
         pair = np.concatenate([state, np.zeros(PAIR_DIM - s_dim)])
         centred = self.standardizer(pair) - self._mean  # its action half: (0 - m_a) / sc_a - mean_a
         offset = centred[:s_dim] @ self._projection[:s_dim] + centred[s_dim:] @ self._projection[s_dim:]
-        action_projection = self._projection[s_dim:] / self.standardizer.scale[s_dim:, None]
-        return lambda actions: offset + actions @ action_projection
+        action_projection = np.ascontiguousarray(self._projection[s_dim:] / self.standardizer.scale[s_dim:, None])
+        return _compiled(pca_candidates, (offset, action_projection), self.config.latent_dim)
 
     def reconstruct(self, pairs: np.ndarray) -> np.ndarray:
         assert self.pca is not None
@@ -146,6 +169,7 @@ class AutoencoderEncoder:
             fused=True,  # one kernel per parameter update instead of a dozen small ops: 2x faster here
         )
         self.trained = False
+        self._compiled_checked: bool | None = None  # compiled_matches_torch for the current weights
 
     def train(self, pairs: np.ndarray, seed: int) -> tuple[list[float], float]:
         """``ae_epochs`` epochs of minibatch Adam on MSE (Eq. 5.3); mean loss per epoch, seconds."""
@@ -166,6 +190,7 @@ class AutoencoderEncoder:
                 losses.append(total / len(x))
         self.net.eval()
         self.trained = True
+        self._compiled_checked = None
         return losses, time.perf_counter() - start
 
     @contextmanager
@@ -224,19 +249,52 @@ class AutoencoderEncoder:
 
     def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
         """Codes of (``state``, a) for the actions a of one search: ``encode``'s float32 forward
-        pass, bit for bit, at a third of its per-call cost (it runs 50 times per decision step).
-        The float32 input rows are kept in one buffer whose state columns are filled once per
-        search (standardising is per column, so they hold the same bits as in ``encode``), and
-        the encoder runs as the kernels its modules reach: ``nn.Linear`` on a 2-D input is
-        ``addmm(bias, x, weight.t())`` (ATen's ``linear``). The weights are detached, so no
-        graph is recorded without an ``inference_mode`` block, whose entry and exit alone cost
-        more than the three kernels."""
+        pass, bit for bit (it runs 50 times per decision step). Compiled
+        (workers.kernels.autoencoder_candidates) where that is torch's arithmetic with these
+        weights on this machine (``compiled_matches_torch``), else through torch's kernels."""
+        s_dim = state.size
+        state_row = self._standardize_columns(state, slice(0, s_dim)).astype(np.float32)
+        if self.compiled_matches_torch():
+            return _compiled(autoencoder_candidates, self._kernel_args(state_row), self.config.latent_dim)
+        return self._torch_candidate_encoder(state_row)
+
+    def _kernel_args(self, state_row: np.ndarray) -> tuple:
+        """The encoder's arrays as workers.kernels.autoencoder_candidates takes them (views of
+        the weights, so valid until the next training)."""
+        linear_in, prelu, linear_out = self.net.encoder
+        st, s_dim = self.standardizer, state_row.size
+        return (state_row, st.mean[s_dim:], st.scale[s_dim:], st.enabled,
+                *(t.detach().numpy() for t in (linear_in.weight, linear_in.bias, prelu.weight,
+                                                linear_out.weight, linear_out.bias)))
+
+    def compiled_matches_torch(self) -> bool:
+        """Whether the compiled encoder gives torch's codes bit for bit with the current weights:
+        it does where MKL's sgemm sums each output as one FMA chain in order, as on the machines
+        this was built on. Checked on random rows (any other summation order differs on most of
+        them) once per training."""
+        if self._compiled_checked is None:
+            rng = np.random.default_rng(0)
+            matches = True
+            for rows in (1, 2, 5, self.config.cma_popsize):  # about as large as pairs (rad, rad/s)
+                state_row = rng.normal(0.0, 2.0, STATE_DIM).astype(np.float32)
+                actions = rng.normal(0.0, 0.2, (rows, N_JOINTS))
+                compiled = _compiled(autoencoder_candidates, self._kernel_args(state_row), self.config.latent_dim)
+                matches &= np.array_equal(compiled(actions), self._torch_candidate_encoder(state_row)(actions))
+            self._compiled_checked = bool(matches)
+        return self._compiled_checked
+
+    def _torch_candidate_encoder(self, state_row: np.ndarray) -> CandidateEncoder:
+        """``candidate_encoder`` through torch: the float32 input rows are kept in one buffer
+        whose state columns are filled once per search (standardising is per column, so they
+        hold the same bits as in ``encode``), and the encoder runs as the kernels its modules
+        reach: ``nn.Linear`` on a 2-D input is ``addmm(bias, x, weight.t())`` (ATen's
+        ``linear``). The weights are detached, so no graph is recorded without an
+        ``inference_mode`` block, whose entry and exit alone cost more than the three kernels."""
         linear_in, prelu, linear_out = self.net.encoder
         b_in, w_in_t, slope, b_out, w_out_t = (linear_in.bias.detach(), linear_in.weight.detach().t(),
                                                prelu.weight.detach(), linear_out.bias.detach(),
                                                linear_out.weight.detach().t())
-        s_dim = state.size
-        state_row = self._standardize_columns(state, slice(0, s_dim)).astype(np.float32)
+        s_dim = state_row.size
         rows = np.empty((0, PAIR_DIM), dtype=np.float32)
 
         def encode_actions(actions: np.ndarray) -> np.ndarray:
@@ -249,7 +307,7 @@ class AutoencoderEncoder:
             hidden = F.prelu(torch.addmm(b_in, torch.from_numpy(x), w_in_t), slope)
             return torch.addmm(b_out, hidden, w_out_t).numpy().astype(np.float64)
 
-        return encode_actions
+        return CandidateEncoder(encode_actions)
 
     def _standardize_columns(self, values: np.ndarray, columns: slice) -> np.ndarray:
         """The standardiser on some of a pair's columns (the identity when it is off)."""
@@ -276,3 +334,4 @@ class AutoencoderEncoder:
         self.trained = state["trained"]
         self.standardizer.mean, self.standardizer.scale = state["standardizer"]
         self.net.eval()
+        self._compiled_checked = None

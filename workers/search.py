@@ -14,8 +14,9 @@ from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 import cma
-import numba
 import numpy as np
+
+from workers.kernels import ask, tell
 
 Objective = Callable[[np.ndarray], np.ndarray]  # (popsize, dim) -> (popsize,), lower is better
 
@@ -59,8 +60,11 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     n / ||C^-1/2 y||^2); cumulative step-size adaptation (c_sigma, d_sigma); rank-one (c_c,
     c_1, with the h_sigma stall) and rank-mu (c_mu) covariance updates; an eigendecomposition
     of C every iteration (cheap at dimension 7). The best candidate of all iterations is
-    returned, as by ``cma_search``. Sampling and the update are compiled (``_ask``, ``_tell``,
-    numba): at dimension 7 and popsize 16 numpy's per-call overhead was most of their cost.
+    returned, as by ``cma_search``. Sampling and the update are compiled (workers.kernels' ``ask``
+    and ``tell``): at dimension 7 and popsize 16 numpy's per-call overhead was most of their
+    cost. An objective with a ``lean_search(zs, mean, sigma0, weights, mu, constants) -> (best,
+    best_value)`` runs this loop compiled with itself (the novelty objective does: 50
+    iterations in one call); it must return what this loop returns.
 
     How it differs from pycma (``cma_search``):
 
@@ -85,18 +89,23 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     m = np.array(mean, dtype=np.float64)
     n, lam = m.size, int(popsize)
     weights, mu, constants = _tutorial_constants(n, lam)
+    zs = rng.standard_normal((maxiter, lam, n))  # the same stream as one (lam, n) draw per iteration
+    compiled = getattr(objective, "lean_search", None)
+    if compiled is not None:  # an objective that runs this loop compiled with itself
+        best, best_value = compiled(zs, m, float(sigma0), weights, mu, constants)
+        return SearchResult(best, float(best_value), maxiter, maxiter * lam, "maxiter")
 
-    # The state: mean m, step size sigma, C = B diag(D)^2 B^T, BD_t = (B diag(D))^T, the paths.
+    # The state: mean m, step size sigma, C = B diag(D)^2 B^T, BD_t = (B diag(D))^T, the paths
+    # (kernels.lean_novelty_search starts from the same).
     sigma = np.array([float(sigma0)])
     C, B, BD_t = np.eye(n), np.eye(n), np.eye(n)
     p_sigma, p_c = np.zeros(n), np.zeros(n)
     y, candidates = np.empty((lam, n)), np.empty((lam, n))
     best, best_value = m.copy(), math.inf
-    zs = rng.standard_normal((maxiter, lam, n))  # the same stream as one (lam, n) draw per iteration
     for g in range(maxiter):
-        _ask(zs[g], m, sigma[0], BD_t, y, candidates)
+        ask(zs[g], m, sigma[0], BD_t, y, candidates)
         values = np.asarray(objective(candidates), dtype=np.float64)
-        first = _tell(zs[g], y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
+        first = tell(zs[g], y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
         if values[first] < best_value:
             best, best_value = candidates[first].copy(), float(values[first])
     return SearchResult(best, best_value, maxiter, maxiter * lam, "maxiter")
@@ -138,72 +147,6 @@ def _tutorial_constants(n: int, lam: int) -> tuple[np.ndarray, int, _Constants]:
     return weights, mu, _Constants(
         c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, math.sqrt(c_sigma * (2 - c_sigma) * mu_eff),
         math.sqrt(c_c * (2 - c_c) * mu_eff), (1.4 + 2 / (n + 1)) * chi_n, float(weights.sum()))
-
-
-@numba.njit(cache=True)
-def _ask(z, m, sigma, BD_t, y, candidates):
-    """The population from the standard normals z: y = z BD_t (y ~ N(0, C)), candidates m + sigma y."""
-    lam, n = z.shape
-    for k in range(lam):
-        for j in range(n):
-            acc = 0.0
-            for i in range(n):
-                acc += z[k, i] * BD_t[i, j]
-            y[k, j] = acc
-            candidates[k, j] = m[j] + sigma * acc
-
-
-@numba.njit(cache=True)
-def _tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
-    """One update of the tutorial's Fig. 6 from the population (z, y) and its values, in place
-    on m, sigma[0], C, B, BD_t and the paths; returns the index of the population's best."""
-    lam, n = z.shape
-    order = np.argsort(values, kind="mergesort")  # stable: ties keep the population's order
-    y_w, z_w = np.zeros(n), np.zeros(n)
-    for r in range(mu):
-        for j in range(n):
-            y_w[j] += weights[r] * y[order[r], j]
-            z_w[j] += weights[r] * z[order[r], j]
-    s = sigma[0]
-    for j in range(n):
-        m[j] += s * y_w[j]  # c_m = 1
-    norm2 = 0.0
-    for i in range(n):  # p_sigma gets C^(-1/2) y_w = B z_w
-        acc = 0.0
-        for j in range(n):
-            acc += B[i, j] * z_w[j]
-        p_sigma[i] = (1 - k.c_sigma) * p_sigma[i] + k.sqrt_cs * acc
-        norm2 += p_sigma[i] * p_sigma[i]
-    norm_ps = math.sqrt(norm2)
-    h_sigma = norm_ps / math.sqrt(1 - (1 - k.c_sigma) ** (2 * (g + 1))) < k.h_sigma_bound
-    for j in range(n):
-        p_c[j] = (1 - k.c_c) * p_c[j] + (k.sqrt_cc * y_w[j] if h_sigma else 0.0)
-    delta_h = 0.0 if h_sigma else k.c_c * (2 - k.c_c)
-    # Rank-mu with all lambda weights; a negative weight is rescaled by n / ||C^(-1/2) y||^2.
-    w_circ = np.empty(lam)
-    for r in range(lam):
-        if r < mu:
-            w_circ[r] = weights[r]
-        else:
-            z_norm2 = 0.0
-            for j in range(n):
-                z_norm2 += z[order[r], j] * z[order[r], j]
-            w_circ[r] = weights[r] * n / max(z_norm2, 1e-300)
-    decay = 1 + k.c_1 * delta_h - k.c_1 - k.c_mu * k.weights_sum
-    for i in range(n):
-        for j in range(i + 1):  # C stays exactly symmetric: the lower triangle, mirrored
-            rank_mu = 0.0
-            for r in range(lam):
-                rank_mu += w_circ[r] * y[order[r], i] * y[order[r], j]
-            C[i, j] = C[j, i] = decay * C[i, j] + k.c_1 * p_c[i] * p_c[j] + k.c_mu * rank_mu
-    sigma[0] = s * math.exp((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1))
-    eigenvalues, vectors = np.linalg.eigh(C)  # raises if LAPACK fails
-    for j in range(n):  # column j of B is the eigenvector of eigenvalue D_j^2
-        d = math.sqrt(max(eigenvalues[j], 1e-300))
-        for i in range(n):
-            B[i, j] = vectors[i, j]
-            BD_t[j, i] = vectors[i, j] * d
-    return order[0]
 
 
 Search = Callable[[Objective, np.ndarray, float, int, int, int], SearchResult]

@@ -20,32 +20,60 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numba
 import numpy as np
 
 from workers.config import N_JOINTS, ExperimentConfig
 from workers.density import GaussianKDE
-from workers.encoders import AutoencoderEncoder, PCAEncoder
-from workers.search import SEARCHES, Objective
+from workers.encoders import AutoencoderEncoder, CandidateEncoder, PCAEncoder
+from workers.kernels import constraint_penalty, lean_novelty_search, novelty_values
+from workers.search import SEARCHES
 from workers.strategies.base import Choice, EpisodeUpdate, History, Strategy
 from workers.strategies.baseline import sample_baseline_action
 
 SEED_BOUND = 2**31 - 1  # seeds drawn for pycma and torch lie in [1, SEED_BOUND)
 
 
-@numba.njit(cache=True)
-def constraint_penalty(actions: np.ndarray, limit: float, penalty: float) -> np.ndarray:
-    """Eq. A.1's first case per candidate: B + sum_i max(|a_i| - a_c, 0) where that sum is > 0,
-    else 0 (feasible). Compiled: it runs 50 times per decision step, and as a dozen numpy
-    calls on a (16, 7) population it cost 9 us, a sixth of a KDE call."""
-    values = np.zeros(len(actions))
-    for k in range(len(actions)):
-        excess = 0.0
-        for i in range(actions.shape[1]):
-            excess += max(abs(actions[k, i]) - limit, 0.0)
-        if excess > 0:
-            values[k] = penalty + excess
-    return values
+class NoveltyObjective:
+    """Eq. A.1 in one state, for whole populations: the penalty if infeasible, else the log
+    density of the code under the KDE window. Where the encoder has a compiled form, a
+    population is one compiled call (workers.kernels.novelty_values) and the lean search runs
+    its whole loop compiled (``lean_search``); otherwise the same steps one after another."""
+
+    def __init__(self, config: ExperimentConfig, encode_actions: CandidateEncoder, kde: GaussianKDE) -> None:
+        self.limit, self.penalty = config.velocity_limit, config.constraint_penalty
+        self.encode_actions, self.kde = encode_actions, kde
+        self.compiled = encode_actions.kernel_args is not None
+        # read by workers.search.lean_search: None runs its loop in Python, calling this objective
+        self.lean_search = self._compiled_lean_search if self.compiled else None
+        if self.compiled:
+            self._args = (self.limit, self.penalty, encode_actions.kernel_args, kde.kernel_args)
+            self._codes = np.empty((config.cma_popsize, config.latent_dim))
+            self._work = np.empty((2, kde.n))
+
+    def __call__(self, actions: np.ndarray) -> np.ndarray:
+        if self.compiled:
+            if len(actions) > len(self._codes):
+                self._codes = np.empty((len(actions), self._codes.shape[1]))
+            values, queries, kernels = novelty_values(np.ascontiguousarray(actions, dtype=np.float64), *self._args,
+                                                      self._codes, self._work)
+            self._count(queries, kernels)
+            return values
+        values = constraint_penalty(actions, self.limit, self.penalty)
+        feasible = values == 0.0
+        if feasible.any():
+            values[feasible] = self.kde.log_density(self.encode_actions(actions[feasible]))
+        return values
+
+    def _compiled_lean_search(self, zs, mean, sigma0, weights, mu, constants):
+        """workers.search.lean_search's loop, compiled with this objective: (best, best value)."""
+        best, best_value, queries, kernels = lean_novelty_search(zs, mean, sigma0, weights, mu, constants, *self._args)
+        self._count(queries, kernels)
+        return best, best_value
+
+    def _count(self, queries: int, kernels: int) -> None:
+        """The compiled calls' work, on the KDE's counters (as its own calls count theirs)."""
+        self.kde.queries += queries
+        self.kde.kernel_evaluations += kernels
 
 
 class NoveltyStrategy(Strategy):
@@ -70,25 +98,15 @@ class NoveltyStrategy(Strategy):
         self.window_codes = self.encode(history.window(self.config.kde_window_episodes))
         self.kde = GaussianKDE(self.window_codes, self.config.kde_bandwidth)
 
-    def search_objective(self, state: np.ndarray) -> Objective:
-        """Eq. A.1 in ``state``, for whole populations: the penalty if infeasible, else the log
-        density of the code. The state is fixed during one search, so what depends on it alone
-        (the encoder's share of it, the window's order about the candidates' codes) is prepared
-        here, once per decision step."""
-        cfg = self.config
+    def search_objective(self, state: np.ndarray) -> NoveltyObjective:
+        """Eq. A.1 in ``state``, for whole populations. The state is fixed during one search, so
+        what depends on it alone (the encoder's share of it, the window's order about the
+        candidates' codes) is prepared here, once per decision step."""
         encode_actions = self.encoder.candidate_encoder(state)
         # The candidates' codes lie close together, about the code of the search's mean: the
         # KDE sums over the window points near it that can matter (GaussianKDE.near).
         kde = self.kde.near(encode_actions(state[None, N_JOINTS:])[0])
-
-        def objective(actions: np.ndarray) -> np.ndarray:
-            values = constraint_penalty(actions, cfg.velocity_limit, cfg.constraint_penalty)
-            feasible = values == 0.0
-            if feasible.any():
-                values[feasible] = kde.log_density(encode_actions(actions[feasible]))
-            return values
-
-        return objective
+        return NoveltyObjective(self.config, encode_actions, kde)
 
     def objective(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Eq. A.1 for one population of ``actions`` in ``state``."""

@@ -1,0 +1,98 @@
+"""The compiled novelty search (workers/kernels.py) against the same steps run from Python.
+
+``lean_novelty_search`` runs workers.search.lean_search's loop with Eq. A.1 compiled into it:
+its asks, values and tells must be the Python loop's bit for bit, whether the Python loop calls
+the compiled objective once per population or composes it from its parts (penalty, the
+candidate encoder, GaussianKDE.near's log_density; for the autoencoder through torch). The KDE
+and the encoders are checked against their definitions in test_density.py and test_engine.py.
+"""
+
+import numpy as np
+import pytest
+
+from workers.config import N_JOINTS, ExperimentConfig
+from workers.encoders import AutoencoderEncoder, CandidateEncoder
+from workers.runner import JobSpec, run_job
+from workers.search import lean_search
+from workers.strategies import History, make_strategy
+from workers.strategies.novelty import NoveltyObjective
+
+PAIRS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
+
+
+@pytest.fixture(scope="module")
+def baseline_history():
+    config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7)
+    return History([np.column_stack([r.pairs.column(c).to_numpy() for c in PAIRS])
+                    for r in run_job(JobSpec("h", "baseline", config))])
+
+
+def fitted(variant, history, standardize=False):
+    config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7, search="lean", standardize=standardize)
+    strategy = make_strategy(variant, config, np.random.default_rng(3))
+    strategy.end_episode(history)
+    return strategy, config
+
+
+def search(objective, state, seed):
+    return lean_search(objective, state[N_JOINTS:], 0.25, 16, 50, seed)
+
+
+def same(a, b):
+    return np.array_equal(a.best, b.best) and a.best_value == b.best_value
+
+
+@pytest.mark.parametrize("variant,standardize", [("pca", False), ("autoencoder", False), ("autoencoder", True)])
+def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, variant, standardize):
+    strategy, config = fitted(variant, baseline_history, standardize)
+    states = baseline_history.all()[[5, 47, 90, 119], :14]
+    for i, state in enumerate(states):
+        compiled = strategy.search_objective(state)
+        assert compiled.compiled and compiled.lean_search is not None  # the compiled path is the one taken
+        per_population = strategy.search_objective(state)
+        composed = strategy.search_objective(state)
+        composed = NoveltyObjective(config, CandidateEncoder(composed.encode_actions.encode), composed.kde)
+        assert composed.lean_search is None
+        results = [search(compiled, state, 11 + i),
+                   search(lambda actions: per_population(actions), state, 11 + i),  # the Python loop
+                   search(composed, state, 11 + i)]
+        assert all(same(results[0], r) for r in results[1:]), [(r.best_value, r.best) for r in results]
+        assert np.isfinite(results[0].best_value)  # a feasible candidate was found
+        # the compiled calls count their work as the KDE's own calls do
+        counts = {(o.kde.queries, o.kde.kernel_evaluations) for o in (compiled, per_population, composed)}
+        assert len(counts) == 1 and counts.pop()[0] > 0
+
+
+def test_the_autoencoder_searches_through_torch_where_the_compiled_encoder_differs(baseline_history, monkeypatch):
+    """On this machine the compiled encoder is torch's arithmetic; where a check finds it is not
+    (another BLAS, another summation order) the search encodes through torch, with the same result."""
+    strategy, _ = fitted("autoencoder", baseline_history)
+    assert strategy.encoder.compiled_matches_torch()
+    state = baseline_history.all()[60, :14]
+    compiled = search(strategy.search_objective(state), state, 5)
+    monkeypatch.setattr(AutoencoderEncoder, "compiled_matches_torch", lambda self: False)
+    objective = strategy.search_objective(state)
+    assert not objective.compiled and objective.encode_actions.kernel_args is None
+    assert same(search(objective, state, 5), compiled)
+
+
+def test_the_check_of_the_compiled_encoder_sees_another_summation_order(baseline_history, monkeypatch):
+    """compiled_matches_torch compares against torch on random rows: an encoder that sums in
+    another order (here: the first layer's bias added first) is found out."""
+    from workers import encoders, kernels
+
+    strategy, _ = fitted("autoencoder", baseline_history)
+    original = kernels.autoencoder_candidates
+
+    def bias_first(state_row, mean, scale, standardize, w_in, b_in, slope, w_out, b_out, actions, out):
+        rows = np.hstack([np.tile(state_row, (len(actions), 1)), actions.astype(np.float32)])
+        hidden = (b_in + rows @ w_in.T).astype(np.float32)
+        hidden = np.where(hidden > 0, hidden, slope * hidden)
+        out[:] = hidden @ w_out.T + b_out
+
+    monkeypatch.setattr(encoders, "autoencoder_candidates", bias_first)
+    strategy.encoder._compiled_checked = None
+    assert not strategy.encoder.compiled_matches_torch()
+    monkeypatch.setattr(encoders, "autoencoder_candidates", original)
+    strategy.encoder._compiled_checked = None
+    assert strategy.encoder.compiled_matches_torch()

@@ -1,0 +1,349 @@
+"""The compiled kernels of a novelty decision step (numba), in one module.
+
+Eq. A.1's penalty, the candidates' codes under either encoder, the KDE's sum over the window
+points that can matter, the lean CMA-ES's ask and tell, and the whole lean search over them
+(``lean_novelty_search``: 50 iterations in one call, where a Python loop spent about as much
+on its calls as on its arithmetic). They share a module because numba's on-disk cache of a
+function holds the functions it calls, but is invalidated only by a change of its own file.
+
+The Python around them: ``workers.density`` (the KDE), ``workers.encoders`` (the encoders),
+``workers.search`` (the searches), ``workers.strategies.novelty`` (the objective).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import torch
+from numba import types
+from numba.core.extending import intrinsic, overload
+from torch.nn import functional as F
+
+LOG_KERNEL_FLOOR = -700.0  # see workers.density: exp of a subnormal result costs 100x
+TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it shifted
+
+
+# -- Eq. A.1's first case --------------------------------------------------------------------
+@numba.njit(cache=True)
+def constraint_penalty(actions: np.ndarray, limit: float, penalty: float) -> np.ndarray:
+    """Eq. A.1's first case per candidate: B + sum_i max(|a_i| - a_c, 0) where that sum is > 0,
+    else 0 (feasible)."""
+    values = np.zeros(len(actions))
+    for k in range(len(actions)):
+        excess = 0.0
+        for i in range(actions.shape[1]):
+            excess += max(abs(actions[k, i]) - limit, 0.0)
+        if excess > 0:
+            values[k] = penalty + excess
+    return values
+
+
+# -- the candidates' codes -------------------------------------------------------------------
+@intrinsic
+def _fma32(typingctx, a, b, c):
+    """float32 a * b + c, rounded once (the instruction MKL's sgemm kernels use)."""
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+    return types.float32(types.float32, types.float32, types.float32), codegen
+
+
+@numba.njit(cache=True)
+def pca_candidates(offset, action_projection, actions, out):
+    """PCA's codes of (s, a) for the rows a of ``actions``: offset + a W_a (see PCAEncoder)."""
+    for i in range(actions.shape[0]):
+        for j in range(offset.size):
+            acc = offset[j]
+            for t in range(actions.shape[1]):
+                acc += actions[i, t] * action_projection[t, j]
+            out[i, j] = acc
+
+
+@numba.njit(cache=True)
+def autoencoder_candidates(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
+                           actions, out):
+    """The encoder's float32 forward pass on the rows [state_row, a] (Linear, PReLU, Linear), as
+    torch's ``addmm`` computes it here for two rows or more: each output a chain of FMAs over the
+    inputs in order from 0, then the bias. One row goes through torch. Equal to torch only where
+    MKL sums in that order, which AutoencoderEncoder checks on its weights before it uses this."""
+    if actions.shape[0] == 1:  # torch takes another kernel (gemv) for one row, which sums otherwise
+        with numba.objmode():
+            _autoencoder_one_row(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
+                                 actions, out)
+        return
+    s_dim, pair_dim, hidden, latent = state_row.size, w_in.shape[1], w_in.shape[0], w_out.shape[0]
+    x, h = np.empty(pair_dim, np.float32), np.empty(hidden, np.float32)
+    x[:s_dim] = state_row
+    for i in range(actions.shape[0]):
+        for t in range(pair_dim - s_dim):  # the standardiser in float64, then float32 (as encode)
+            a = (actions[i, t] - action_mean[t]) / action_scale[t] if standardize else actions[i, t]
+            x[s_dim + t] = np.float32(a)
+        for j in range(hidden):
+            acc = np.float32(0.0)
+            for t in range(pair_dim):
+                acc = _fma32(x[t], w_in[j, t], acc)
+            v = acc + b_in[j]
+            w = slope[0] if slope.size == 1 else slope[j]
+            h[j] = v if v > 0 else w * v  # torch's _prelu_kernel
+        for j in range(latent):
+            acc = np.float32(0.0)
+            for t in range(hidden):
+                acc = _fma32(h[t], w_out[j, t], acc)
+            out[i, j] = np.float64(acc + b_out[j])
+
+
+def _autoencoder_one_row(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
+                         actions, out):
+    """``autoencoder_candidates`` for one row, through torch's kernels (AutoencoderEncoder's
+    torch candidate encoder, on the same arrays)."""
+    a = (actions - action_mean) / action_scale if standardize else actions
+    x = torch.from_numpy(np.concatenate([state_row, a[0].astype(np.float32)])[None])
+    hidden = F.prelu(torch.addmm(torch.from_numpy(b_in), x, torch.from_numpy(w_in).t()), torch.from_numpy(slope))
+    out[:] = torch.addmm(torch.from_numpy(b_out), hidden, torch.from_numpy(w_out).t()).numpy()
+
+
+def encode_candidates(encoder_args, actions, out):
+    """Codes of the rows of ``actions`` into ``out``, inside compiled code; ``encoder_args`` is a
+    CandidateEncoder's ``kernel_args``: (offset, projection) for PCA, nine for the autoencoder."""
+    raise NotImplementedError("compiled only (the overload below picks the encoder by its arguments)")
+
+
+@overload(encode_candidates)
+def _encode_candidates(encoder_args, actions, out):
+    if len(encoder_args) == 2:
+        return lambda encoder_args, actions, out: pca_candidates(*encoder_args, actions, out)
+    return lambda encoder_args, actions, out: autoencoder_candidates(*encoder_args, actions, out)
+
+
+# -- the KDE ---------------------------------------------------------------------------------
+@numba.njit(cache=True)
+def augment_queries(queries, centre, reference, augmented):
+    """Rows [q - c, |q - c|^2, 1] into ``augmented``; returns the largest |q - c|^2 and the
+    largest |q - r|^2 (``reference`` r is given centred, as r - c)."""
+    m, d = queries.shape
+    top_centre = top_reference = 0.0
+    for i in range(m):
+        to_centre = to_reference = 0.0
+        for j in range(d):
+            x = queries[i, j] - centre[j]
+            augmented[i, j] = x
+            to_centre += x * x
+            y = x - reference[j]
+            to_reference += y * y
+        augmented[i, d] = to_centre
+        augmented[i, d + 1] = 1.0
+        top_centre = max(top_centre, to_centre)
+        top_reference = max(top_reference, to_reference)
+    return top_centre, top_reference
+
+
+@numba.njit(cache=True)
+def distances(points, reference):
+    """|p - r| for each row p of ``points``."""
+    n, d = points.shape
+    out = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for j in range(d):
+            x = points[i, j] - reference[j]
+            acc += x * x
+        out[i] = math.sqrt(acc)
+    return out
+
+
+_LOG2E = 1.4426950408889634
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10  # Cody-Waite split of ln 2
+_SHIFTER = 6755399441055744.0  # 1.5 * 2^52: x + it rounds x to an integer, kept in the low bits
+_SHIFTER_BITS = int(np.array([_SHIFTER]).view(np.int64)[0])
+
+
+@numba.njit(cache=True, fastmath={"contract"})
+def _sum_of_kernels(augmented_row, columns, k, work):
+    """sum_j exp(max(l_j, LOG_KERNEL_FLOOR)) over the first k columns, l = augmented_row . columns.
+
+    exp as 2^n p(r), x = n ln 2 + r, |r| <= ln 2 / 2, p the degree-13 Taylor polynomial
+    (relative error 2.2e-16 over [-700, 0]), written so that the loops vectorise: numpy's exp
+    cannot be called from here, and libm's, one element at a time, was 4x slower."""
+    log_kernel, scale = work[0], work[1]
+    a0 = augmented_row[0]
+    for j in range(k):
+        log_kernel[j] = a0 * columns[0, j]
+    for t in range(1, augmented_row.size):
+        at = augmented_row[t]
+        for j in range(k):
+            log_kernel[j] += at * columns[t, j]
+    for j in range(k):
+        x = max(log_kernel[j], LOG_KERNEL_FLOOR)
+        shifted = x * _LOG2E + _SHIFTER
+        n = shifted - _SHIFTER
+        r = x - n * _LN2_HI - n * _LN2_LO
+        p = 1.0 / 6227020800.0
+        p = p * r + 1.0 / 479001600.0
+        p = p * r + 1.0 / 39916800.0
+        p = p * r + 1.0 / 3628800.0
+        p = p * r + 1.0 / 362880.0
+        p = p * r + 1.0 / 40320.0
+        p = p * r + 1.0 / 5040.0
+        p = p * r + 1.0 / 720.0
+        p = p * r + 1.0 / 120.0
+        p = p * r + 1.0 / 24.0
+        p = p * r + 1.0 / 6.0
+        p = p * r + 0.5
+        p = p * r + 1.0
+        log_kernel[j] = p * r + 1.0
+        scale[j] = shifted
+    bits = scale.view(np.int64)
+    for j in range(k):  # 2^n from n's bits in the shifted value
+        bits[j] = (bits[j] - _SHIFTER_BITS + 1023) << 52
+    s0 = s1 = s2 = s3 = 0.0
+    whole = k // 4 * 4
+    for j in range(0, whole, 4):
+        s0 += log_kernel[j] * scale[j]
+        s1 += log_kernel[j + 1] * scale[j + 1]
+        s2 += log_kernel[j + 2] * scale[j + 2]
+        s3 += log_kernel[j + 3] * scale[j + 3]
+    for j in range(whole, k):
+        s0 += log_kernel[j] * scale[j]
+    return (s0 + s1) + (s2 + s3)
+
+
+@numba.njit(cache=True)
+def near_log_density(queries, centre, reference, columns, distance, margin2, log_norm, out, work):
+    """log f_h of each query into ``out``, summed over the points of ``columns`` (ordered by
+    ``distance`` from ``reference``) that can matter: GaussianKDE.near's bound. Returns how
+    many points each query was summed over. ``work``: (2, n) scratch."""
+    m, d = queries.shape
+    augmented = np.empty((m, d + 2))
+    _, top_reference = augment_queries(queries, centre, reference, augmented)
+    rho = math.sqrt(top_reference)
+    reach = rho + math.sqrt((distance[0] + rho) ** 2 + margin2)
+    k = np.searchsorted(distance, reach, side="right")
+    for i in range(m):
+        total = _sum_of_kernels(augmented[i], columns, k, work)
+        if total >= TINY:
+            out[i] = math.log(total) - log_norm
+        else:  # log-sum-exp shifted by the row maximum, for the far-away queries
+            log_kernel = work[0]
+            peak = -np.inf
+            for j in range(k):
+                v = 0.0
+                for t in range(d + 2):
+                    v += augmented[i, t] * columns[t, j]
+                log_kernel[j] = v
+                peak = max(peak, v)
+            shifted = 0.0
+            for j in range(k):
+                shifted += math.exp(log_kernel[j] - peak)
+            out[i] = peak + math.log(shifted) - log_norm
+    return k
+
+
+# -- Eq. A.1 for a population ----------------------------------------------------------------
+@numba.njit(cache=True)
+def novelty_values(actions, limit, penalty, encoder_args, kde_args, codes, work):
+    """Eq. A.1 for each row of ``actions``: the penalty if infeasible, else the log density of its
+    code under the KDE (``kde_args``: GaussianKDE.near's arrays). Returns (values, queries
+    scored, kernels evaluated)."""
+    values = constraint_penalty(actions, limit, penalty)
+    feasible = np.flatnonzero(values == 0.0)
+    if feasible.size == 0:
+        return values, 0, 0
+    rows = np.empty((feasible.size, actions.shape[1]))
+    for r in range(feasible.size):
+        rows[r] = actions[feasible[r]]
+    encode_candidates(encoder_args, rows, codes[: feasible.size])
+    log_density = np.empty(feasible.size)
+    k = near_log_density(codes[: feasible.size], *kde_args, log_density, work)
+    for r in range(feasible.size):
+        values[feasible[r]] = log_density[r]
+    return values, feasible.size, feasible.size * k
+
+
+# -- the lean CMA-ES -------------------------------------------------------------------------
+@numba.njit(cache=True)
+def ask(z, m, sigma, BD_t, y, candidates):
+    """The population from the standard normals z: y = z BD_t (y ~ N(0, C)), candidates m + sigma y."""
+    lam, n = z.shape
+    for k in range(lam):
+        for j in range(n):
+            acc = 0.0
+            for i in range(n):
+                acc += z[k, i] * BD_t[i, j]
+            y[k, j] = acc
+            candidates[k, j] = m[j] + sigma * acc
+
+
+@numba.njit(cache=True)
+def tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
+    """One update of the tutorial's Fig. 6 from the population (z, y) and its values, in place
+    on m, sigma[0], C, B, BD_t and the paths; returns the index of the population's best."""
+    lam, n = z.shape
+    order = np.argsort(values, kind="mergesort")  # stable: ties keep the population's order
+    y_w, z_w = np.zeros(n), np.zeros(n)
+    for r in range(mu):
+        for j in range(n):
+            y_w[j] += weights[r] * y[order[r], j]
+            z_w[j] += weights[r] * z[order[r], j]
+    s = sigma[0]
+    for j in range(n):
+        m[j] += s * y_w[j]  # c_m = 1
+    norm2 = 0.0
+    for i in range(n):  # p_sigma gets C^(-1/2) y_w = B z_w
+        acc = 0.0
+        for j in range(n):
+            acc += B[i, j] * z_w[j]
+        p_sigma[i] = (1 - k.c_sigma) * p_sigma[i] + k.sqrt_cs * acc
+        norm2 += p_sigma[i] * p_sigma[i]
+    norm_ps = math.sqrt(norm2)
+    h_sigma = norm_ps / math.sqrt(1 - (1 - k.c_sigma) ** (2 * (g + 1))) < k.h_sigma_bound
+    for j in range(n):
+        p_c[j] = (1 - k.c_c) * p_c[j] + (k.sqrt_cc * y_w[j] if h_sigma else 0.0)
+    delta_h = 0.0 if h_sigma else k.c_c * (2 - k.c_c)
+    # Rank-mu with all lambda weights; a negative weight is rescaled by n / ||C^(-1/2) y||^2.
+    w_circ = np.empty(lam)
+    for r in range(lam):
+        if r < mu:
+            w_circ[r] = weights[r]
+        else:
+            z_norm2 = 0.0
+            for j in range(n):
+                z_norm2 += z[order[r], j] * z[order[r], j]
+            w_circ[r] = weights[r] * n / max(z_norm2, 1e-300)
+    decay = 1 + k.c_1 * delta_h - k.c_1 - k.c_mu * k.weights_sum
+    for i in range(n):
+        for j in range(i + 1):  # C stays exactly symmetric: the lower triangle, mirrored
+            rank_mu = 0.0
+            for r in range(lam):
+                rank_mu += w_circ[r] * y[order[r], i] * y[order[r], j]
+            C[i, j] = C[j, i] = decay * C[i, j] + k.c_1 * p_c[i] * p_c[j] + k.c_mu * rank_mu
+    sigma[0] = s * math.exp((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1))
+    eigenvalues, vectors = np.linalg.eigh(C)  # raises if LAPACK fails
+    for j in range(n):  # column j of B is the eigenvector of eigenvalue D_j^2
+        d = math.sqrt(max(eigenvalues[j], 1e-300))
+        for i in range(n):
+            B[i, j] = vectors[i, j]
+            BD_t[j, i] = vectors[i, j] * d
+    return order[0]
+
+
+@numba.njit(cache=True)
+def lean_novelty_search(zs, mean, sigma0, weights, mu, constants, limit, penalty, encoder_args, kde_args):
+    """workers.search.lean_search's loop, compiled with the novelty objective (``novelty_values``):
+    the same asks, values and tells, so the same result bit for bit (tests/test_engine.py).
+    Returns (best, best value, queries scored, kernels evaluated)."""
+    maxiter, lam, n = zs.shape
+    m, sigma = mean.copy(), np.array([sigma0])
+    C, B, BD_t = np.eye(n), np.eye(n), np.eye(n)
+    p_sigma, p_c = np.zeros(n), np.zeros(n)
+    y, candidates = np.empty((lam, n)), np.empty((lam, n))
+    best, best_value, queries, kernels = m.copy(), np.inf, 0, 0
+    codes, work = np.empty((lam, kde_args[0].size)), np.empty((2, kde_args[3].size))
+    for g in range(maxiter):
+        ask(zs[g], m, sigma[0], BD_t, y, candidates)
+        values, scored, evaluated = novelty_values(candidates, limit, penalty, encoder_args, kde_args, codes, work)
+        queries, kernels = queries + scored, kernels + evaluated
+        first = tell(zs[g], y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
+        if values[first] < best_value:
+            best, best_value = candidates[first].copy(), values[first]
+    return best, best_value, queries, kernels
