@@ -105,3 +105,19 @@ def test_near_leaves_the_instance_it_came_from_alone():
     kde.near(points[0]).log_density(queries + 5)
     np.testing.assert_array_equal(kde.log_density(queries), before)
     assert kde._distance is None and kde.kernel_evaluations == 2 * 6 * 500
+
+
+def test_a_near_copy_is_valid_until_the_next_near():
+    """Copies share reused storage: one superseded by a later near() raises rather than sum
+    over another reference's order."""
+    rng = np.random.default_rng(6)
+    points = rng.normal(size=(300, 5))
+    kde = GaussianKDE(points, bandwidth=0.5)
+    first = kde.near(points[0])
+    queries = points[:3] + 0.01
+    expected = reference_log_density(queries, points, 0.5)
+    np.testing.assert_allclose(first.log_density(queries), expected, rtol=1e-12, atol=2 * density.RTOL)
+    second = kde.near(points[100])
+    with pytest.raises(RuntimeError, match="superseded"):
+        first.log_density(queries)
+    np.testing.assert_allclose(second.log_density(queries), expected, rtol=1e-12, atol=2 * density.RTOL)

@@ -47,19 +47,22 @@ def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, va
     strategy, config = fitted(variant, baseline_history, standardize)
     states = baseline_history.all()[[5, 47, 90, 119], :14]
     for i, state in enumerate(states):
-        compiled = strategy.search_objective(state)
-        assert compiled.compiled and compiled.lean_search is not None  # the compiled path is the one taken
-        per_population = strategy.search_objective(state)
-        composed = strategy.search_objective(state)
-        composed = NoveltyObjective(config, CandidateEncoder(composed.encode_actions.encode), composed.kde)
-        assert composed.lean_search is None
-        results = [search(compiled, state, 11 + i),
-                   search(lambda actions: per_population(actions), state, 11 + i),  # the Python loop
-                   search(composed, state, 11 + i)]
+        results, counts = [], set()
+        for how in ("compiled", "per population", "composed"):
+            objective = strategy.search_objective(state)  # valid until the next one (GaussianKDE.near)
+            assert objective.compiled and objective.lean_search is not None  # the path a run takes
+            if how == "per population":  # the Python loop, calling the compiled objective
+                objective = NoveltyObjective(config, objective.encode_actions, objective.kde)
+                objective.lean_search = None
+            elif how == "composed":  # the Python loop, the objective composed of its parts
+                objective = NoveltyObjective(config, CandidateEncoder(objective.encode_actions.encode), objective.kde)
+                assert objective.lean_search is None
+            results.append(search(objective, state, 11 + i))
+            # the compiled calls count their work as the KDE's own calls do
+            counts.add((objective.kde.queries, objective.kde.kernel_evaluations))
+            objective.kde.queries = objective.kde.kernel_evaluations = 0
         assert all(same(results[0], r) for r in results[1:]), [(r.best_value, r.best) for r in results]
         assert np.isfinite(results[0].best_value)  # a feasible candidate was found
-        # the compiled calls count their work as the KDE's own calls do
-        counts = {(o.kde.queries, o.kde.kernel_evaluations) for o in (compiled, per_population, composed)}
         assert len(counts) == 1 and counts.pop()[0] > 0
 
 

@@ -74,6 +74,11 @@ class GaussianKDE:
         self._margin2 = (math.log(n) - math.log(RTOL)) / s
         self.kernel_evaluations = 0  # query x point kernels computed so far (the cost of the calls)
         self.queries = 0  # queries scored so far
+        # The storage of the copies made by ``near`` (the ordered columns, the kernels' scratch),
+        # shared by them and reused: fresh arrays each decision step cost 0.1 ms in page faults.
+        # A copy is valid until the next near(): the generation counts them.
+        self._near_storage: tuple[np.ndarray, np.ndarray] | None = None
+        self._near_generation, self._generation = [0], 0
 
     def near(self, reference: np.ndarray) -> GaussianKDE:
         """This KDE for queries close to ``reference`` (d,): its points in order of distance
@@ -84,14 +89,19 @@ class GaussianKDE:
         reference has a kernel below RTOL / n times that: all of them together change the
         query's sum by less than RTOL of it. Any reference is correct; a close one leaves more
         out. Costs one sort of the window, about 0.1 ms at 4,000 points (a search's KDE calls
-        cost 2-3 ms without it)."""
+        cost 2-3 ms without it). The copy is valid until the next ``near`` of this instance
+        (their storage is reused); it raises after that."""
+        if self._near_storage is None:
+            self._near_storage = (np.empty_like(self._augmented_t), np.empty((2, self.n)))
         view = copy.copy(self)
         view._reference = r = np.asarray(reference, dtype=np.float64) - self.centre
         distance = distances(self._points, r)
         order = np.argsort(distance)
         view._distance = distance[order]
-        view._augmented_t = self._augmented_t.take(order, axis=1)
-        view._work = np.empty((2, self.n))  # near_log_density's scratch (so one copy, one thread)
+        columns, view._work = self._near_storage  # _work: near_log_density's scratch
+        view._augmented_t = np.take(self._augmented_t, order, axis=1, out=columns)
+        self._near_generation[0] += 1
+        view._generation = self._near_generation[0]
         view.kernel_evaluations = view.queries = 0
         return view
 
@@ -100,6 +110,8 @@ class GaussianKDE:
         """A ``near`` copy's arrays as workers.kernels.near_log_density takes them."""
         if self._distance is None:
             raise ValueError("only a copy made by near() sums over a prefix")
+        if self._generation != self._near_generation[0]:
+            raise RuntimeError("this near() copy was superseded by a later near() of its KDE")
         return self.centre, self._reference, self._augmented_t, self._distance, self._margin2, self._log_norm
 
     def log_density(self, queries: np.ndarray) -> np.ndarray:

@@ -104,8 +104,10 @@ class NoveltyStrategy(Strategy):
         candidates' codes) is prepared here, once per decision step."""
         encode_actions = self.encoder.candidate_encoder(state)
         # The candidates' codes lie close together, about the code of the search's mean: the
-        # KDE sums over the window points near it that can matter (GaussianKDE.near).
-        kde = self.kde.near(encode_actions(state[None, N_JOINTS:])[0])
+        # KDE sums over the window points near it that can matter (GaussianKDE.near). Any
+        # reference is correct; two rows keep the autoencoder's compiled encoder off torch's
+        # one-row path (workers.kernels.autoencoder_candidates).
+        kde = self.kde.near(encode_actions(np.repeat(state[None, N_JOINTS:], 2, axis=0))[0])
         return NoveltyObjective(self.config, encode_actions, kde)
 
     def objective(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
