@@ -359,6 +359,15 @@ def mean_row(rounds: list[dict]) -> dict:
     return row
 
 
+def without_nan(value):
+    """``value`` with each NaN (a part not measured) as None: JSON has no NaN."""
+    if isinstance(value, dict):
+        return {k: without_nan(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [without_nan(v) for v in value]
+    return None if isinstance(value, float) and math.isnan(value) else value
+
+
 def in_child(fn, *args, **kwargs):
     with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"), max_tasks_per_child=1) as pool:
         return pool.submit(fn, *args, **kwargs).result()
@@ -502,7 +511,7 @@ def main(argv: list[str] | None = None) -> int:
         r.pop("actions")
         for one in r["per_round"]:
             one.pop("actions")
-    args.out.write_text(json.dumps({
+    args.out.write_text(json.dumps(without_nan({
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
         "settings": {"steps": args.steps, "sweep_steps": args.sweep_steps, "warmup": args.warmup, "seed": args.seed,
@@ -511,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
                      "training_sizes": args.training_sizes, "episode_indices": args.episode_indices},
         "steady_state_ms_per_step": rows, "ratios": ratios, "window_sweep": sweep,
         "autoencoder_training": training, "autoencoder_per_episode": per_episode, "elapsed_s": elapsed,
-    }, indent=1))
+    }), indent=1, allow_nan=False))
     print(f"wrote {args.out}")
     return 0
 

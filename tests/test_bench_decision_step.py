@@ -4,7 +4,10 @@ benchmark's, not a test's."""
 
 import pytest
 
-from benchmarks.bench_decision_step import PARTS, mean_row, ratio
+import json
+import math
+
+from benchmarks.bench_decision_step import PARTS, mean_row, ratio, without_nan
 
 EXTRA = ("fit_in_step", "fit_episode_end_amortised", "queries", "kernels", "episode_end_fit_s", "window_prepare_s")
 
@@ -39,3 +42,10 @@ def test_ratios_by_hand():
     other = mean_row([measured(8.0, 1.0, 3.0, [[0.1]]), measured(10.0, 1.0, 1.0, [[0.4]])])
     assert ratio(slow, other)["identical_actions"] is False  # one round's actions differ
     assert ratio(slow, other, compare_actions=False)["identical_actions"] is None
+
+
+def test_parts_not_measured_are_null_in_the_json():
+    row = measured(9.0, 1.0, 3.0, [[0.1]]) | {"encode": math.nan, "density": math.nan, "search": math.nan}
+    written = json.loads(json.dumps(without_nan({"rows": [mean_row([row, row])]}), allow_nan=False))
+    assert written["rows"][0]["encode"] is None and written["rows"][0]["per_round"][0]["search"] is None
+    assert written["rows"][0]["decide"] == 3.0

@@ -31,8 +31,7 @@ from workers.config import ExperimentConfig
 from workers.encoders import PCAEncoder
 from workers.env import KukaEnv
 from workers.runner import JobSpec, run_job
-from workers.kernels import ask as _ask
-from workers.kernels import tell as _tell
+from workers.kernels import ask, tell
 from workers.search import SEARCHES, _tutorial_constants, cma_search, lean_search
 
 DIM = 7
@@ -104,7 +103,7 @@ def reference_update(z, values, g, m, sigma, C, B, p_sigma, p_c, n, lam):
 
 @pytest.mark.parametrize("stalled", [False, True])
 def test_the_compiled_update_is_the_tutorials(stalled):
-    """``_ask`` and ``_tell`` against the equations in numpy, from a random state (an SPD C, paths
+    """``ask`` and ``tell`` (workers.kernels) against the equations in numpy, from a random state (an SPD C, paths
     off zero); ``stalled`` makes |p_sigma| large, so h_sigma = 0 takes the other branch."""
     rng = np.random.default_rng(5)
     n, lam, g = DIM, 16, 3
@@ -120,10 +119,10 @@ def test_the_compiled_update_is_the_tutorials(stalled):
     assert bool(want[-1]) is not stalled
 
     y, candidates = np.empty((lam, n)), np.empty((lam, n))
-    _ask(z, m, sigma[0], BD_t, y, candidates)
+    ask(z, m, sigma[0], BD_t, y, candidates)
     np.testing.assert_allclose(y, want[0], rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(candidates, m + sigma[0] * want[0], rtol=1e-12, atol=1e-14)
-    first = _tell(z, y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
+    first = tell(z, y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
     assert first == want[1] == int(np.argmin(values))
     for got, expected in zip((m, sigma[0], C, p_sigma, p_c), want[2:7]):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-14)
