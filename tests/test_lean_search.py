@@ -3,8 +3,8 @@
 (a) As an optimiser: it minimises a sphere and a rotated ill-conditioned ellipsoid in 7-D, as
     fast as pycma, and keeps ``cma_search``'s contract.
 (b) As the thesis' search: its random stream differs from pycma's, so its actions differ, but
-    the exploration they produce must come from the same distribution. Criterion, per
-    statistic: Welch's two-sided t-test between the per-run values of the pycma runs and the
+    the exploration they produce must come from the same distribution, for pca and for the
+    autoencoder. Criterion, per variant and statistic: Welch's two-sided t-test between the per-run values of the pycma runs and the
     lean runs (SEEDS runs each; a run is one seed, the independent unit) must NOT reject
     equality at alpha = 0.01. The statistics: coverage (joint grid cells, workspace voxels),
     the k-NN entropy of the pairs, mean |a|, and two densities (Eq. 5.2 under a PCA fitted on
@@ -191,9 +191,15 @@ def welch_p(a, b):
     return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
 
 
-def test_lean_and_pycma_explore_alike():
-    runs = {s: [exploration_statistics("pca", s, seed) for seed in SEEDS] for s in ("cma", "lean")}
-    runs["baseline"] = [exploration_statistics("baseline", "cma", seed) for seed in SEEDS]
+@pytest.fixture(scope="module")
+def baseline_runs():
+    return [exploration_statistics("baseline", "cma", seed) for seed in SEEDS]
+
+
+@pytest.mark.parametrize("variant", ["pca", "autoencoder"])
+def test_lean_and_pycma_explore_alike(variant, baseline_runs):
+    runs = {s: [exploration_statistics(variant, s, seed) for seed in SEEDS] for s in ("cma", "lean")}
+    runs["baseline"] = baseline_runs
     values = {s: {k: [r[k] for r in rs] for k in STATISTICS} for s, rs in runs.items()}
     report = {k: (np.mean(values["cma"][k]), np.mean(values["lean"][k]), welch_p(values["cma"][k], values["lean"][k]))
               for k in STATISTICS}
