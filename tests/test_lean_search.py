@@ -4,17 +4,17 @@
     fast as pycma, and keeps ``cma_search``'s contract.
 (b) As the thesis' search: its random stream differs from pycma's, so its actions differ, but
     the exploration they produce must come from the same distribution, for pca and for the
-    autoencoder. Criterion, per variant and statistic: Welch's two-sided t-test between the per-run values of the pycma runs and the
-    lean runs (SEEDS runs each; a run is one seed, the independent unit) must NOT reject
-    equality at alpha = 0.01. The statistics: coverage (joint grid cells, workspace voxels),
+    autoencoder. Criterion, per variant and statistic: Welch's two-sided t-test between the
+    per-run values of the pycma runs and the lean runs (SEEDS runs each; a run is one seed, the
+    independent unit) must NOT reject equality at alpha = 0.01. The statistics: coverage (joint grid cells, workspace voxels),
     the k-NN entropy of the pairs, mean |a|, and two densities (Eq. 5.2 under a PCA fitted on
     the run, and the mean log density of the chosen pairs under the search's own KDE window).
     Six statistics at 0.01 keep the chance of a false alarm, were the two searches equivalent,
-    below 6 %. A non-rejection only means something if the test
+    below 6 % per variant (12 % for both). A non-rejection only means something if the test
     can see a real difference: the same t-test, with the same number of runs, must reject
     equality between the lean novelty runs and the baseline (p < 0.01) for mean |a| and for
     the k-NN entropy. It also rejects the tutorial's older positive-weights-only CMA-ES, whose
-    actions are about 0.28 deg/s slower than pycma's (p = 0.006 for mean |a| here). At this
+    actions are about 0.28 deg/s slower than pycma's (p = 0.006 for mean |a| for pca). At this
     scale (4 episodes x 20 steps) the two coverage counts cannot even tell novelty from the
     baseline (p = 0.4-0.7), so their non-rejection is weak evidence; mean |a| and the k-NN
     entropy carry the test.
