@@ -107,12 +107,13 @@ class GaussianKDE:
 
     @property
     def kernel_args(self) -> tuple:
-        """A ``near`` copy's arrays as workers.kernels.near_log_density takes them."""
+        """A ``near`` copy's arrays as workers.kernels.near_log_density takes them, its scratch last."""
         if self._distance is None:
             raise ValueError("only a copy made by near() sums over a prefix")
         if self._generation != self._near_generation[0]:
             raise RuntimeError("this near() copy was superseded by a later near() of its KDE")
-        return self.centre, self._reference, self._augmented_t, self._distance, self._margin2, self._log_norm
+        return (self.centre, self._reference, self._augmented_t, self._distance, self._margin2, self._log_norm,
+                self._work)
 
     def log_density(self, queries: np.ndarray) -> np.ndarray:
         """log f_h(x) for each row x of ``queries``.
@@ -128,7 +129,7 @@ class GaussianKDE:
         m, d = queries.shape
         out = np.empty(m)
         if self._distance is not None:
-            k = near_log_density(queries, *self.kernel_args, out, self._work)
+            k = near_log_density(queries, *self.kernel_args, out)
             self.kernel_evaluations += m * k
             self.queries += m
             return out

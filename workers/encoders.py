@@ -16,10 +16,9 @@ import numpy as np
 import torch
 from sklearn.decomposition import PCA
 from torch import nn
-from torch.nn import functional as F
 
 from workers.config import N_JOINTS, PAIR_DIM, STATE_DIM, ExperimentConfig
-from workers.kernels import autoencoder_candidates, pca_candidates
+from workers.kernels import autoencoder_candidates, autoencoder_candidates_torch, pca_candidates
 
 
 
@@ -36,13 +35,14 @@ class CandidateEncoder:
         return self.encode(actions)
 
 
-def _compiled(kernel: Callable, args: tuple, latent: int) -> CandidateEncoder:
-    """A CandidateEncoder that calls ``kernel(*args, actions, out)``."""
+def _calling(kernel: Callable, args: tuple, latent: int, compiled: bool = True) -> CandidateEncoder:
+    """A CandidateEncoder that calls ``kernel(*args, actions, out)``; ``compiled``: ``kernel`` is
+    what workers.kernels' ``encode_candidates`` runs on ``args``."""
     def encode(actions: np.ndarray) -> np.ndarray:
         out = np.empty((len(actions), latent))
         kernel(*args, np.ascontiguousarray(actions, dtype=np.float64), out)
         return out
-    return CandidateEncoder(encode, args)
+    return CandidateEncoder(encode, args if compiled else None)
 
 
 class Standardizer:
@@ -89,7 +89,7 @@ class PCAEncoder:
         centred = self.standardizer(pair) - self._mean  # its action half: (0 - m_a) / sc_a - mean_a
         offset = centred[:s_dim] @ self._projection[:s_dim] + centred[s_dim:] @ self._projection[s_dim:]
         action_projection = np.ascontiguousarray(self._projection[s_dim:] / self.standardizer.scale[s_dim:, None])
-        return _compiled(pca_candidates, (offset, action_projection), self.config.latent_dim)
+        return _calling(pca_candidates, (offset, action_projection), self.config.latent_dim)
 
     def reconstruct(self, pairs: np.ndarray) -> np.ndarray:
         assert self.pca is not None
@@ -254,9 +254,10 @@ class AutoencoderEncoder:
         weights on this machine (``compiled_matches_torch``), else through torch's kernels."""
         s_dim = state.size
         state_row = self._standardize_columns(state, slice(0, s_dim)).astype(np.float32)
+        args, latent = self._kernel_args(state_row), self.config.latent_dim
         if self.compiled_matches_torch():
-            return _compiled(autoencoder_candidates, self._kernel_args(state_row), self.config.latent_dim)
-        return self._torch_candidate_encoder(state_row)
+            return _calling(autoencoder_candidates, args, latent)
+        return _calling(autoencoder_candidates_torch, args, latent, compiled=False)
 
     def _kernel_args(self, state_row: np.ndarray) -> tuple:
         """The encoder's arrays as workers.kernels.autoencoder_candidates takes them (views of
@@ -276,38 +277,13 @@ class AutoencoderEncoder:
             rng = np.random.default_rng(0)
             matches = True
             for rows in (1, 2, 5, self.config.cma_popsize):  # about as large as pairs (rad, rad/s)
-                state_row = rng.normal(0.0, 2.0, STATE_DIM).astype(np.float32)
+                args = self._kernel_args(rng.normal(0.0, 2.0, STATE_DIM).astype(np.float32))
                 actions = rng.normal(0.0, 0.2, (rows, N_JOINTS))
-                compiled = _compiled(autoencoder_candidates, self._kernel_args(state_row), self.config.latent_dim)
-                matches &= np.array_equal(compiled(actions), self._torch_candidate_encoder(state_row)(actions))
+                codes = [_calling(kernel, args, self.config.latent_dim)(actions)
+                         for kernel in (autoencoder_candidates, autoencoder_candidates_torch)]
+                matches &= np.array_equal(*codes)
             self._compiled_checked = bool(matches)
         return self._compiled_checked
-
-    def _torch_candidate_encoder(self, state_row: np.ndarray) -> CandidateEncoder:
-        """``candidate_encoder`` through torch: the float32 input rows are kept in one buffer
-        whose state columns are filled once per search (standardising is per column, so they
-        hold the same bits as in ``encode``), and the encoder runs as the kernels its modules
-        reach: ``nn.Linear`` on a 2-D input is ``addmm(bias, x, weight.t())`` (ATen's
-        ``linear``). The weights are detached, so no graph is recorded without an
-        ``inference_mode`` block, whose entry and exit alone cost more than the three kernels."""
-        linear_in, prelu, linear_out = self.net.encoder
-        b_in, w_in_t, slope, b_out, w_out_t = (linear_in.bias.detach(), linear_in.weight.detach().t(),
-                                               prelu.weight.detach(), linear_out.bias.detach(),
-                                               linear_out.weight.detach().t())
-        s_dim = state_row.size
-        rows = np.empty((0, PAIR_DIM), dtype=np.float32)
-
-        def encode_actions(actions: np.ndarray) -> np.ndarray:
-            nonlocal rows
-            if len(actions) > len(rows):  # once per search: a population is at most cma_popsize
-                rows = np.empty((max(len(actions), self.config.cma_popsize), PAIR_DIM), dtype=np.float32)
-                rows[:, :s_dim] = state_row
-            x = rows[: len(actions)]
-            x[:, s_dim:] = self._standardize_columns(actions, slice(s_dim, PAIR_DIM))  # float64 -> float32
-            hidden = F.prelu(torch.addmm(b_in, torch.from_numpy(x), w_in_t), slope)
-            return torch.addmm(b_out, hidden, w_out_t).numpy().astype(np.float64)
-
-        return CandidateEncoder(encode_actions)
 
     def _standardize_columns(self, values: np.ndarray, columns: slice) -> np.ndarray:
         """The standardiser on some of a pair's columns (the identity when it is off)."""

@@ -69,8 +69,8 @@ def autoencoder_candidates(state_row, action_mean, action_scale, standardize, w_
     MKL sums in that order, which AutoencoderEncoder checks on its weights before it uses this."""
     if actions.shape[0] == 1:  # torch takes another kernel (gemv) for one row, which sums otherwise
         with numba.objmode():
-            _autoencoder_one_row(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
-                                 actions, out)
+            autoencoder_candidates_torch(state_row, action_mean, action_scale, standardize, w_in, b_in, slope,
+                                         w_out, b_out, actions, out)
         return
     s_dim, pair_dim, hidden, latent = state_row.size, w_in.shape[1], w_in.shape[0], w_out.shape[0]
     x, h = np.empty(pair_dim, np.float32), np.empty(hidden, np.float32)
@@ -93,13 +93,18 @@ def autoencoder_candidates(state_row, action_mean, action_scale, standardize, w_
             out[i, j] = np.float64(acc + b_out[j])
 
 
-def _autoencoder_one_row(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
-                         actions, out):
-    """``autoencoder_candidates`` for one row, through torch's kernels (AutoencoderEncoder's
-    torch candidate encoder, on the same arrays)."""
+def autoencoder_candidates_torch(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
+                                 actions, out):
+    """``autoencoder_candidates`` through torch's kernels, on the same arrays: ``nn.Linear`` on a
+    2-D input is ``addmm(bias, x, weight.t())`` (ATen's ``linear``), ``nn.PReLU`` is ``prelu``;
+    the rows are standardised in float64, then float32, as in ``encode``. The weights are plain
+    tensors, so no graph is recorded without an ``inference_mode`` block, whose entry and exit
+    alone cost more than the three kernels."""
     a = (actions - action_mean) / action_scale if standardize else actions
-    x = torch.from_numpy(np.concatenate([state_row, a[0].astype(np.float32)])[None])
-    hidden = F.prelu(torch.addmm(torch.from_numpy(b_in), x, torch.from_numpy(w_in).t()), torch.from_numpy(slope))
+    x = np.empty((len(actions), w_in.shape[1]), dtype=np.float32)
+    x[:, : state_row.size], x[:, state_row.size :] = state_row, a
+    hidden = F.prelu(torch.addmm(torch.from_numpy(b_in), torch.from_numpy(x), torch.from_numpy(w_in).t()),
+                     torch.from_numpy(slope))
     out[:] = torch.addmm(torch.from_numpy(b_out), hidden, torch.from_numpy(w_out).t()).numpy()
 
 
@@ -209,10 +214,11 @@ def _sum_of_kernels(augmented_row, columns, k, work):
 
 
 @numba.njit(cache=True)
-def near_log_density(queries, centre, reference, columns, distance, margin2, log_norm, out, work):
+def near_log_density(queries, centre, reference, columns, distance, margin2, log_norm, work, out):
     """log f_h of each query into ``out``, summed over the points of ``columns`` (ordered by
     ``distance`` from ``reference``) that can matter: GaussianKDE.near's bound. Returns how
-    many points each query was summed over. ``work``: (2, n) scratch."""
+    many points each query was summed over. ``work``: (2, n) scratch (GaussianKDE.kernel_args
+    ends with the copy's own)."""
     m, d = queries.shape
     augmented = np.empty((m, d + 2))
     _, top_reference = augment_queries(queries, centre, reference, augmented)
@@ -241,7 +247,7 @@ def near_log_density(queries, centre, reference, columns, distance, margin2, log
 
 # -- Eq. A.1 for a population ----------------------------------------------------------------
 @numba.njit(cache=True)
-def novelty_values(actions, limit, penalty, encoder_args, kde_args, codes, work):
+def novelty_values(actions, limit, penalty, encoder_args, kde_args, codes):
     """Eq. A.1 for each row of ``actions``: the penalty if infeasible, else the log density of its
     code under the KDE (``kde_args``: GaussianKDE.near's arrays). Returns (values, queries
     scored, kernels evaluated)."""
@@ -254,7 +260,7 @@ def novelty_values(actions, limit, penalty, encoder_args, kde_args, codes, work)
         rows[r] = actions[feasible[r]]
     encode_candidates(encoder_args, rows, codes[: feasible.size])
     log_density = np.empty(feasible.size)
-    k = near_log_density(codes[: feasible.size], *kde_args, log_density, work)
+    k = near_log_density(codes[: feasible.size], *kde_args, log_density)
     for r in range(feasible.size):
         values[feasible[r]] = log_density[r]
     return values, feasible.size, feasible.size * k
@@ -338,10 +344,10 @@ def lean_novelty_search(zs, mean, sigma0, weights, mu, constants, limit, penalty
     p_sigma, p_c = np.zeros(n), np.zeros(n)
     y, candidates = np.empty((lam, n)), np.empty((lam, n))
     best, best_value, queries, kernels = m.copy(), np.inf, 0, 0
-    codes, work = np.empty((lam, kde_args[0].size)), np.empty((2, kde_args[3].size))
+    codes = np.empty((lam, kde_args[0].size))
     for g in range(maxiter):
         ask(zs[g], m, sigma[0], BD_t, y, candidates)
-        values, scored, evaluated = novelty_values(candidates, limit, penalty, encoder_args, kde_args, codes, work)
+        values, scored, evaluated = novelty_values(candidates, limit, penalty, encoder_args, kde_args, codes)
         queries, kernels = queries + scored, kernels + evaluated
         first = tell(zs[g], y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
         if values[first] < best_value:

@@ -48,14 +48,13 @@ class NoveltyObjective:
         if self.compiled:
             self._args = (self.limit, self.penalty, encode_actions.kernel_args, kde.kernel_args)
             self._codes = np.empty((config.cma_popsize, config.latent_dim))
-            self._work = np.empty((2, kde.n))
 
     def __call__(self, actions: np.ndarray) -> np.ndarray:
         if self.compiled:
             if len(actions) > len(self._codes):
                 self._codes = np.empty((len(actions), self._codes.shape[1]))
             values, queries, kernels = novelty_values(np.ascontiguousarray(actions, dtype=np.float64), *self._args,
-                                                      self._codes, self._work)
+                                                      self._codes)
             self._count(queries, kernels)
             return values
         values = constraint_penalty(actions, self.limit, self.penalty)
