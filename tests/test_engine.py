@@ -110,7 +110,8 @@ def test_candidate_encoders_give_the_codes_of_the_whole_pairs(standardize):
     ae.train(data, seed=4)
     state = rng.normal(size=14)
     by_state = {pca: pca.candidate_encoder(state), ae: ae.candidate_encoder(state)}
-    assert by_state[ae].kernel_args is not None  # the compiled encoder (workers.kernels), checked against torch
+    # the compiled encoder (workers.kernels) where it is torch's arithmetic on this machine, else torch's
+    assert (by_state[ae].kernel_args is not None) == ae.compiled_matches_torch()
     for rows in (16, 5, 1, 9, 40):
         actions = rng.uniform(-LIMIT, LIMIT, (rows, 7))
         pairs = np.hstack([np.tile(state, (rows, 1)), actions])

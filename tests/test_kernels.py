@@ -43,7 +43,12 @@ def same(a, b):
 
 
 @pytest.mark.parametrize("variant,standardize", [("pca", False), ("autoencoder", False), ("autoencoder", True)])
-def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, variant, standardize):
+def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, monkeypatch, variant, standardize):
+    # A run takes the autoencoder's compiled encoder only where it is torch's arithmetic
+    # (compiled_matches_torch: MKL's sgemm on the AVX-512 machines this was built on, not on
+    # AMD's Zen 3). Forced here, the compiled search is tested on every machine: whatever torch
+    # sums, it must be the Python loop over the same parts.
+    monkeypatch.setattr(AutoencoderEncoder, "compiled_matches_torch", lambda self: True)
     strategy, config = fitted(variant, baseline_history, standardize)
     states = baseline_history.all()[[5, 47, 90, 119], :14]
     for i, state in enumerate(states):
@@ -66,22 +71,33 @@ def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, va
         assert len(counts) == 1 and counts.pop()[0] > 0
 
 
+def pair_encoder(strategy, state):
+    """The candidates' codes as encode() gives them for the whole pairs (state, a)."""
+    return CandidateEncoder(lambda actions: strategy.encode(np.hstack([np.tile(state, (len(actions), 1)), actions])))
+
+
 def test_the_autoencoder_searches_through_torch_where_the_compiled_encoder_differs(baseline_history, monkeypatch):
-    """On this machine the compiled encoder is torch's arithmetic; where a check finds it is not
-    (another BLAS, another summation order) the search encodes through torch, with the same result."""
-    strategy, _ = fitted("autoencoder", baseline_history)
-    assert strategy.encoder.compiled_matches_torch()
+    """Where the check finds that the compiled encoder is not torch's arithmetic (another BLAS,
+    another summation order) the search encodes through torch: the search of encode()'s codes.
+    Where the check holds (this machine or not), the compiled search gives the same result."""
+    strategy, config = fitted("autoencoder", baseline_history)
     state = baseline_history.all()[60, :14]
+    genuine = strategy.encoder.compiled_matches_torch()
     compiled = search(strategy.search_objective(state), state, 5)
     monkeypatch.setattr(AutoencoderEncoder, "compiled_matches_torch", lambda self: False)
     objective = strategy.search_objective(state)
     assert not objective.compiled and objective.encode_actions.kernel_args is None
-    assert same(search(objective, state, 5), compiled)
+    through_torch = search(objective, state, 5)
+    by_pairs = search(NoveltyObjective(config, pair_encoder(strategy, state), strategy.search_objective(state).kde),
+                      state, 5)
+    assert same(through_torch, by_pairs) and np.isfinite(by_pairs.best_value)
+    assert same(through_torch, compiled) or not genuine
 
 
 def test_the_check_of_the_compiled_encoder_sees_another_summation_order(baseline_history, monkeypatch):
     """compiled_matches_torch compares against torch on random rows: an encoder that sums in
-    another order (here: the first layer's bias added first) is found out."""
+    another order (here: the first layer's bias added first) is found out, and the check says
+    what a comparison on other random rows says."""
     from workers import encoders, kernels
 
     strategy, _ = fitted("autoencoder", baseline_history)
@@ -98,4 +114,13 @@ def test_the_check_of_the_compiled_encoder_sees_another_summation_order(baseline
     assert not strategy.encoder.compiled_matches_torch()
     monkeypatch.setattr(encoders, "autoencoder_candidates", original)
     strategy.encoder._compiled_checked = None
-    assert strategy.encoder.compiled_matches_torch()
+    rng = np.random.default_rng(42)
+    agree = True
+    for rows in (3, 8, 16):
+        state = baseline_history.all()[int(rng.integers(120)), :14]
+        actions = rng.normal(0.0, 0.2, (rows, N_JOINTS))
+        strategy.encoder._compiled_checked = True  # the compiled encoder, whatever the check says
+        compiled = strategy.encoder.candidate_encoder(state)(actions)
+        agree &= np.array_equal(compiled, pair_encoder(strategy, state)(actions))
+    strategy.encoder._compiled_checked = None
+    assert strategy.encoder.compiled_matches_torch() == agree
