@@ -187,8 +187,8 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
         kde.near = timed_near
         encode = Timer()
         if split:
-            make_encoder = strategy.encoder.candidate_encoder
-            strategy.encoder.candidate_encoder = lambda state: CandidateEncoder(encode.wrap(make_encoder(state)))
+            make_encoder = strategy.candidate_encoder
+            strategy.candidate_encoder = lambda state: CandidateEncoder(encode.wrap(make_encoder(state)))
     load_before = os.getloadavg()[0]
     env = KukaEnv(config)
     state = env.reset()
@@ -217,7 +217,7 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
         if kde is not None:  # unwrap: the class' methods again
             del kde.near
             if split:
-                del strategy.encoder.candidate_encoder
+                del strategy.candidate_encoder
     if kde is not None and strategy.kde is not kde:
         raise RuntimeError("the KDE was re-prepared during the measurement: its calls were not all timed")
     if naive:

@@ -101,7 +101,8 @@ def test_constraint_penalty_is_eq_a1_first_case():
 @pytest.mark.parametrize("standardize", [False, True])
 def test_candidate_encoders_give_the_codes_of_the_whole_pairs(standardize):
     """The search encodes (state, a) with a per-state encoder; it must give encode()'s codes:
-    the autoencoder's bit for bit (same float32 forward pass), PCA's to rounding (it is affine)."""
+    the autoencoder's bit for bit (same float32 forward pass), PCA's to rounding (it is affine);
+    the lean search's autoencoder codes to float32 rounding (bit for bit where MKL sums as it does)."""
     config = ExperimentConfig(standardize=standardize)
     rng = np.random.default_rng(5)
     data = rng.normal(size=(600, 21)) * rng.uniform(0.1, 3.0, 21) + rng.normal(size=21)
@@ -112,10 +113,15 @@ def test_candidate_encoders_give_the_codes_of_the_whole_pairs(standardize):
     by_state = {pca: pca.candidate_encoder(state), ae: ae.candidate_encoder(state)}
     # the compiled encoder (workers.kernels) where it is torch's arithmetic on this machine, else torch's
     assert (by_state[ae].kernel_args is not None) == ae.compiled_matches_torch()
+    lean = ae.candidate_encoder(state, torch_codes=False)  # search: lean's, compiled on any machine
+    assert lean.kernel_args is not None
     for rows in (16, 5, 1, 9, 40):
         actions = rng.uniform(-LIMIT, LIMIT, (rows, 7))
         pairs = np.hstack([np.tile(state, (rows, 1)), actions])
         np.testing.assert_array_equal(by_state[ae](actions), ae.encode(pairs))
+        np.testing.assert_allclose(lean(actions), ae.encode(pairs), rtol=1e-5, atol=1e-5)  # float32 rounding
+        if ae.compiled_matches_torch():
+            np.testing.assert_array_equal(lean(actions), ae.encode(pairs))
         np.testing.assert_allclose(by_state[pca](actions), pca.encode(pairs), rtol=0, atol=1e-12)
 
 

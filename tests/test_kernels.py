@@ -27,8 +27,8 @@ def baseline_history():
                     for r in run_job(JobSpec("h", "baseline", config))])
 
 
-def fitted(variant, history, standardize=False):
-    config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7, search="lean", standardize=standardize)
+def fitted(variant, history, standardize=False, search="lean"):
+    config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7, search=search, standardize=standardize)
     strategy = make_strategy(variant, config, np.random.default_rng(3))
     strategy.end_episode(history)
     return strategy, config
@@ -43,12 +43,8 @@ def same(a, b):
 
 
 @pytest.mark.parametrize("variant,standardize", [("pca", False), ("autoencoder", False), ("autoencoder", True)])
-def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, monkeypatch, variant, standardize):
-    # A run takes the autoencoder's compiled encoder only where it is torch's arithmetic
-    # (compiled_matches_torch: MKL's sgemm on the AVX-512 machines this was built on, not on
-    # AMD's Zen 3). Forced here, the compiled search is tested on every machine: whatever torch
-    # sums, it must be the Python loop over the same parts.
-    monkeypatch.setattr(AutoencoderEncoder, "compiled_matches_torch", lambda self: True)
+def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, variant, standardize):
+    # search: lean, so the autoencoder's encoder is the compiled one on any machine
     strategy, config = fitted(variant, baseline_history, standardize)
     states = baseline_history.all()[[5, 47, 90, 119], :14]
     for i, state in enumerate(states):
@@ -77,10 +73,10 @@ def pair_encoder(strategy, state):
 
 
 def test_the_autoencoder_searches_through_torch_where_the_compiled_encoder_differs(baseline_history, monkeypatch):
-    """Where the check finds that the compiled encoder is not torch's arithmetic (another BLAS,
-    another summation order) the search encodes through torch: the search of encode()'s codes.
-    Where the check holds (this machine or not), the compiled search gives the same result."""
-    strategy, config = fitted("autoencoder", baseline_history)
+    """With search: cma, where the check finds that the compiled encoder is not torch's
+    arithmetic (another BLAS, another summation order), the search encodes through torch: the
+    search of encode()'s codes. Where the check holds, the compiled search gives the same result."""
+    strategy, config = fitted("autoencoder", baseline_history, search="cma")
     state = baseline_history.all()[60, :14]
     genuine = strategy.encoder.compiled_matches_torch()
     compiled = search(strategy.search_objective(state), state, 5)
@@ -119,8 +115,6 @@ def test_the_check_of_the_compiled_encoder_sees_another_summation_order(baseline
     for rows in (3, 8, 16):
         state = baseline_history.all()[int(rng.integers(120)), :14]
         actions = rng.normal(0.0, 0.2, (rows, N_JOINTS))
-        strategy.encoder._compiled_checked = True  # the compiled encoder, whatever the check says
-        compiled = strategy.encoder.candidate_encoder(state)(actions)
+        compiled = strategy.encoder.candidate_encoder(state, torch_codes=False)(actions)
         agree &= np.array_equal(compiled, pair_encoder(strategy, state)(actions))
-    strategy.encoder._compiled_checked = None
     assert strategy.encoder.compiled_matches_torch() == agree

@@ -247,15 +247,19 @@ class AutoencoderEncoder:
         x = torch.from_numpy(self.standardizer(pairs).astype(np.float32))
         return self.net.encoder(x).numpy().astype(np.float64)
 
-    def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
-        """Codes of (``state``, a) for the actions a of one search: ``encode``'s float32 forward
-        pass, bit for bit (it runs 50 times per decision step). Compiled
-        (workers.kernels.autoencoder_candidates) where that is torch's arithmetic with these
-        weights on this machine (``compiled_matches_torch``), else through torch's kernels."""
+    def candidate_encoder(self, state: np.ndarray, torch_codes: bool = True) -> CandidateEncoder:
+        """Codes of (``state``, a) for the actions a of one search (it runs 50 times per decision
+        step): the float32 forward pass, compiled (workers.kernels.autoencoder_candidates).
+        ``torch_codes``: they must be ``encode``'s bit for bit (``search: cma``, which must choose
+        the naive reference's actions); the compiled pass is that only where it is torch's
+        arithmetic with these weights on this machine (``compiled_matches_torch``), elsewhere
+        they go through torch's kernels. Without (``search: lean``) the compiled pass serves on
+        any machine: its codes are then torch's to float32 rounding (as PCA's candidate codes
+        are ``encode``'s to float64 rounding)."""
         s_dim = state.size
         state_row = self._standardize_columns(state, slice(0, s_dim)).astype(np.float32)
         args, latent = self._kernel_args(state_row), self.config.latent_dim
-        if self.compiled_matches_torch():
+        if not torch_codes or self.compiled_matches_torch():
             return _calling(autoencoder_candidates, args, latent)
         return _calling(autoencoder_candidates_torch, args, latent, compiled=False)
 

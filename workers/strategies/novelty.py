@@ -101,13 +101,17 @@ class NoveltyStrategy(Strategy):
         """Eq. A.1 in ``state``, for whole populations. The state is fixed during one search, so
         what depends on it alone (the encoder's share of it, the window's order about the
         candidates' codes) is prepared here, once per decision step."""
-        encode_actions = self.encoder.candidate_encoder(state)
+        encode_actions = self.candidate_encoder(state)
         # The candidates' codes lie close together, about the code of the search's mean: the
         # KDE sums over the window points near it that can matter (GaussianKDE.near). Any
         # reference is correct; two rows keep the autoencoder's compiled encoder off torch's
         # one-row path (workers.kernels.autoencoder_candidates).
         kde = self.kde.near(encode_actions(np.repeat(state[None, N_JOINTS:], 2, axis=0))[0])
         return NoveltyObjective(self.config, encode_actions, kde)
+
+    def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
+        """The encoder's per-state map of one search (its ``candidate_encoder``)."""
+        return self.encoder.candidate_encoder(state)
 
     def objective(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Eq. A.1 for one population of ``actions`` in ``state``."""
@@ -186,6 +190,11 @@ class AutoencoderNovelty(NoveltyStrategy):
 
     def refit(self, history: History) -> bool:
         return self.encoder.trained  # trained in _update_encoder, or restored from a checkpoint
+
+    def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
+        # torch's codes bit for bit for pycma (the naive reference's actions), the compiled
+        # forward pass on any machine for the lean search (AutoencoderEncoder.candidate_encoder)
+        return self.encoder.candidate_encoder(state, torch_codes=self.config.search == "cma")
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "encoder": self.encoder.state_dict()}
