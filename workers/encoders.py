@@ -274,8 +274,8 @@ class AutoencoderEncoder:
 
     def compiled_matches_torch(self) -> bool:
         """Whether the compiled encoder gives torch's codes bit for bit with the current weights:
-        it does where MKL's sgemm sums each output as one FMA chain in order, as on the Intel
-        (AVX-512) machines this was built on. On AMD's Zen 3 (AVX2) it does not: MKL sums the
+        it does where MKL's sgemm sums each output as one FMA chain in order, as on the AVX-512
+        machines this was built on. On AMD's Zen 3 (AVX2) it does not: MKL sums the
         16 -> 5 layer in lanes of separate multiplies and adds, and 2-3 rows otherwise again.
         Checked on random rows (any other summation order differs on most of them) once per
         training."""
