@@ -129,9 +129,12 @@ def test_cancel_stops_a_running_run_within_an_episode_and_keeps_what_it_stored(c
     assert stopped.status_code == 200 and stopped.json()["cancel_requested"]
     result = client.post(f"/experiments/{exp['id']}/cancel").json()
     # The other runs are cancelled at once if still queued, or stop after an episode if a freed
-    # worker took one up meanwhile; the run already stopping stays stopping.
+    # worker took one up meanwhile; the run already stopping stays stopping, unless its episode
+    # ended between the two requests (a 10-step episode takes tens of ms): then it has stopped.
     others = {r["id"] for r in exp["runs"]} - {running["id"]}
-    assert running["id"] in result["stopping"] and set(result["cancelled"]) | set(result["stopping"]) >= others
+    first = client.get(f"/runs/{running['id']}").json()
+    assert running["id"] in result["stopping"] or first["status"] == "cancelled", (result, first["status"])
+    assert set(result["cancelled"]) | set(result["stopping"]) >= others
     exp = wait_experiment(client, exp["id"])
     assert exp["status"] == "cancelled" and {r["status"] for r in exp["runs"]} == {"cancelled"}
     run = client.get(f"/runs/{running['id']}").json()
