@@ -276,7 +276,8 @@ class AutoencoderEncoder:
         """Whether the compiled encoder gives torch's codes bit for bit with the current weights:
         it does where MKL's sgemm sums each output as one FMA chain in order, as on the AVX-512
         machines this was built on. On AMD's Zen 3 (AVX2) it does not: MKL sums the
-        16 -> 5 layer in lanes of separate multiplies and adds, and 2-3 rows otherwise again.
+        16 -> 5 layer in lanes of separate multiplies and adds, and the 21 -> 16 layer of 2-3
+        rows in yet another order.
         Checked on random rows (any other summation order differs on most of them) once per
         training."""
         if self._compiled_checked is None:
