@@ -152,6 +152,11 @@ INVALID: dict[int | str, dict[str, Any]] = {422: {"model": ValidationErrorBody, 
 
 
 # -- the standalone worker protocol ----------------------------------------------------------------
+# Its numbers are JSON numbers, never booleans: pydantic's lax mode would take true for 1.
+AttemptNumber = Annotated[int, Field(ge=1, le=2**31 - 1, strict=True)]
+EpisodeNumber = Annotated[int, Field(ge=0, le=2**31 - 1, strict=True)]
+Number = Annotated[float, Field(strict=True)]
+
 
 class ClaimRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -170,23 +175,23 @@ class Assignment(BaseModel):
 
 class EpisodeUpload(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    attempt: Annotated[int, Field(ge=1, le=2**31 - 1)]
-    episode: Annotated[int, Field(ge=0, le=2**31 - 1)]
+    attempt: AttemptNumber
+    episode: EpisodeNumber
     pairs: str = Field(description="base64 of an Arrow IPC stream of the episode's pairs")
     control_steps: str = Field(description="base64 of an Arrow IPC stream of its control steps")
     checkpoint: str = Field(description="base64 of the strategy checkpoint after the episode")
-    timings: dict[str, float] = Field(default_factory=dict)
-    train_losses: list[float] = Field(default_factory=list)
+    timings: dict[str, Number] = Field(default_factory=dict)
+    train_losses: list[Number] = Field(default_factory=list)
 
 
 class HeartbeatRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    attempt: Annotated[int, Field(ge=1, le=2**31 - 1)]
+    attempt: AttemptNumber
 
 
 class FinishRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    attempt: Annotated[int, Field(ge=1, le=2**31 - 1)]
+    attempt: AttemptNumber
     outcome: Literal["succeeded", "cancelled", "error"]
     error: Annotated[str | None, Field(max_length=20_000)] = None
 

@@ -104,6 +104,23 @@ def test_booleans_are_not_integers_in_query_parameters(client):
     assert client.get("/experiments", params={"limit": "true"}).status_code == 422
 
 
+@pytest.mark.parametrize("route, body, field", [
+    ("heartbeat", {"attempt": True}, "attempt"),
+    ("finish", {"attempt": True, "outcome": "succeeded"}, "attempt"),
+    ("episodes", {"attempt": 1, "episode": False, "pairs": "", "control_steps": "", "checkpoint": ""}, "episode"),
+    ("episodes", {"attempt": 1, "episode": 0, "pairs": "", "control_steps": "", "checkpoint": "",
+                  "timings": {"physics_s": True}}, "physics_s"),
+])
+def test_booleans_are_not_numbers_in_a_workers_requests(client, route, body, field):
+    """Found by schemathesis: a heartbeat with "attempt": true was taken for attempt 1."""
+    exp = client.post("/experiments", json={**GOOD, "name": f"strict {route} {field}"}).json()
+    run_id = exp["runs"][0]["id"]
+    response = client.post(f"/worker/runs/{run_id}/{route}", json=body)
+    assert response.status_code == 422, response.text
+    assert field in response.json()["detail"][0]["loc"]
+    assert client.get(f"/runs/{run_id}").json()["status"] == "queued"  # nothing changed
+
+
 def test_schemathesis_finds_no_server_error_and_no_response_contradicting_the_schema(server):
     """Every check but positive_data_acceptance: this server's cap on experiment size (and the
     uniqueness of an idempotent submission) refuse some schema-valid bodies by design."""
