@@ -325,19 +325,21 @@ def task_autoencoder_episodes(history_path: str, seed: int, steps: int, warmup: 
 
 
 def task_training_sizes(history_path: str, seed: int, sizes: list[int]) -> list[dict]:
-    """The autoencoder's training at each size: the naive reference's (autograd, Adam.step) and the
-    engine's (the same kernels by hand), from the same initial weights."""
+    """The autoencoder's training at each size, from the same initial weights: the naive
+    reference's (autograd, Adam.step), the engine's for ``search: cma`` (the same kernels by hand)
+    and for ``search: lean`` (compiled, workers.kernels.train_autoencoder)."""
     configure_determinism()
     pairs = np.concatenate(tiled(np.load(history_path), max(sizes) // 200 + 1))
     config = ExperimentConfig(seed=seed)
-    implementations = (("naive_train_s", AutogradAutoencoder), ("train_s", AutoencoderEncoder))
-    for _, cls in implementations:  # warm-up: torch's first calls in a process cost about 0.3 s
-        cls(config, seed=seed).train(pairs[:config.ae_batch_size], seed=seed)
+    implementations = (("naive_train_s", AutogradAutoencoder, True), ("train_s", AutoencoderEncoder, True),
+                       ("lean_train_s", AutoencoderEncoder, False))
+    for _, cls, torch_exact in implementations:  # warm-up: torch's first calls cost about 0.3 s, numba's load 1 s
+        cls(config, seed=seed).train(pairs[:config.ae_batch_size], seed=seed, torch_exact=torch_exact)
     rows = []
     for n in sizes:
         seconds = {}
-        for name, cls in implementations:
-            _, seconds[name] = cls(config, seed=seed + 1).train(pairs[:n], seed=seed + 2)
+        for name, cls, torch_exact in implementations:
+            _, seconds[name] = cls(config, seed=seed + 1).train(pairs[:n], seed=seed + 2, torch_exact=torch_exact)
         rows.append({"pairs": n, **seconds})
     return rows
 
@@ -488,13 +490,14 @@ def main(argv: list[str] | None = None) -> int:
             print(fmt_row([variant, k, k * 200, *(f"{d[i]:.2f}" for i in IMPLS),
                            *(f"{d['naive'] / d[i]:.1f}x" for i in ("fast-cma", "fast-lean"))], widths))
     print()
-    print("autoencoder end-of-episode training (20 epochs, batch 256): naive (autograd, Adam.step) / engine")
+    print("autoencoder end-of-episode training (20 epochs, batch 256): naive (autograd, Adam.step) / engine, cma"
+          " (torch's kernels by hand) / engine, lean (compiled)")
     for r in training:
-        print(f"  {r['pairs']:>6} pairs: {r['naive_train_s']:.2f} s / {r['train_s']:.2f} s"
-              f" ({r['naive_train_s'] / r['train_s']:.1f}x)")
+        print(f"  {r['pairs']:>6} pairs: {r['naive_train_s']:.2f} s / {r['train_s']:.2f} s / {r['lean_train_s']:.3f} s"
+              f" ({r['naive_train_s'] / r['train_s']:.1f}x, {r['naive_train_s'] / r['lean_train_s']:.1f}x)")
     print()
     print("autoencoder: seconds per episode vs episode index e (M = 200 steps with a window of min(e, 20) "
-          "episodes + physics + training on e x 200 pairs; train: naive / engine)")
+          "episodes + physics + training on e x 200 pairs; train: naive / lean)")
     widths = [6, 8, 13, 10, 10, 10]
     print(fmt_row(["e", "pairs", "train", *IMPLS], widths))
     for e_ in sorted({r["episode_index"] for r in per_episode}):

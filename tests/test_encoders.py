@@ -1,4 +1,5 @@
-"""The autoencoder's training: the engine's kernels by hand = torch's autograd and Adam.step."""
+"""The autoencoder's training: the engine's kernels by hand = torch's autograd and Adam.step;
+the compiled training of ``search: lean`` = the same to float32 rounding."""
 
 import pickle
 
@@ -17,14 +18,19 @@ def pairs(rows: int, seed: int) -> np.ndarray:
     return rng.normal(size=(rows, 21)) * rng.uniform(0.05, 3.0, 21) + rng.normal(size=21)
 
 
-def assert_same_tensors(a: dict, b: dict) -> None:
+def assert_same_tensors(a: dict, b: dict, rtol: float = 0.0) -> None:
+    """b's tensors are a's bit for bit, or, with ``rtol``, within rtol of the largest magnitude
+    of a's tensor."""
     assert a.keys() == b.keys()
     for key in a:
         if isinstance(a[key], dict):
-            assert_same_tensors(a[key], b[key])
+            assert_same_tensors(a[key], b[key], rtol)
         elif isinstance(a[key], torch.Tensor):
             assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
-            assert torch.equal(a[key], b[key]), key  # bit for bit (no NaNs here)
+            if rtol:
+                assert float((a[key] - b[key]).abs().max()) <= rtol * float(a[key].abs().max()), key
+            else:
+                assert torch.equal(a[key], b[key]), key  # bit for bit (no NaNs here)
         else:
             assert a[key] == b[key], key
 
@@ -56,15 +62,54 @@ def test_hand_written_training_is_autograd_and_adam_bit_for_bit(overrides):
         np.testing.assert_array_equal(engine.encode(data), naive.encode(data))
 
 
-def test_training_continues_bit_for_bit_from_a_checkpoint():
+@pytest.mark.parametrize("torch_exact", [True, False])
+def test_training_continues_bit_for_bit_from_a_checkpoint(torch_exact):
     """A checkpoint taken between two episode ends (pickled, as the runner stores it) trains on
-    to the weights and optimiser state of the uninterrupted encoder."""
+    to the weights and optimiser state of the uninterrupted encoder, either way of training."""
     configure_determinism()
     config = ExperimentConfig(ae_epochs=2)
     straight, resumed = AutoencoderEncoder(config, seed=3), AutoencoderEncoder(config, seed=99)
-    straight.train(pairs(600, seed=1), seed=5)
+    straight.train(pairs(600, seed=1), seed=5, torch_exact=torch_exact)
     resumed.load_state_dict(pickle.loads(pickle.dumps(straight.state_dict())))
     for encoder in (straight, resumed):
-        encoder.train(pairs(900, seed=2), seed=6)
+        encoder.train(pairs(900, seed=2), seed=6, torch_exact=torch_exact)
     assert_same_tensors(straight.net.state_dict(), resumed.net.state_dict())
     assert_same_tensors(straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"])
+
+
+@pytest.mark.parametrize("overrides", [
+    {},  # the thesis' net and batch
+    {"standardize": True, "ae_hidden": 9, "latent_dim": 3, "ae_batch_size": 64, "ae_learning_rate": 3e-3},
+])
+def test_compiled_training_is_torchs_to_float32_rounding(overrides):
+    """``torch_exact=False`` (search: lean) trains with workers.kernels.train_autoencoder: from
+    the same weights, on the same minibatches, over two episode ends, the losses, the weights and
+    Adam's moments stay within float32 rounding (grown over the steps) of torch's, Adam counts
+    the same steps, and it does learn. Adam's update does not see a gradient's scale, but its
+    first moment does (a wrong MSE scale would show there)."""
+    configure_determinism()
+    config = ExperimentConfig(ae_epochs=3, **overrides)
+    compiled, torch_trained = AutoencoderEncoder(config, seed=7), AutoencoderEncoder(config, seed=7)
+    for episode, rows in enumerate((config.ae_batch_size * 2 + 1, 1_000)):
+        data = pairs(rows, seed=episode)
+        compiled_losses, _ = compiled.train(data, seed=10 + episode, torch_exact=False)
+        torch_losses, _ = torch_trained.train(data, seed=10 + episode)
+        np.testing.assert_allclose(compiled_losses, torch_losses, rtol=1e-5)
+        assert compiled_losses[-1] < compiled_losses[0]
+        assert_same_tensors(torch_trained.net.state_dict(), compiled.net.state_dict(), rtol=1e-4)
+        compiled_opt, torch_opt = compiled.optimizer.state_dict(), torch_trained.optimizer.state_dict()
+        assert compiled_opt["param_groups"] == torch_opt["param_groups"]
+        assert_same_tensors(torch_opt["state"], compiled_opt["state"], rtol=1e-3)
+        assert [float(st["step"]) for st in compiled_opt["state"].values()] == \
+            [float(st["step"]) for st in torch_opt["state"].values()]
+        np.testing.assert_allclose(compiled.encode(data), torch_trained.encode(data), rtol=1e-3, atol=1e-4)
+
+
+def test_compiled_training_gives_the_same_bits_again():
+    """Reproducible on one machine: the same weights, data and seed train to the same bits."""
+    config = ExperimentConfig(ae_epochs=2)
+    first, again = AutoencoderEncoder(config, seed=2), AutoencoderEncoder(config, seed=2)
+    data = pairs(700, seed=3)
+    assert first.train(data, seed=4, torch_exact=False)[0] == again.train(data, seed=4, torch_exact=False)[0]
+    assert_same_tensors(first.net.state_dict(), again.net.state_dict())
+    assert_same_tensors(first.optimizer.state_dict()["state"], again.optimizer.state_dict()["state"])

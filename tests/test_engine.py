@@ -1,5 +1,6 @@
 """The exploration engine: environment, strategies, determinism, resume."""
 
+import copy
 import hashlib
 import subprocess
 import sys
@@ -8,6 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pybullet
 import pytest
+import torch
 
 from workers.config import ExperimentConfig
 from workers.encoders import AutoencoderEncoder, PCAEncoder
@@ -15,7 +17,7 @@ from workers.env import KukaEnv
 from workers.runner import JobSpec, ResumeState, run_job
 from workers.strategies import History, make_strategy
 from workers.strategies.baseline import sample_baseline_action
-from workers.strategies.novelty import constraint_penalty
+from workers.strategies.novelty import SEED_BOUND, constraint_penalty
 
 LIMIT = np.radians(10.0)
 
@@ -204,6 +206,27 @@ def test_resuming_from_a_checkpoint_continues_exactly(variant):
     assert [r.episode for r in rest] == [2, 3]
     for a, b in zip(full[2:], rest):
         assert a.pairs.equals(b.pairs) and a.control_steps.equals(b.control_steps)
+
+
+def test_the_search_chooses_how_the_autoencoder_trains():
+    """search: cma trains by torch's kernels (autograd's weights bit for bit, as the naive
+    reference must see), search: lean by the compiled kernel: each strategy's weights after an
+    episode end are those of AutoencoderEncoder.train its way, and the two are torch's to float32
+    rounding of each other."""
+    history, _ = _history_of_baseline(ExperimentConfig(episodes=2, steps_per_episode=30, seed=5))
+    trained = {}
+    for search, torch_exact in (("cma", True), ("lean", False)):
+        strategy = make_strategy("autoencoder", ExperimentConfig(seed=5, ae_epochs=4, search=search),
+                                 np.random.default_rng(5))
+        reference = copy.deepcopy(strategy.encoder)
+        seed = int(copy.deepcopy(strategy.rng).integers(1, SEED_BOUND))  # the training seed end_episode draws
+        reference.train(history.all(), seed=seed, torch_exact=torch_exact)
+        strategy.end_episode(history)
+        trained[search] = strategy.encoder.net.state_dict()
+        for key, value in reference.net.state_dict().items():
+            assert torch.equal(trained[search][key], value), (search, key)
+    for key, value in trained["cma"].items():
+        assert float((trained["lean"][key] - value).abs().max()) <= 1e-4 * float(value.abs().max()), key
 
 
 def test_autoencoder_trains_at_every_episode_end_and_its_loss_falls():

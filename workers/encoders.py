@@ -18,7 +18,7 @@ from sklearn.decomposition import PCA
 from torch import nn
 
 from workers.config import N_JOINTS, PAIR_DIM, STATE_DIM, ExperimentConfig
-from workers.kernels import autoencoder_candidates, autoencoder_candidates_torch, pca_candidates
+from workers.kernels import autoencoder_candidates, autoencoder_candidates_torch, pca_candidates, train_autoencoder
 
 
 
@@ -171,27 +171,55 @@ class AutoencoderEncoder:
         self.trained = False
         self._compiled_checked: bool | None = None  # compiled_matches_torch for the current weights
 
-    def train(self, pairs: np.ndarray, seed: int) -> tuple[list[float], float]:
-        """``ae_epochs`` epochs of minibatch Adam on MSE (Eq. 5.3); mean loss per epoch, seconds."""
+    def train(self, pairs: np.ndarray, seed: int, torch_exact: bool = True) -> tuple[list[float], float]:
+        """``ae_epochs`` epochs of minibatch Adam on MSE (Eq. 5.3); mean loss per epoch, seconds.
+        ``torch_exact``: torch's kernels, autograd's weights bit for bit (``search: cma``, which
+        must choose the naive reference's actions). Without (``search: lean``): the compiled
+        training (workers.kernels.train_autoencoder), the same minibatches and Adam steps, its
+        weights torch's to float32 rounding, about 6x faster here."""
         start = time.perf_counter()
         self.standardizer.fit(pairs)
         x = torch.from_numpy(self.standardizer(pairs).astype(np.float32))
         generator = torch.Generator().manual_seed(seed)
-        batch = self.config.ae_batch_size
-        losses = []
+        orders = (torch.randperm(len(x), generator=generator) for _ in range(self.config.ae_epochs))
         self.net.train()
+        losses = self._train_torch(x, orders) if torch_exact else self._train_compiled(x, orders)
+        self.net.eval()
+        self.trained = True
+        self._compiled_checked = None
+        return losses, time.perf_counter() - start
+
+    def _train_torch(self, x: torch.Tensor, orders: Iterator[torch.Tensor]) -> list[float]:
+        batch, losses = self.config.ae_batch_size, []
         with self._minibatch_steps() as minibatch_step:
-            for _ in range(self.config.ae_epochs):
-                shuffled = x[torch.randperm(len(x), generator=generator)]  # one gather per epoch
+            for order in orders:
+                shuffled = x[order]  # one gather per epoch
                 total = 0.0
                 for i in range(0, len(x), batch):
                     xb = shuffled[i : i + batch]
                     total += minibatch_step(xb).item() * len(xb)
                 losses.append(total / len(x))
-        self.net.eval()
-        self.trained = True
-        self._compiled_checked = None
-        return losses, time.perf_counter() - start
+        return losses
+
+    def _train_compiled(self, x: torch.Tensor, orders: Iterator[torch.Tensor]) -> list[float]:
+        """workers.kernels.train_autoencoder on the net's parameters and the optimiser's state,
+        in place (so ``state_dict`` checkpoints it as the torch training's)."""
+        adam = _FusedAdam(self.optimizer)
+        if len(adam.params) != 10 or any(a is not p for a, p in zip(adam.params, self.net.parameters())):
+            raise ValueError("the optimiser must hold the net's ten parameters, in their order")
+
+        def arrays(tensors: list[torch.Tensor]) -> tuple[np.ndarray, ...]:
+            return tuple(t.detach().numpy() for t in tensors)  # views: the kernel writes the tensors
+
+        g = adam.group
+        try:
+            losses, steps = train_autoencoder(
+                x.numpy(), torch.stack(list(orders)).numpy(), self.config.ae_batch_size, arrays(adam.params),
+                arrays(adam.exp_avgs), arrays(adam.exp_avg_sqs), int(adam.step_count), g["lr"], *g["betas"], g["eps"])
+            adam.step_count.fill_(steps)
+        finally:
+            adam.close()
+        return losses.tolist()
 
     @contextmanager
     def _minibatch_steps(self) -> Iterator[Callable[[torch.Tensor], torch.Tensor]]:

@@ -1,9 +1,9 @@
 """The compiled kernels of a novelty decision step (numba), in one module.
 
-Eq. A.1's penalty, the candidates' codes under either encoder, the KDE's sum over the window
-points that can matter, the lean CMA-ES's ask and tell, and the whole lean search over them
-(``lean_novelty_search``: 50 iterations in one call, where a Python loop spent about as much
-on its calls as on its arithmetic). They share a module because numba's on-disk cache of a
+Eq. A.1's penalty, the candidates' codes under either encoder, the autoencoder's training for
+the lean search, the KDE's sum over the window points that can matter, the lean CMA-ES's ask
+and tell, and the whole lean search over them (``lean_novelty_search``: 50 iterations in one
+call, where a Python loop spent about as much on its calls as on its arithmetic). They share a module because numba's on-disk cache of a
 function holds the functions it calls, but is invalidated only by a change of its own file.
 
 The Python around them: ``workers.density`` (the KDE), ``workers.encoders`` (the encoders),
@@ -119,6 +119,172 @@ def _encode_candidates(encoder_args, actions, out):
     if len(encoder_args) == 2:
         return lambda encoder_args, actions, out: pca_candidates(*encoder_args, actions, out)
     return lambda encoder_args, actions, out: autoencoder_candidates(*encoder_args, actions, out)
+
+
+# -- the autoencoder's training (search: lean) -----------------------------------------------
+# Minibatch Adam on MSE (Eq. 5.3) for AutoencoderNet (Linear, PReLU, Linear, Linear, PReLU,
+# Linear), in float32 as torch trains it. Activations are stored feature-major (feature, row),
+# so every loop runs over the minibatch's rows. The sums over rows (the weights' gradients) are
+# reassociated by LLVM into vector lanes, which makes the float32 rounding this machine's, as
+# MKL's is torch's: the same bits on one machine, torch's weights to float32 rounding.
+@numba.njit(cache=True, fastmath={"reassoc"})
+def _row_sum(a, b, rows):
+    """sum over r < rows of a[r] * b[r] (float32)."""
+    total = np.float32(0.0)
+    for r in range(rows):
+        total += a[r] * b[r]
+    return total
+
+
+@numba.njit(cache=True, fastmath={"reassoc"})
+def _row_total(a, rows):
+    total = np.float32(0.0)
+    for r in range(rows):
+        total += a[r]
+    return total
+
+
+@numba.njit(cache=True)
+def _linear(h, weight, bias, out, rows):
+    """out = weight h + bias: nn.Linear; h (in, rows), weight (out, in), out (out, rows)."""
+    for j in range(weight.shape[0]):
+        o = out[j]
+        for r in range(rows):
+            o[r] = bias[j]
+        for k in range(weight.shape[1]):
+            w, hk = weight[j, k], h[k]
+            for r in range(rows):
+                o[r] += w * hk[r]
+
+
+@numba.njit(cache=True)
+def _linear_backward(g, h, weight, d_weight, d_bias, d_input, rows, with_input):
+    """The gradients of _linear for the output gradient g (out, rows): d_weight = g h^T,
+    d_bias = g's row sums and, ``with_input``, d_input = weight^T g (in, rows)."""
+    n_out, n_in = weight.shape
+    for j in range(n_out):
+        d_bias[j] = _row_total(g[j], rows)
+        for k in range(n_in):
+            d_weight[j, k] = _row_sum(g[j], h[k], rows)
+    if with_input:
+        for k in range(n_in):
+            o = d_input[k]
+            for r in range(rows):
+                o[r] = 0.0
+            for j in range(n_out):
+                w, gj = weight[j, k], g[j]
+                for r in range(rows):
+                    o[r] += w * gj[r]
+
+
+@numba.njit(cache=True)
+def _prelu(h, slope, out, rows):
+    """nn.PReLU: h where h > 0, else slope h (one slope, or one per feature)."""
+    for j in range(h.shape[0]):
+        a = slope[0] if slope.size == 1 else slope[j]
+        for r in range(rows):
+            v = h[j, r]
+            out[j, r] = v if v > 0 else a * v
+
+
+@numba.njit(cache=True)
+def _prelu_backward(g, h, slope, d_input, d_slope, work, rows):
+    """The gradients of _prelu for the output gradient g: d_input, and d_slope = the sum of
+    g h where h <= 0 (per feature for per-feature slopes)."""
+    d_slope[:] = 0.0
+    for j in range(h.shape[0]):
+        a = slope[0] if slope.size == 1 else slope[j]
+        gj, hj, wj = g[j], h[j], work[j]
+        for r in range(rows):
+            negative = hj[r] <= 0
+            d_input[j, r] = a * gj[r] if negative else gj[r]
+            wj[r] = hj[r] if negative else np.float32(0.0)
+        d_slope[0 if slope.size == 1 else j] += _row_sum(gj, wj, rows)
+
+
+@numba.njit(cache=True)
+def _adam(param, grad, exp_avg, exp_avg_sq, beta1, beta2, step_size, bias_correction2_sqrt, eps):
+    """One Adam step (Kingma & Ba, Algorithm 1, as torch's fused kernel orders it)."""
+    p, g, m, v = param.ravel(), grad.ravel(), exp_avg.ravel(), exp_avg_sq.ravel()
+    one = np.float32(1.0)
+    for i in range(p.size):
+        m[i] = beta1 * m[i] + (one - beta1) * g[i]
+        v[i] = beta2 * v[i] + (one - beta2) * g[i] * g[i]
+        p[i] -= step_size * m[i] / (np.sqrt(v[i]) / bias_correction2_sqrt + eps)
+
+
+@numba.njit(cache=True)
+def train_autoencoder(x, permutations, batch, params, exp_avgs, exp_avg_sqs, step, lr, beta1, beta2, eps):
+    """One epoch per row of ``permutations`` (the order of x's rows), minibatches of ``batch``
+    rows, each one Adam step on MSE(net(xb), xb). ``params``, ``exp_avgs``, ``exp_avg_sqs``: the
+    ten arrays of AutoencoderNet.parameters() in order, updated in place; ``step``: Adam's step
+    count before. Returns (mean loss per epoch, the step count after)."""
+    w1, b1, s1, w2, b2, w3, b3, s3, w4, b4 = params
+    n, d = x.shape
+    hidden, latent = w1.shape[0], w2.shape[0]
+    f32 = np.float32
+
+    def buffer(features):
+        return np.zeros((features, batch), f32)
+
+    xb, h1, a1, z, h3, a3, y = buffer(d), buffer(hidden), buffer(hidden), buffer(latent), buffer(hidden), \
+        buffer(hidden), buffer(d)
+    g_y, g_a3, g_h3, g_z, g_a1, g_h1, work = buffer(d), buffer(hidden), buffer(hidden), buffer(latent), \
+        buffer(hidden), buffer(hidden), buffer(hidden)
+    gw1, gb1, gs1, gw2, gb2 = np.empty_like(w1), np.empty_like(b1), np.empty_like(s1), np.empty_like(w2), \
+        np.empty_like(b2)
+    gw3, gb3, gs3, gw4, gb4 = np.empty_like(w3), np.empty_like(b3), np.empty_like(s3), np.empty_like(w4), \
+        np.empty_like(b4)
+    beta1_32, beta2_32, eps_32 = f32(beta1), f32(beta2), f32(eps)
+    losses = np.zeros(permutations.shape[0])
+    for epoch in range(permutations.shape[0]):
+        for start in range(0, n, batch):
+            rows = min(batch, n - start)
+            for r in range(rows):
+                row = x[permutations[epoch, start + r]]
+                for k in range(d):
+                    xb[k, r] = row[k]
+            # forward
+            _linear(xb, w1, b1, h1, rows)
+            _prelu(h1, s1, a1, rows)
+            _linear(a1, w2, b2, z, rows)
+            _linear(z, w3, b3, h3, rows)
+            _prelu(h3, s3, a3, rows)
+            _linear(a3, w4, b4, y, rows)
+            # MSE (mean over rows x d) and its gradient
+            scale = f32(2.0) / f32(rows * d)
+            squares = 0.0
+            for k in range(d):
+                for r in range(rows):
+                    g_y[k, r] = y[k, r] - xb[k, r]
+                squares += _row_sum(g_y[k], g_y[k], rows)
+                for r in range(rows):
+                    g_y[k, r] *= scale
+            losses[epoch] += squares / d
+            # backward
+            _linear_backward(g_y, a3, w4, gw4, gb4, g_a3, rows, True)
+            _prelu_backward(g_a3, h3, s3, g_h3, gs3, work, rows)
+            _linear_backward(g_h3, z, w3, gw3, gb3, g_z, rows, True)
+            _linear_backward(g_z, a1, w2, gw2, gb2, g_a1, rows, True)
+            _prelu_backward(g_a1, h1, s1, g_h1, gs1, work, rows)
+            _linear_backward(g_h1, xb, w1, gw1, gb1, g_h1, rows, False)  # the input needs no gradient
+            # Adam, its bias corrections in float64 as torch's fused kernel computes them
+            step += 1
+            step_size = f32(lr / (1.0 - beta1 ** step))
+            bias_correction2_sqrt = f32(math.sqrt(1.0 - beta2 ** step))
+            adam = (beta1_32, beta2_32, step_size, bias_correction2_sqrt, eps_32)
+            _adam(w1, gw1, exp_avgs[0], exp_avg_sqs[0], *adam)
+            _adam(b1, gb1, exp_avgs[1], exp_avg_sqs[1], *adam)
+            _adam(s1, gs1, exp_avgs[2], exp_avg_sqs[2], *adam)
+            _adam(w2, gw2, exp_avgs[3], exp_avg_sqs[3], *adam)
+            _adam(b2, gb2, exp_avgs[4], exp_avg_sqs[4], *adam)
+            _adam(w3, gw3, exp_avgs[5], exp_avg_sqs[5], *adam)
+            _adam(b3, gb3, exp_avgs[6], exp_avg_sqs[6], *adam)
+            _adam(s3, gs3, exp_avgs[7], exp_avg_sqs[7], *adam)
+            _adam(w4, gw4, exp_avgs[8], exp_avg_sqs[8], *adam)
+            _adam(b4, gb4, exp_avgs[9], exp_avg_sqs[9], *adam)
+        losses[epoch] /= n
+    return losses, step
 
 
 # -- the KDE ---------------------------------------------------------------------------------

@@ -185,16 +185,22 @@ class AutoencoderNovelty(NoveltyStrategy):
         return self.encoder.encode(pairs)
 
     def _update_encoder(self, history: History) -> EpisodeUpdate:
-        losses, _ = self.encoder.train(history.all(), seed=int(self.rng.integers(1, SEED_BOUND)))
+        losses, _ = self.encoder.train(history.all(), seed=int(self.rng.integers(1, SEED_BOUND)),
+                                       torch_exact=self.torch_exact)
         return EpisodeUpdate(train_losses=losses)
 
     def refit(self, history: History) -> bool:
         return self.encoder.trained  # trained in _update_encoder, or restored from a checkpoint
 
+    @property
+    def torch_exact(self) -> bool:
+        """pycma must choose the naive reference's actions, so its training and codes are
+        torch's bit for bit; the lean search takes the compiled training and forward pass on
+        any machine (AutoencoderEncoder.train, .candidate_encoder)."""
+        return self.config.search == "cma"
+
     def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
-        # torch's codes bit for bit for pycma (the naive reference's actions), the compiled
-        # forward pass on any machine for the lean search (AutoencoderEncoder.candidate_encoder)
-        return self.encoder.candidate_encoder(state, torch_codes=self.config.search == "cma")
+        return self.encoder.candidate_encoder(state, torch_codes=self.torch_exact)
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "encoder": self.encoder.state_dict()}
