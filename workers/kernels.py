@@ -3,8 +3,9 @@
 Eq. A.1's penalty, the candidates' codes under either encoder, the autoencoder's training for
 the lean search, the KDE's sum over the window points that can matter, the lean CMA-ES's ask
 and tell, and the whole lean search over them (``lean_novelty_search``: 50 iterations in one
-call, where a Python loop spent about as much on its calls as on its arithmetic). They share a module because numba's on-disk cache of a
-function holds the functions it calls, but is invalidated only by a change of its own file.
+call, where a Python loop spent about as much on its calls as on its arithmetic). They share a
+module because numba's on-disk cache of a function holds the functions it calls, but is
+invalidated only by a change of its own file.
 
 The Python around them: ``workers.density`` (the KDE), ``workers.encoders`` (the encoders),
 ``workers.search`` (the searches), ``workers.strategies.novelty`` (the objective).
