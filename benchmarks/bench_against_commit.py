@@ -40,8 +40,13 @@ def child(tree: str, variant: str, steps: int, history_path: str) -> None:
 
 
 def measure(tree: Path, variant: str, steps: int, history_path: Path) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--child", str(tree), variant, str(steps), str(history_path)],
-                         check=True, capture_output=True, text=True, cwd=tree).stdout
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", str(tree), variant, str(steps), str(history_path)],
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=tree,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -59,8 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.steps < 1 or args.rounds < 1:
         parser.error("--steps and --rounds must be >= 1")
-    sha = subprocess.run(["git", "rev-parse", "--verify", f"{args.rev}^{{commit}}"], cwd=ROOT,
-                         capture_output=True, text=True)
+    sha = subprocess.run(
+        ["git", "rev-parse", "--verify", f"{args.rev}^{{commit}}"], cwd=ROOT, capture_output=True, text=True
+    )
     if sha.returncode != 0:
         parser.error(f"rev: {args.rev!r} is not a commit of this repository")
     rev = sha.stdout.strip()
@@ -72,36 +78,64 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="sanex-ab-") as tmp:
         other = Path(tmp) / "tree"
-        subprocess.run(["git", "worktree", "add", "--detach", str(other), rev], cwd=ROOT, check=True,
-                       capture_output=True)
+        subprocess.run(
+            ["git", "worktree", "add", "--detach", str(other), rev], cwd=ROOT, check=True, capture_output=True
+        )
         try:
             for variant in args.variants:
                 for round_ in range(args.rounds):
                     for name, tree in ((rev[:7], other), ("this tree", ROOT)):
                         r = measure(tree, variant, args.steps, histories[variant])
                         rows.append({"variant": variant, "round": round_, "tree": name, **r})
-                        print(f"{variant:12} round {round_}  {name:10} decide {r['decide']:6.2f} ms"
-                              f"  physics {r['physics']:6.2f} ms", flush=True)
+                        print(
+                            f"{variant:12} round {round_}  {name:10} decide {r['decide']:6.2f} ms"
+                            f"  physics {r['physics']:6.2f} ms",
+                            flush=True,
+                        )
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
 
-    print(f"\nms per decision step (decide + physics) over {args.rounds} alternating rounds of {args.steps} steps:"
-          " median, and the minimum (the round least disturbed by the host)")
-    print(f"{'variant':12} {rev[:7] + ' med':>12} {'this med':>10} {'ratio':>7} {rev[:7] + ' min':>12} {'this min':>10}"
-          f" {'ratio':>7}  same trajectory")
+    print(
+        f"\nms per decision step (decide + physics) over {args.rounds} alternating rounds of {args.steps} steps:"
+        " median, and the minimum (the round least disturbed by the host)"
+    )
+    print(
+        f"{'variant':12} {rev[:7] + ' med':>12} {'this med':>10} {'ratio':>7} {rev[:7] + ' min':>12} {'this min':>10}"
+        f" {'ratio':>7}  same trajectory"
+    )
     summary = []
     for variant in args.variants:
         mine = [r for r in rows if r["variant"] == variant]
         theirs, ours = ([r["decide"] + r["physics"] for r in mine if r["tree"] == t] for t in (rev[:7], "this tree"))
         same = len({json.dumps(r["actions"]) for r in mine}) == 1
         (a, b), (c, d) = (statistics.median(theirs), statistics.median(ours)), (min(theirs), min(ours))
-        summary.append({"variant": variant, "rev_median_ms": a, "this_median_ms": b, "rev_min_ms": c, "this_min_ms": d,
-                        "same_trajectory": same})
-        print(f"{variant:12} {a:12.2f} {b:10.2f} {a / b:6.2f}x {c:12.2f} {d:10.2f} {c / d:6.2f}x  {'yes' if same else 'NO'}")
+        summary.append(
+            {
+                "variant": variant,
+                "rev_median_ms": a,
+                "this_median_ms": b,
+                "rev_min_ms": c,
+                "this_min_ms": d,
+                "same_trajectory": same,
+            }
+        )
+        print(
+            f"{variant:12} {a:12.2f} {b:10.2f} {a / b:6.2f}x {c:12.2f} {d:10.2f} {c / d:6.2f}x"
+            f"  {'yes' if same else 'NO'}"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"date": dt.datetime.now(dt.timezone.utc).isoformat(), "rev": rev,
-                                    "command": " ".join(["python", "benchmarks/bench_against_commit.py", *sys.argv[1:]]),
-                                    "summary": summary, "rows": rows}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {
+                "date": dt.datetime.now(dt.UTC).isoformat(),
+                "rev": rev,
+                "command": " ".join(["python", "benchmarks/bench_against_commit.py", *sys.argv[1:]]),
+                "summary": summary,
+                "rows": rows,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {args.out}")
     return 0
 

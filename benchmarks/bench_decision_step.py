@@ -18,7 +18,8 @@ Each configuration then runs in a fresh process
 (its peak RSS is its own): it hears one episode end on that history (the engine fits PCA /
 trains the autoencoder, encodes its KDE window and prepares the KDE on it; the naive
 reference only trains the autoencoder; a throwaway instance hears one on two episodes first,
-so that the process's one-time costs are not counted as fitting), then takes ``--warmup`` unmeasured and ``--steps`` measured decision steps in
+so that the process's one-time costs are not counted as fitting), then takes ``--warmup``
+unmeasured and ``--steps`` measured decision steps in
 PyBullet from the initial configuration: by default a whole episode (M = 200), since the
 physics of a step grows as the arm drives joints into their limits later in an episode. The
 main table runs ``--rounds`` times (default 3), round r measuring the episode of seed + r, and
@@ -32,7 +33,7 @@ Split of a decision step (ms):
            (engine: the PCA fit or the autoencoder's training, then prepare_window: the
            window's codes and the GaussianKDE on them, once per episode)
   encode   codes of the candidates (and, naive, of the KDE window every step)
-  density  the KDE evaluation (engine: workers.density.GaussianKDE.near, once per search,
+  density  the KDE evaluation (engine: engine.density.GaussianKDE.near, once per search,
            and log_density on the prepared window; naive: sklearn's KernelDensity.score_samples)
   search   the rest of the decision: pycma's or the lean search's own bookkeeping
   decide   choose_action as a whole = (fit inside the step) + encode + density + search
@@ -76,13 +77,16 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from benchmarks.naive import AutogradAutoencoder, make_naive_strategy  # noqa: E402
-from workers.config import NOVELTY_VARIANTS, ExperimentConfig  # noqa: E402
-from workers.density import GaussianKDE  # noqa: E402
-from workers.encoders import AutoencoderEncoder, CandidateEncoder  # noqa: E402
-from workers.env import KukaEnv  # noqa: E402
-from workers.runner import JobSpec, configure_determinism, run_job  # noqa: E402
-from workers.strategies import History, make_strategy  # noqa: E402
-from workers.strategies import novelty  # noqa: E402
+from engine.config import NOVELTY_VARIANTS, ExperimentConfig  # noqa: E402
+from engine.density import GaussianKDE  # noqa: E402
+from engine.encoders import AutoencoderEncoder, CandidateEncoder  # noqa: E402
+from engine.env import KukaEnv  # noqa: E402
+from engine.runner import JobSpec, configure_determinism, run_job  # noqa: E402
+from engine.strategies import (  # noqa: E402
+    History,
+    make_strategy,
+    novelty,  # noqa: E402
+)
 
 RESULTS = ROOT / "benchmarks" / "results"
 PAIR_COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
@@ -101,7 +105,9 @@ def load_history(variant: str, episodes: int, seed: int) -> tuple[np.ndarray, Pa
     if path.exists():
         return np.load(path), path
     RESULTS.mkdir(parents=True, exist_ok=True)
-    print(f"recording {episodes} {variant} episodes x {config.steps_per_episode} steps in PyBullet -> {path}", flush=True)
+    print(
+        f"recording {episodes} {variant} episodes x {config.steps_per_episode} steps in PyBullet -> {path}", flush=True
+    )
     start = time.perf_counter()
     episodes_pairs = []
     for result in run_job(JobSpec("bench-history", variant, config)):
@@ -155,11 +161,18 @@ def is_engine_novelty(strategy) -> bool:
     return isinstance(strategy, novelty.NoveltyStrategy) and not hasattr(strategy, "timings")
 
 
-def measure_steps(strategy, config: ExperimentConfig, history: History, steps: int, warmup: int,
-                  episode_fit_s: float, split: bool = False) -> dict:
+def measure_steps(
+    strategy,
+    config: ExperimentConfig,
+    history: History,
+    steps: int,
+    warmup: int,
+    episode_fit_s: float,
+    split: bool = False,
+) -> dict:
     """Decision steps in PyBullet from the initial state; ms per step, split as in the module doc.
 
-    The engine's search runs compiled, encoding and KDE included (workers.kernels), so its
+    The engine's search runs compiled, encoding and KDE included (engine.kernels), so its
     encode and density are not measured (NaN) unless ``split``: then the candidates' encoder and
     the KDE are timed wrappers, which the objective cannot compile, and the search runs the same
     steps from Python (the same actions: tests/test_engine.py)."""
@@ -253,8 +266,9 @@ def measure_steps(strategy, config: ExperimentConfig, history: History, steps: i
     }
 
 
-def setup(variant: str, impl: str, history_path: str, episodes: int, kde_window: int, seed: int,
-          kde_refit: str = "step"):
+def setup(
+    variant: str, impl: str, history_path: str, episodes: int, kde_window: int, seed: int, kde_refit: str = "step"
+):
     """A strategy that has just heard the end of episode ``episodes - 1`` of the cached history.
 
     Returns (strategy, config, history, seconds of the episode end, seconds of it in
@@ -279,23 +293,37 @@ def setup(variant: str, impl: str, history_path: str, episodes: int, kde_window:
     return strategy, config, history, time.perf_counter() - start, prepare.seconds if prepare else 0.0
 
 
-def task_row(variant: str, impl: str, history_path: str, episodes: int, seed: int, steps: int, warmup: int,
-             kde_refit: str = "step") -> dict:
+def task_row(
+    variant: str,
+    impl: str,
+    history_path: str,
+    episodes: int,
+    seed: int,
+    steps: int,
+    warmup: int,
+    kde_refit: str = "step",
+) -> dict:
     """One configuration; ``kde_refit`` "call" refits the naive reference's KDE per call,
     "split" measures the engine's split (measure_steps)."""
     split = kde_refit == "split"
-    strategy, config, history, fit_s, prepare_s = setup(variant, impl, history_path, episodes, 20, seed,
-                                                        "step" if split else kde_refit)
+    strategy, config, history, fit_s, prepare_s = setup(
+        variant, impl, history_path, episodes, 20, seed, "step" if split else kde_refit
+    )
     row = measure_steps(strategy, config, history, steps, warmup, fit_s, split=split)
-    row.update(variant=variant, impl=impl if kde_refit == "step" else f"{impl} ({SUFFIX[kde_refit]})",
-               kde_refit=kde_refit, window_points=len(history.window(config.kde_window_episodes)),
-               window_prepare_s=prepare_s,
-               peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    row.update(
+        variant=variant,
+        impl=impl if kde_refit == "step" else f"{impl} ({SUFFIX[kde_refit]})",
+        kde_refit=kde_refit,
+        window_points=len(history.window(config.kde_window_episodes)),
+        window_prepare_s=prepare_s,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    )
     return row
 
 
-def task_window_sweep(variant: str, history_path: str, episodes: int, seed: int, steps: int, warmup: int,
-                      windows: list[int]) -> list[dict]:
+def task_window_sweep(
+    variant: str, history_path: str, episodes: int, seed: int, steps: int, warmup: int, windows: list[int]
+) -> list[dict]:
     rows = []
     for k in windows:
         for impl in IMPLS:
@@ -316,25 +344,34 @@ def task_autoencoder_episodes(history_path: str, seed: int, steps: int, warmup: 
             strategy, config, history, train_s, _ = setup("autoencoder", impl, history_path, e, 20, seed)
             m = config.steps_per_episode
             row = measure_steps(strategy, config, history, steps, warmup, 0.0)
-            rows.append({
-                "episode_index": e, "impl": impl, "pairs_trained": e * m, "train_s": train_s,
-                "decide_ms": row["decide"], "physics_ms": row["physics"],
-                "episode_s": m * (row["decide"] + row["physics"]) / 1e3 + train_s,
-            })
+            rows.append(
+                {
+                    "episode_index": e,
+                    "impl": impl,
+                    "pairs_trained": e * m,
+                    "train_s": train_s,
+                    "decide_ms": row["decide"],
+                    "physics_ms": row["physics"],
+                    "episode_s": m * (row["decide"] + row["physics"]) / 1e3 + train_s,
+                }
+            )
     return rows
 
 
 def task_training_sizes(history_path: str, seed: int, sizes: list[int]) -> list[dict]:
     """The autoencoder's training at each size, from the same initial weights: the naive
     reference's (autograd, Adam.step), the engine's for ``search: cma`` (the same kernels by hand)
-    and for ``search: lean`` (compiled, workers.kernels.train_autoencoder)."""
+    and for ``search: lean`` (compiled, engine.kernels.train_autoencoder)."""
     configure_determinism()
     pairs = np.concatenate(tiled(np.load(history_path), max(sizes) // 200 + 1))
     config = ExperimentConfig(seed=seed)
-    implementations = (("naive_train_s", AutogradAutoencoder, True), ("train_s", AutoencoderEncoder, True),
-                       ("lean_train_s", AutoencoderEncoder, False))
+    implementations = (
+        ("naive_train_s", AutogradAutoencoder, True),
+        ("train_s", AutoencoderEncoder, True),
+        ("lean_train_s", AutoencoderEncoder, False),
+    )
     for _, cls, torch_exact in implementations:  # warm-up: torch's first calls cost about 0.3 s, numba's load 1 s
-        cls(config, seed=seed).train(pairs[:config.ae_batch_size], seed=seed, torch_exact=torch_exact)
+        cls(config, seed=seed).train(pairs[: config.ae_batch_size], seed=seed, torch_exact=torch_exact)
     rows = []
     for n in sizes:
         seconds = {}
@@ -350,8 +387,15 @@ def mean_row(rounds: list[dict]) -> dict:
     the same number of steps), the largest peak RSS, the load averages' range; the rounds
     themselves under "per_round" and their actions, round by round, under "actions"."""
     row = dict(rounds[0])
-    for key in (*PARTS, "fit_in_step", "fit_episode_end_amortised", "queries", "kernels", "episode_end_fit_s",
-                "window_prepare_s"):
+    for key in (
+        *PARTS,
+        "fit_in_step",
+        "fit_episode_end_amortised",
+        "queries",
+        "kernels",
+        "episode_end_fit_s",
+        "window_prepare_s",
+    ):
         row[key] = statistics.fmean(r[key] for r in rounds)
     row["peak_rss_mb"] = max(r["peak_rss_mb"] for r in rounds)
     loads = [x for r in rounds for x in r["load_average"]]
@@ -376,36 +420,67 @@ def in_child(fn, *args, **kwargs):
 
 
 def fmt_row(cells, widths):
-    return "  ".join(str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "  ".join(
+        str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths, strict=False))
+    )
 
 
 def ratio(slow: dict, fast: dict, compare_actions: bool = True) -> dict:
     """slow / fast for two ``mean_row`` rows (module doc: decide, total, equal physics, ceiling),
     the total ratio of each round, and whether their actions were the same in every round."""
-    return {"decide": slow["decide"] / fast["decide"], "total": slow["total"] / fast["total"],
-            "total_per_round": [a["total"] / b["total"] for a, b in zip(slow["per_round"], fast["per_round"])],
-            "equal_physics": slow["total"] / (slow["physics"] + fast["fit"] + fast["decide"]),
-            "ceiling": slow["total"] / (fast["physics"] + fast["fit"]),
-            "identical_actions": slow["actions"] == fast["actions"] if compare_actions else None}
+    return {
+        "decide": slow["decide"] / fast["decide"],
+        "total": slow["total"] / fast["total"],
+        "total_per_round": [
+            a["total"] / b["total"] for a, b in zip(slow["per_round"], fast["per_round"], strict=False)
+        ],
+        "equal_physics": slow["total"] / (slow["physics"] + fast["fit"] + fast["decide"]),
+        "ceiling": slow["total"] / (fast["physics"] + fast["fit"]),
+        "identical_actions": slow["actions"] == fast["actions"] if compare_actions else None,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=ExperimentConfig().steps_per_episode,
-                        help="measured decision steps per configuration (main table; default one episode, M)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=ExperimentConfig().steps_per_episode,
+        help="measured decision steps per configuration (main table; default one episode, M)",
+    )
     parser.add_argument("--sweep-steps", type=int, default=15, help="measured decision steps per point of the sweeps")
     parser.add_argument("--warmup", type=int, default=2, help="unmeasured decision steps first")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--rounds", type=int, default=3,
-                        help="rounds of the main table, one after the other; round r measures the episode of seed "
-                             "seed + r (the histories stay those of seed)")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="rounds of the main table, one after the other; round r measures the episode of seed "
+        "seed + r (the histories stay those of seed)",
+    )
     parser.add_argument("--history-episodes", type=int, default=50, help="episodes recorded for the history (L = 50)")
-    parser.add_argument("--history-from", choices=("own", "baseline"), default="own",
-                        help="whose run fills the windows: each variant's own (default) or the baseline's")
-    parser.add_argument("--training-sizes", type=int, nargs="+", default=[200, 2_000, 4_000, 10_000, 20_000, 40_000],
-                        metavar="PAIRS", help="pair counts of the autoencoder training table")
-    parser.add_argument("--episode-indices", type=int, nargs="+", default=[1, 5, 10, 20, 50, 100, 200],
-                        metavar="E", help="episode indices of the autoencoder's cost-per-episode table")
+    parser.add_argument(
+        "--history-from",
+        choices=("own", "baseline"),
+        default="own",
+        help="whose run fills the windows: each variant's own (default) or the baseline's",
+    )
+    parser.add_argument(
+        "--training-sizes",
+        type=int,
+        nargs="+",
+        default=[200, 2_000, 4_000, 10_000, 20_000, 40_000],
+        metavar="PAIRS",
+        help="pair counts of the autoencoder training table",
+    )
+    parser.add_argument(
+        "--episode-indices",
+        type=int,
+        nargs="+",
+        default=[1, 5, 10, 20, 50, 100, 200],
+        metavar="E",
+        help="episode indices of the autoencoder's cost-per-episode table",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_decision_step.json")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.sweep_steps < 1 or args.rounds < 1 or args.history_episodes < 40:
@@ -415,27 +490,46 @@ def main(argv: list[str] | None = None) -> int:
 
     started = time.perf_counter()
     e, s, w = args.history_episodes, args.seed, args.warmup
-    hp = {v: str(load_history(v if args.history_from == "own" else "baseline", e, s)[1])
-          for v in ("baseline", "pca", "autoencoder")}
+    hp = {
+        v: str(load_history(v if args.history_from == "own" else "baseline", e, s)[1])
+        for v in ("baseline", "pca", "autoencoder")
+    }
 
     # 1. Steady state, thesis windows.
     plan = [("baseline", "engine", "step")] + [(v, i, "step") for v in ("pca", "autoencoder") for i in IMPLS]
-    plan += [(v, "naive", "call") for v in ("pca", "autoencoder")] + [(v, "fast-lean", "split") for v in ("pca", "autoencoder")]
+    plan += [(v, "naive", "call") for v in ("pca", "autoencoder")] + [
+        (v, "fast-lean", "split") for v in ("pca", "autoencoder")
+    ]
     measured: dict[tuple[str, str], list[dict]] = {}
     for round_ in range(args.rounds):
         for variant, impl, refit in plan:
-            print(f"round {round_ + 1}/{args.rounds}: measuring {variant} / {impl}"
-                  f"{f' ({SUFFIX[refit]})' if refit in SUFFIX else ''} ...", flush=True)
-            row = in_child(task_row, variant, "fast-cma" if impl == "engine" else impl, hp[variant], e, s + round_,
-                           args.steps, w, refit)
+            print(
+                f"round {round_ + 1}/{args.rounds}: measuring {variant} / {impl}"
+                f"{f' ({SUFFIX[refit]})' if refit in SUFFIX else ''} ...",
+                flush=True,
+            )
+            row = in_child(
+                task_row,
+                variant,
+                "fast-cma" if impl == "engine" else impl,
+                hp[variant],
+                e,
+                s + round_,
+                args.steps,
+                w,
+                refit,
+            )
             if impl == "engine":
                 row["impl"] = "engine"
             measured.setdefault((variant, row["impl"]), []).append(row)
     rows = [mean_row(r) for r in measured.values()]
     # 2. Window sweep, 3. autoencoder training sizes and cost per episode.
     print("measuring the KDE window sweep ...", flush=True)
-    sweep = [r for v in ("pca", "autoencoder")
-             for r in in_child(task_window_sweep, v, hp[v], e, s, args.sweep_steps, w, [5, 10, 20, 40])]
+    sweep = [
+        r
+        for v in ("pca", "autoencoder")
+        for r in in_child(task_window_sweep, v, hp[v], e, s, args.sweep_steps, w, [5, 10, 20, 40])
+    ]
     print("measuring autoencoder training sizes ...", flush=True)
     training = in_child(task_training_sizes, hp["autoencoder"], s, args.training_sizes)
     print("measuring the autoencoder's cost per episode ...", flush=True)
@@ -448,37 +542,73 @@ def main(argv: list[str] | None = None) -> int:
         for fast in ("fast-cma", "fast-lean"):
             ratios[f"{variant} naive/{fast}"] = ratio(naive, by[(variant, fast)])
         ratios[f"{variant} naive(KDE per call)/fast-lean"] = ratio(
-            by[(variant, "naive (KDE per call)")], by[(variant, "fast-lean")], compare_actions=False)
+            by[(variant, "naive (KDE per call)")], by[(variant, "fast-lean")], compare_actions=False
+        )
         # the uncompiled run of the same search: what compiling it saves (and the same actions)
-        ratios[f"{variant} fast-lean(split)/fast-lean"] = ratio(by[(variant, "fast-lean (split)")], by[(variant, "fast-lean")])
+        ratios[f"{variant} fast-lean(split)/fast-lean"] = ratio(
+            by[(variant, "fast-lean (split)")], by[(variant, "fast-lean")]
+        )
 
     # -- print --
     print()
-    print(f"ms per decision step at steady state (K = 20: {by[('pca', 'naive')]['window_points']} KDE points, "
-          f"L = 50; popsize 16, 50 iterations; {args.steps} measured steps; {os.cpu_count()} cores), the mean of "
-          f"{args.rounds} round(s) (seeds {s}-{s + args.rounds - 1})")
+    print(
+        f"ms per decision step at steady state (K = 20: {by[('pca', 'naive')]['window_points']} KDE points, "
+        f"L = 50; popsize 16, 50 iterations; {args.steps} measured steps; {os.cpu_count()} cores), the mean of "
+        f"{args.rounds} round(s) (seeds {s}-{s + args.rounds - 1})"
+    )
     widths = [12, 22] + [8] * len(PARTS) + [8, 9, 9]
     print(fmt_row(["variant", "implementation", *PARTS, "queries", "kernels", "peak RSS"], widths))
     for r in rows:
-        print(fmt_row([r["variant"], r["impl"], *(f"{r[p]:.2f}" for p in PARTS), f"{r['queries']:.0f}",
-                       f"{r['kernels'] / 1e3:.0f}k", f"{r['peak_rss_mb']:.0f} MB"], widths))
-    print("  fit = in-step fits + episode-end fit / 200 (engine: the PCA fit or the autoencoder's training on the"
-          " history, + window encoding and GaussianKDE preparation; naive: the autoencoder's training only)")
-    print("  density: engine GaussianKDE.near + log_density (prepared window, ordered per search), naive sklearn"
-          " score_samples; kernels: query x point kernels computed per step")
-    print("  engine rows: the search runs compiled with the encoding and the KDE (nan: not separable); the"
-          " '(split)' row runs the same lean search from Python with each part timed (the same actions)")
+        print(
+            fmt_row(
+                [
+                    r["variant"],
+                    r["impl"],
+                    *(f"{r[p]:.2f}" for p in PARTS),
+                    f"{r['queries']:.0f}",
+                    f"{r['kernels'] / 1e3:.0f}k",
+                    f"{r['peak_rss_mb']:.0f} MB",
+                ],
+                widths,
+            )
+        )
+    print(
+        "  fit = in-step fits + episode-end fit / 200 (engine: the PCA fit or the autoencoder's training on the"
+        " history, + window encoding and GaussianKDE preparation; naive: the autoencoder's training only)"
+    )
+    print(
+        "  density: engine GaussianKDE.near + log_density (prepared window, ordered per search), naive sklearn"
+        " score_samples; kernels: query x point kernels computed per step"
+    )
+    print(
+        "  engine rows: the search runs compiled with the encoding and the KDE (nan: not separable); the"
+        " '(split)' row runs the same lean search from Python with each part timed (the same actions)"
+    )
     print()
     print("ratio naive / fast")
     widths = [40, 10, 10, 22, 14, 10, 18]
     print(fmt_row(["", "decide", "total", "total, per round", "equal physics", "ceiling", "identical actions"], widths))
     for k, r in ratios.items():
         ident = "-" if r["identical_actions"] is None else ("yes" if r["identical_actions"] else "NO")
-        print(fmt_row([k, f"{r['decide']:.1f}x", f"{r['total']:.1f}x", " ".join(f"{x:.1f}x" for x in r["total_per_round"]),
-                       f"{r['equal_physics']:.1f}x", f"{r['ceiling']:.1f}x", ident], widths))
-    print("  equal physics: the total ratio had the fast engine's trajectory cost the naive one's physics,"
-          " naive total / (naive physics + fast fit + fast decide): where the actions differ (lean), so do the"
-          " trajectories and their physics")
+        print(
+            fmt_row(
+                [
+                    k,
+                    f"{r['decide']:.1f}x",
+                    f"{r['total']:.1f}x",
+                    " ".join(f"{x:.1f}x" for x in r["total_per_round"]),
+                    f"{r['equal_physics']:.1f}x",
+                    f"{r['ceiling']:.1f}x",
+                    ident,
+                ],
+                widths,
+            )
+        )
+    print(
+        "  equal physics: the total ratio had the fast engine's trajectory cost the naive one's physics,"
+        " naive total / (naive physics + fast fit + fast decide): where the actions differ (lean), so do the"
+        " trajectories and their physics"
+    )
     print("  ceiling: the total ratio at a decision of zero cost, naive total / (fast physics + fast fit)")
     print()
     print(f"ms per decision step vs the KDE window K (decide only; {args.sweep_steps} steps each)")
@@ -487,43 +617,94 @@ def main(argv: list[str] | None = None) -> int:
     for variant in ("pca", "autoencoder"):
         for k in (5, 10, 20, 40):
             d = {r["impl"]: r["decide"] for r in sweep if r["variant"] == variant and r["K"] == k}
-            print(fmt_row([variant, k, k * 200, *(f"{d[i]:.2f}" for i in IMPLS),
-                           *(f"{d['naive'] / d[i]:.1f}x" for i in ("fast-cma", "fast-lean"))], widths))
+            print(
+                fmt_row(
+                    [
+                        variant,
+                        k,
+                        k * 200,
+                        *(f"{d[i]:.2f}" for i in IMPLS),
+                        *(f"{d['naive'] / d[i]:.1f}x" for i in ("fast-cma", "fast-lean")),
+                    ],
+                    widths,
+                )
+            )
     print()
-    print("autoencoder end-of-episode training (20 epochs, batch 256): naive (autograd, Adam.step) / engine, cma"
-          " (torch's kernels by hand) / engine, lean (compiled)")
+    print(
+        "autoencoder end-of-episode training (20 epochs, batch 256): naive (autograd, Adam.step) / engine, cma"
+        " (torch's kernels by hand) / engine, lean (compiled)"
+    )
     for r in training:
-        print(f"  {r['pairs']:>6} pairs: {r['naive_train_s']:.2f} s / {r['train_s']:.2f} s / {r['lean_train_s']:.3f} s"
-              f" ({r['naive_train_s'] / r['train_s']:.1f}x, {r['naive_train_s'] / r['lean_train_s']:.1f}x)")
+        print(
+            f"  {r['pairs']:>6} pairs: {r['naive_train_s']:.2f} s / {r['train_s']:.2f} s / {r['lean_train_s']:.3f} s"
+            f" ({r['naive_train_s'] / r['train_s']:.1f}x, {r['naive_train_s'] / r['lean_train_s']:.1f}x)"
+        )
     print()
-    print("autoencoder: seconds per episode vs episode index e (M = 200 steps with a window of min(e, 20) "
-          "episodes + physics + training on e x 200 pairs; train: naive / lean)")
+    print(
+        "autoencoder: seconds per episode vs episode index e (M = 200 steps with a window of min(e, 20) "
+        "episodes + physics + training on e x 200 pairs; train: naive / lean)"
+    )
     widths = [6, 8, 13, 10, 10, 10]
     print(fmt_row(["e", "pairs", "train", *IMPLS], widths))
     for e_ in sorted({r["episode_index"] for r in per_episode}):
         d = {r["impl"]: r for r in per_episode if r["episode_index"] == e_}
-        print(fmt_row([e_, d["naive"]["pairs_trained"], f"{d['naive']['train_s']:.2f} / {d['fast-lean']['train_s']:.2f}",
-                       *(f"{d[i]['episode_s']:.2f}" for i in IMPLS)], widths))
+        print(
+            fmt_row(
+                [
+                    e_,
+                    d["naive"]["pairs_trained"],
+                    f"{d['naive']['train_s']:.2f} / {d['fast-lean']['train_s']:.2f}",
+                    *(f"{d[i]['episode_s']:.2f}" for i in IMPLS),
+                ],
+                widths,
+            )
+        )
     elapsed = time.perf_counter() - started
     loads = [x for r in rows for x in r["load_average"]]
-    print(f"\n(benchmark took {elapsed:.0f} s; 1-min load average during the main table "
-          f"{min(loads):.2f}-{max(loads):.2f} on {os.cpu_count()} cores)")
+    print(
+        f"\n(benchmark took {elapsed:.0f} s; 1-min load average during the main table "
+        f"{min(loads):.2f}-{max(loads):.2f} on {os.cpu_count()} cores)"
+    )
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for r in rows:
         r.pop("actions")
         for one in r["per_round"]:
             one.pop("actions")
-    args.out.write_text(json.dumps(without_nan({
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
-        "settings": {"steps": args.steps, "sweep_steps": args.sweep_steps, "warmup": args.warmup, "seed": args.seed,
-                     "rounds": args.rounds, "history_from": args.history_from, "histories": hp,
-                     "history_episodes": args.history_episodes,
-                     "training_sizes": args.training_sizes, "episode_indices": args.episode_indices},
-        "steady_state_ms_per_step": rows, "ratios": ratios, "window_sweep": sweep,
-        "autoencoder_training": training, "autoencoder_per_episode": per_episode, "elapsed_s": elapsed,
-    }), indent=1, allow_nan=False))
+    args.out.write_text(
+        json.dumps(
+            without_nan(
+                {
+                    "command": " ".join([Path(sys.executable).name, *sys.argv]),
+                    "machine": {
+                        "cpus": os.cpu_count(),
+                        "platform": platform.platform(),
+                        "python": platform.python_version(),
+                    },
+                    "settings": {
+                        "steps": args.steps,
+                        "sweep_steps": args.sweep_steps,
+                        "warmup": args.warmup,
+                        "seed": args.seed,
+                        "rounds": args.rounds,
+                        "history_from": args.history_from,
+                        "histories": hp,
+                        "history_episodes": args.history_episodes,
+                        "training_sizes": args.training_sizes,
+                        "episode_indices": args.episode_indices,
+                    },
+                    "steady_state_ms_per_step": rows,
+                    "ratios": ratios,
+                    "window_sweep": sweep,
+                    "autoencoder_training": training,
+                    "autoencoder_per_episode": per_episode,
+                    "elapsed_s": elapsed,
+                }
+            ),
+            indent=1,
+            allow_nan=False,
+        )
+    )
     print(f"wrote {args.out}")
     return 0
 

@@ -39,9 +39,9 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # the local Ray instance on 127.0.0.1 only
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
-from workers.config import ExperimentConfig  # noqa: E402
+from engine.config import ExperimentConfig  # noqa: E402
+from engine.runner import JobSpec, run_job  # noqa: E402
 from workers.executors import Episode, Executor, Failed, Finished, LocalPoolExecutor  # noqa: E402
-from workers.runner import JobSpec, run_job  # noqa: E402
 
 
 def tree_rss_mib() -> float:
@@ -56,8 +56,12 @@ def tree_rss_mib() -> float:
 
 
 def specs(n: int, offset: int) -> list[JobSpec]:
-    return [JobSpec(f"bench-{offset + i}", "baseline", ExperimentConfig(episodes=1, steps_per_episode=2, seed=offset + i + 1))
-            for i in range(n)]
+    return [
+        JobSpec(
+            f"bench-{offset + i}", "baseline", ExperimentConfig(episodes=1, steps_per_episode=2, seed=offset + i + 1)
+        )
+        for i in range(n)
+    ]
 
 
 def run_round(executor: Executor, jobs: list[JobSpec], capacity: int) -> dict:
@@ -102,11 +106,17 @@ def run_round(executor: Executor, jobs: list[JobSpec], capacity: int) -> dict:
     wall = time.perf_counter() - start
     if errors:
         raise RuntimeError(f"{len(errors)} jobs failed: {errors[0]}")
-    overheads = [lat - c for lat, c in zip(latencies, computes)]
-    return {"jobs": len(jobs), "wall_s": wall, "jobs_per_s": len(jobs) / wall,
-            "latency_median_ms": 1e3 * statistics.median(latencies), "latency_max_ms": 1e3 * max(latencies),
-            "compute_median_ms": 1e3 * statistics.median(computes),
-            "overhead_median_ms": 1e3 * statistics.median(overheads), "overhead_max_ms": 1e3 * max(overheads)}
+    overheads = [lat - c for lat, c in zip(latencies, computes, strict=False)]
+    return {
+        "jobs": len(jobs),
+        "wall_s": wall,
+        "jobs_per_s": len(jobs) / wall,
+        "latency_median_ms": 1e3 * statistics.median(latencies),
+        "latency_max_ms": 1e3 * max(latencies),
+        "compute_median_ms": 1e3 * statistics.median(computes),
+        "overhead_median_ms": 1e3 * statistics.median(overheads),
+        "overhead_max_ms": 1e3 * max(overheads),
+    }
 
 
 def bench_executor(name: str, make, n: int, capacity: int) -> dict:
@@ -121,9 +131,16 @@ def bench_executor(name: str, make, n: int, capacity: int) -> dict:
     rss_after = tree_rss_mib()
     t0 = time.perf_counter()
     executor.shutdown()
-    return {"executor": name, "startup_s": startup, "shutdown_s": time.perf_counter() - t0,
-            "rss_before_mib": rss_before, "rss_started_mib": rss_started, "rss_after_mib": rss_after,
-            "cold": cold, "warm": warm}
+    return {
+        "executor": name,
+        "startup_s": startup,
+        "shutdown_s": time.perf_counter() - t0,
+        "rss_before_mib": rss_before,
+        "rss_started_mib": rss_started,
+        "rss_after_mib": rss_after,
+        "cold": cold,
+        "warm": warm,
+    }
 
 
 def bench_in_process(n: int) -> dict:
@@ -134,9 +151,14 @@ def bench_in_process(n: int) -> dict:
         latencies.append(time.perf_counter() - t0)
         computes.append(sum(r.timings["total"] for r in results))
     wall = sum(latencies)
-    return {"jobs": n, "wall_s": wall, "jobs_per_s": n / wall, "latency_median_ms": 1e3 * statistics.median(latencies),
-            "compute_median_ms": 1e3 * statistics.median(computes),
-            "overhead_median_ms": 1e3 * statistics.median(l - c for l, c in zip(latencies, computes))}
+    return {
+        "jobs": n,
+        "wall_s": wall,
+        "jobs_per_s": n / wall,
+        "latency_median_ms": 1e3 * statistics.median(latencies),
+        "compute_median_ms": 1e3 * statistics.median(computes),
+        "overhead_median_ms": 1e3 * statistics.median(lat - c for lat, c in zip(latencies, computes, strict=False)),
+    }
 
 
 def main() -> None:
@@ -150,30 +172,43 @@ def main() -> None:
     results["local"] = bench_executor("local pool", lambda: LocalPoolExecutor(args.capacity), args.jobs, args.capacity)
 
     from workers.ray_executor import RayExecutor  # imports ray only now
-    results["ray"] = bench_executor("ray (local instance)", lambda: RayExecutor(None, args.capacity), args.jobs, args.capacity)
+
+    results["ray"] = bench_executor(
+        "ray (local instance)", lambda: RayExecutor(None, args.capacity), args.jobs, args.capacity
+    )
 
     ip = results["in_process"]
-    print(f"{args.jobs} jobs per round, baseline 1 episode x 2 steps, capacity {args.capacity}, "
-          f"{psutil.cpu_count()} CPUs; Executors driven directly (no HTTP, no DuckDB)\n")
-    print(f"in-process run_job, sequential: {ip['jobs_per_s']:.1f} jobs/s, median job {ip['latency_median_ms']:.1f} ms "
-          f"(compute {ip['compute_median_ms']:.1f} ms, setup {ip['overhead_median_ms']:.1f} ms)\n")
-    header = (f"{'executor':22} {'round':5} {'jobs/s':>7} {'wall s':>7} {'lat med ms':>10} {'lat max ms':>10} "
-              f"{'compute ms':>10} {'ovh med ms':>10} {'ovh max ms':>10}")
+    print(
+        f"{args.jobs} jobs per round, baseline 1 episode x 2 steps, capacity {args.capacity}, "
+        f"{psutil.cpu_count()} CPUs; Executors driven directly (no HTTP, no DuckDB)\n"
+    )
+    print(
+        f"in-process run_job, sequential: {ip['jobs_per_s']:.1f} jobs/s, median job {ip['latency_median_ms']:.1f} ms "
+        f"(compute {ip['compute_median_ms']:.1f} ms, setup {ip['overhead_median_ms']:.1f} ms)\n"
+    )
+    header = (
+        f"{'executor':22} {'round':5} {'jobs/s':>7} {'wall s':>7} {'lat med ms':>10} {'lat max ms':>10} "
+        f"{'compute ms':>10} {'ovh med ms':>10} {'ovh max ms':>10}"
+    )
     print(header)
     print("-" * len(header))
     for key in ("local", "ray"):
         r = results[key]
         for rnd in ("cold", "warm"):
             x = r[rnd]
-            print(f"{r['executor']:22} {rnd:5} {x['jobs_per_s']:7.1f} {x['wall_s']:7.2f} {x['latency_median_ms']:10.1f} "
-                  f"{x['latency_max_ms']:10.1f} {x['compute_median_ms']:10.1f} {x['overhead_median_ms']:10.1f} "
-                  f"{x['overhead_max_ms']:10.1f}")
+            print(
+                f"{r['executor']:22} {rnd:5} {x['jobs_per_s']:7.1f} {x['wall_s']:7.2f} {x['latency_median_ms']:10.1f} "
+                f"{x['latency_max_ms']:10.1f} {x['compute_median_ms']:10.1f} {x['overhead_median_ms']:10.1f} "
+                f"{x['overhead_max_ms']:10.1f}"
+            )
     print()
     for key in ("local", "ray"):
         r = results[key]
-        print(f"{r['executor']:22} start-up {r['startup_s']:5.2f} s, shutdown {r['shutdown_s']:5.2f} s; RSS of this "
-              f"process tree: {r['rss_before_mib']:.0f} MiB before, {r['rss_started_mib']:.0f} MiB started, "
-              f"{r['rss_after_mib']:.0f} MiB after the runs")
+        print(
+            f"{r['executor']:22} start-up {r['startup_s']:5.2f} s, shutdown {r['shutdown_s']:5.2f} s; RSS of this "
+            f"process tree: {r['rss_before_mib']:.0f} MiB before, {r['rss_started_mib']:.0f} MiB started, "
+            f"{r['rss_after_mib']:.0f} MiB after the runs"
+        )
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2))
 

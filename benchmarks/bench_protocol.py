@@ -84,11 +84,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, help="override the preset's episodes (a smoke run)")
     parser.add_argument("--steps", type=int, help="override the preset's steps_per_episode (a smoke run)")
     parser.add_argument("--poll", type=float, default=10.0, help="seconds between progress lines (default 10)")
-    parser.add_argument("--data-dir", type=Path, help="keep the DuckDB file here (default: a temporary directory, removed)")
+    parser.add_argument(
+        "--data-dir", type=Path, help="keep the DuckDB file here (default: a temporary directory, removed)"
+    )
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_protocol.json")
     args = parser.parse_args(argv)
-    if args.workers < 1 or args.poll <= 0 or (args.episodes is not None and args.episodes < 1) \
-            or (args.steps is not None and args.steps < 1):
+    if (
+        args.workers < 1
+        or args.poll <= 0
+        or (args.episodes is not None and args.episodes < 1)
+        or (args.steps is not None and args.steps < 1)
+    ):
         parser.error("--workers, --episodes and --steps must be >= 1, --poll > 0")
 
     body = json.loads(json.dumps(PRESETS[args.preset]))
@@ -104,17 +110,36 @@ def main(argv: list[str] | None = None) -> int:
     port = free_port()
     log = data_dir / "serve.log"
     with open(log, "ab") as log_file:
-        proc = subprocess.Popen([SANEX, "serve", "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir),
-                                 "--workers", str(args.workers)], stdout=log_file, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [
+                SANEX,
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--data-dir",
+                str(data_dir),
+                "--workers",
+                str(args.workers),
+            ],
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+        )
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60.0) as client:
             wait_until_up(client, proc, log)
-            print(f"sanex serve --workers {args.workers} up on port {port}; submitting {args.preset} "
-                  f"({len(body['variants'])} variants x {len(body['seeds'])} seeds, config {body['config']})", flush=True)
+            print(
+                f"sanex serve --workers {args.workers} up on port {port}; submitting {args.preset} "
+                f"({len(body['variants'])} variants x {len(body['seeds'])} seeds, config {body['config']})",
+                flush=True,
+            )
             health = client.get("/health").json()
-            cpu_at_submit = {"service": cpu_seconds(proc.pid),
-                             **{w["pid"]: cpu_seconds(w["pid"]) for w in health["workers"] if w["pid"]}}
-            started_at = dt.datetime.now(dt.timezone.utc)
+            cpu_at_submit = {
+                "service": cpu_seconds(proc.pid),
+                **{w["pid"]: cpu_seconds(w["pid"]) for w in health["workers"] if w["pid"]},
+            }
+            started_at = dt.datetime.now(dt.UTC)
             start = time.monotonic()
             response = client.post("/experiments", json=body)
             response.raise_for_status()
@@ -123,8 +148,12 @@ def main(argv: list[str] | None = None) -> int:
                 experiment = client.get(f"/experiments/{experiment['id']}").json()
                 elapsed = time.monotonic() - start
                 running = sum(r["status"] == "running" for r in experiment["runs"])
-                print(f"  {elapsed / 60:6.1f} min  {experiment['episodes_done']:>5}/{experiment['episodes_total']} episodes"
-                      f"  {running} running  status {experiment['status']}", flush=True)
+                print(
+                    f"  {elapsed / 60:6.1f} min"
+                    f"  {experiment['episodes_done']:>5}/{experiment['episodes_total']} episodes"
+                    f"  {running} running  status {experiment['status']}",
+                    flush=True,
+                )
                 if experiment["status"] not in ACTIVE:
                     break
                 time.sleep(args.poll)
@@ -153,29 +182,67 @@ def main(argv: list[str] | None = None) -> int:
         by_variant.setdefault(r["variant"], []).append(r["duration_s"])
 
     print()
-    print(f"{args.preset} preset, search={args.search}, {args.workers} workers on {os.cpu_count()} cores: "
-          f"status {experiment['status']}, wall time {wall_s / 60:.1f} min ({wall_s:.0f} s), "
-          f"{experiment['episodes_done']} episodes")
+    print(
+        f"{args.preset} preset, search={args.search}, {args.workers} workers on {os.cpu_count()} cores: "
+        f"status {experiment['status']}, wall time {wall_s / 60:.1f} min ({wall_s:.0f} s), "
+        f"{experiment['episodes_done']} episodes"
+    )
     for variant, durations in by_variant.items():
-        print(f"  {variant:<12} {len(durations)} runs, {min(durations) / 60:.1f}-{max(durations) / 60:.1f} min each "
-              f"(sum {sum(durations) / 60:.1f} min)")
+        print(
+            f"  {variant:<12} {len(durations)} runs, {min(durations) / 60:.1f}-{max(durations) / 60:.1f} min each "
+            f"(sum {sum(durations) / 60:.1f} min)"
+        )
     for worker, rss in sorted(workers.items()):
         print(f"  worker {worker}: peak RSS {rss:.0f} MiB")
     print(f"  service process: peak RSS {service_rss_peak:.0f} MiB")
-    print("  CPU time from submission to the end: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in cpu.items())
-          + f" (of {args.workers} x {wall_s / 60:.1f} min of wall time on the workers)")
+    print(
+        "  CPU time from submission to the end: "
+        + ", ".join(f"{k} {v / 60:.1f} min" for k, v in cpu.items())
+        + f" (of {args.workers} x {wall_s / 60:.1f} min of wall time on the workers)"
+    )
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "date": started_at.isoformat(),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
-        "preset": args.preset, "body": body, "workers": args.workers, "status": experiment["status"],
-        "wall_s": wall_s, "episodes_done": experiment["episodes_done"],
-        "runs": [{k: r[k] for k in ("id", "variant", "seed", "status", "worker", "started_at", "finished_at",
-                                    "duration_s", "peak_rss_mb", "timings")} for r in runs],
-        "worker_peak_rss_mb": workers, "service_peak_rss_mb": service_rss_peak, "cpu_s": cpu,
-    }, indent=1))
+    args.out.write_text(
+        json.dumps(
+            {
+                "command": " ".join([Path(sys.executable).name, *sys.argv]),
+                "date": started_at.isoformat(),
+                "machine": {
+                    "cpus": os.cpu_count(),
+                    "platform": platform.platform(),
+                    "python": platform.python_version(),
+                },
+                "preset": args.preset,
+                "body": body,
+                "workers": args.workers,
+                "status": experiment["status"],
+                "wall_s": wall_s,
+                "episodes_done": experiment["episodes_done"],
+                "runs": [
+                    {
+                        k: r[k]
+                        for k in (
+                            "id",
+                            "variant",
+                            "seed",
+                            "status",
+                            "worker",
+                            "started_at",
+                            "finished_at",
+                            "duration_s",
+                            "peak_rss_mb",
+                            "timings",
+                        )
+                    }
+                    for r in runs
+                ],
+                "worker_peak_rss_mb": workers,
+                "service_peak_rss_mb": service_rss_peak,
+                "cpu_s": cpu,
+            },
+            indent=1,
+        )
+    )
     print(f"wrote {args.out}")
     return 0 if experiment["status"] == "succeeded" else 1
 

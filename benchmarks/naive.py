@@ -15,16 +15,16 @@ Thesis lines cited as ``thesis.txt:N`` (../shared/seed/thesis.txt):
   feasible candidates with one ``score_samples`` call. The best candidate of all iterations
   is chosen (thesis.txt:418, 253).
 - Variant I's autoencoder (A.4, thesis.txt:700-716) in torch, trained at every episode end on
-  all pairs (Algorithm 3, line 12, thesis.txt:433): ``workers.encoders.AutoencoderEncoder`` with
+  all pairs (Algorithm 3, line 12, thesis.txt:433): ``engine.encoders.AutoencoderEncoder`` with
   each minibatch stepped by torch's autograd and ``optimizer.step()`` (``AutogradAutoencoder``),
   where the engine runs the same kernels by hand: the weights are the engine's, bit for bit.
 
-The naive strategies subclass the engine's (``workers.strategies.novelty``) and replace only
+The naive strategies subclass the engine's (``engine.strategies.novelty``) and replace only
 what the naive tools do slowly: the per-step refits and sklearn's KDE. Everything else -- the
 random stream (one ``rng.integers(1, 2**31 - 1)`` seed per search, the autoencoder's init seed
 at construction and a training seed per episode end, the baseline's draws while no encoder
-can be fitted), Eq. A.1's penalty, the environment (``workers.env.KukaEnv``) and the pair
-semantics of ``workers/runner.py`` -- is the engine's. Hence, for one config and seed, the
+can be fitted), Eq. A.1's penalty, the environment (``engine.env.KukaEnv``) and the pair
+semantics of ``engine/runner.py`` -- is the engine's. Hence, for one config and seed, the
 naive reference and the engine with ``search="cma"`` choose the same actions
 (tests/test_equivalence.py).
 
@@ -48,14 +48,14 @@ import torch
 from sklearn.neighbors import KernelDensity
 from torch import nn
 
-from workers.config import N_JOINTS, ExperimentConfig
-from workers.encoders import AutoencoderEncoder
-from workers.env import KukaEnv
-from workers.runner import configure_determinism
-from workers.search import Objective
-from workers.strategies import Choice, History, Strategy
-from workers.strategies.baseline import Baseline
-from workers.strategies.novelty import AutoencoderNovelty, NoveltyStrategy, PCANovelty, constraint_penalty
+from engine.config import N_JOINTS, ExperimentConfig
+from engine.encoders import AutoencoderEncoder
+from engine.env import KukaEnv
+from engine.runner import configure_determinism
+from engine.search import Objective
+from engine.strategies import Choice, History, Strategy
+from engine.strategies.baseline import Baseline
+from engine.strategies.novelty import AutoencoderNovelty, NoveltyStrategy, PCANovelty, constraint_penalty
 
 KdeRefit = Literal["step", "call"]
 
@@ -168,8 +168,9 @@ class NaiveAutoencoderNovelty(NaiveNovelty, AutoencoderNovelty):
     encoder_class = AutogradAutoencoder
 
 
-def make_naive_strategy(variant: str, config: ExperimentConfig, rng: np.random.Generator,
-                        kde_refit: KdeRefit = "step") -> Strategy:
+def make_naive_strategy(
+    variant: str, config: ExperimentConfig, rng: np.random.Generator, kde_refit: KdeRefit = "step"
+) -> Strategy:
     if variant == "baseline":
         return Baseline(config, rng)  # nothing to be naive about
     classes = {"pca": NaivePCANovelty, "autoencoder": NaiveAutoencoderNovelty}
@@ -180,7 +181,7 @@ def make_naive_strategy(variant: str, config: ExperimentConfig, rng: np.random.G
 
 @dataclass
 class Episode:
-    """One episode's pairs as ``workers/runner.py`` records them, and the choices' details."""
+    """One episode's pairs as ``engine/runner.py`` records them, and the choices' details."""
 
     episode: int
     states: np.ndarray  # (M, 14): s_m, before the action
@@ -192,9 +193,10 @@ class Episode:
     fit_seconds: float = 0.0  # the strategy's end_episode
 
 
-def run_strategy(strategy: Strategy, config: ExperimentConfig, history: History | None = None,
-                 env: KukaEnv | None = None) -> Iterator[Episode]:
-    """Episodes of ``strategy`` in the order of ``workers.runner._run_episode``: reset, then per
+def run_strategy(
+    strategy: Strategy, config: ExperimentConfig, history: History | None = None, env: KukaEnv | None = None
+) -> Iterator[Episode]:
+    """Episodes of ``strategy`` in the order of ``engine.runner._run_episode``: reset, then per
     decision step choose, record (s_m, a_m, ee(s_m)), step; at the end append the episode's
     pairs to the history and call ``end_episode``."""
     configure_determinism()
@@ -210,7 +212,11 @@ def run_strategy(strategy: Strategy, config: ExperimentConfig, history: History 
                 t0 = time.perf_counter()
                 choice = strategy.choose_action(state, history)
                 t1 = time.perf_counter()
-                record.states[step], record.actions[step], record.ee[step] = state, choice.action, env.end_effector_position()
+                record.states[step], record.actions[step], record.ee[step] = (
+                    state,
+                    choice.action,
+                    env.end_effector_position(),
+                )
                 record.choices.append(choice)
                 state = env.step(choice.action).next_state
                 record.decide_seconds += t1 - t0
@@ -226,7 +232,7 @@ def run_strategy(strategy: Strategy, config: ExperimentConfig, history: History 
 
 
 def run_naive(variant: str, config: ExperimentConfig, kde_refit: KdeRefit = "step") -> Iterator[Episode]:
-    """A whole naive run: one generator from the seed, as ``workers.runner.run_job``."""
+    """A whole naive run: one generator from the seed, as ``engine.runner.run_job``."""
     configure_determinism()
     rng = np.random.default_rng(config.seed)
     return run_strategy(make_naive_strategy(variant, config, rng, kde_refit), config)

@@ -50,8 +50,12 @@ def create_app(settings: Settings) -> FastAPI:
             live.close()
             catalog.close()
 
-    app = FastAPI(title="sanex", version="0.1.0", lifespan=lifespan,
-                  description="State-action novelty exploration of a simulated KUKA iiwa: experiments, runs, pairs.")
+    app = FastAPI(
+        title="sanex",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="State-action novelty exploration of a simulated KUKA iiwa: experiments, runs, pairs.",
+    )
     for module in (health, experiments, runs, evaluation, recordings, workers):
         app.include_router(module.router)
     app.add_exception_handler(StarletteHTTPException, _http_error)
@@ -78,8 +82,14 @@ async def _http_error(request: Request, exc: StarletteHTTPException) -> Response
     """As FastAPI's own handler, but a 405's ``Allow`` lists every method of the path, not
     only those of the first route that matched it."""
     if exc.status_code == 400:  # FastAPI's "error parsing the body": still invalid input, naming the body
-        return JSONResponse(status_code=422, content={"detail": [
-            {"loc": ["body"], "msg": f"the body could not be parsed: {exc.detail}", "type": "body_unparsable"}]})
+        return JSONResponse(
+            status_code=422,
+            content={
+                "detail": [
+                    {"loc": ["body"], "msg": f"the body could not be parsed: {exc.detail}", "type": "body_unparsable"}
+                ]
+            },
+        )
     response = await http_exception_handler(request, exc)
     if exc.status_code == 405:
         methods = set()

@@ -60,17 +60,21 @@ def load_config_file(path: str | None) -> dict:
 def cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from engine.config import ExperimentConfig
+    from engine.provenance import code_version, package_versions
+    from engine.runner import JobSpec, run_job
+    from engine.strategies import STRATEGIES
     from storage.catalog import Catalog, new_id
-    from workers.config import ExperimentConfig
-    from workers.provenance import code_version, package_versions
-    from workers.runner import JobSpec, run_job
-    from workers.strategies import STRATEGIES
 
     if args.variant not in STRATEGIES:
         _fail(f"variant: unknown variant {args.variant!r}; known: {', '.join(STRATEGIES)}")
     overrides = load_config_file(args.config)
-    for field, value in (("episodes", args.episodes), ("steps_per_episode", args.steps), ("seed", args.seed),
-                         ("search", args.search)):
+    for field, value in (
+        ("episodes", args.episodes),
+        ("steps_per_episode", args.steps),
+        ("seed", args.seed),
+        ("search", args.search),
+    ):
         if value is not None:
             overrides[field] = value
     try:
@@ -79,13 +83,30 @@ def cmd_run(args: argparse.Namespace) -> int:
         _fail(_validation_message(exc))
     catalog = Catalog(args.db)
     run_id = new_id("run")
-    catalog.create_run(run_id, args.variant, config.seed, config.model_dump(mode="json"), config.config_hash(),
-                       config.episodes, code_version=code_version(), package_versions=package_versions())
-    with tqdm(total=config.episodes, desc=f"{args.variant} seed {config.seed}", unit="episode",
-              disable=args.quiet) as bar:
+    catalog.create_run(
+        run_id,
+        args.variant,
+        config.seed,
+        config.model_dump(mode="json"),
+        config.config_hash(),
+        config.episodes,
+        code_version=code_version(),
+        package_versions=package_versions(),
+    )
+    with tqdm(
+        total=config.episodes, desc=f"{args.variant} seed {config.seed}", unit="episode", disable=args.quiet
+    ) as bar:
         for result in run_job(JobSpec(run_id, args.variant, config)):
-            catalog.store_episode(run_id, 1, result.episode, result.pairs, result.control_steps, result.checkpoint,
-                                  result.timings, result.train_losses)
+            catalog.store_episode(
+                run_id,
+                1,
+                result.episode,
+                result.pairs,
+                result.control_steps,
+                result.checkpoint,
+                result.timings,
+                result.train_losses,
+            )
             bar.update(1)
     catalog.finish_attempt(run_id, 1, "succeeded")
     print(f"run {run_id}: {catalog.count_pairs(run_id)} pairs in {args.db}")
@@ -101,17 +122,29 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from service.app import create_app
     from service.settings import Settings
 
-    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir),
-                                   ("workers", args.workers), ("executor", args.executor),
-                                   ("ray_address", args.ray_address),
-                                   ("duckdb_memory_limit", args.duckdb_memory_limit)) if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("host", args.host),
+            ("port", args.port),
+            ("data_dir", args.data_dir),
+            ("workers", args.workers),
+            ("executor", args.executor),
+            ("ray_address", args.ray_address),
+            ("duckdb_memory_limit", args.duckdb_memory_limit),
+        )
+        if v is not None
+    }
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
         _fail(_validation_message(exc))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    print(f"sanex: serving on http://{settings.host}:{settings.port} (docs at /docs), "
-          f"{settings.workers} {settings.executor} workers, catalog {settings.database}", flush=True)
+    print(
+        f"sanex: serving on http://{settings.host}:{settings.port} (docs at /docs), "
+        f"{settings.workers} {settings.executor} workers, catalog {settings.database}",
+        flush=True,
+    )
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
     return 0
 
@@ -120,8 +153,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     import logging
     import signal
 
+    from engine.runner import configure_determinism
     from workers.remote import RemoteWorker
-    from workers.runner import configure_determinism
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     configure_determinism()
@@ -154,8 +187,11 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
     def submit_and_follow(client):
         experiment, created = submit(client, body)
-        print(f"experiment {experiment['id']} ({'submitted' if created else 'already submitted'}): "
-              f"{len(experiment['runs'])} runs", flush=True)
+        print(
+            f"experiment {experiment['id']} ({'submitted' if created else 'already submitted'}): "
+            f"{len(experiment['runs'])} runs",
+            flush=True,
+        )
         return None if args.no_wait else follow(client, experiment["id"], show_progress=not args.quiet)
 
     experiment = with_service(args.url, 30.0, submit_and_follow)
@@ -165,9 +201,12 @@ def cmd_submit(args: argparse.Namespace) -> int:
     for run in experiment["runs"]:
         if run["error"]:
             print(f"  {run['variant']} seed {run['seed']}: {run['error'].strip().splitlines()[-1]}")
-    print(f"  status: {args.url}/experiments/{experiment['id']}\n"
-          f"  pairs:  {args.url}/runs/<run id>/pairs?format=csv   (run ids: {args.url}/runs?experiment_id={experiment['id']})\n"
-          f"  docs:   {args.url}/docs")
+    print(
+        f"  status: {args.url}/experiments/{experiment['id']}\n"
+        f"  pairs:  {args.url}/runs/<run id>/pairs?format=csv"
+        f"   (run ids: {args.url}/runs?experiment_id={experiment['id']})\n"
+        f"  docs:   {args.url}/docs"
+    )
     return 0 if experiment["status"] == "succeeded" else 1
 
 
@@ -177,8 +216,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     params = {"format": args.format}
     if args.checkpoints:
         params["checkpoints"] = args.checkpoints
-    print(with_service(args.url, None, lambda client: request(
-        client, "GET", f"/experiments/{args.experiment_id}/report", params=params).text))
+    print(
+        with_service(
+            args.url,
+            None,
+            lambda client: request(client, "GET", f"/experiments/{args.experiment_id}/report", params=params).text,
+        )
+    )
     return 0
 
 
@@ -195,21 +239,32 @@ def cmd_record(args: argparse.Namespace) -> int:
         catalog = Catalog(args.db, read_only=True)
         run = catalog.get_run(args.run_id)
         if run is None or run.episodes_done == 0:
-            _fail(f"run_id: {args.run_id} is not in {args.db}" if run is None else f"run_id: {args.run_id} has no episode yet")
+            _fail(
+                f"run_id: {args.run_id} is not in {args.db}"
+                if run is None
+                else f"run_id: {args.run_id} has no episode yet"
+            )
         body = run_rrd(catalog, run, args.control_stride)
     else:
         from service.client import request
 
-        body = with_service(args.url, None, lambda client: request(
-            client, "GET", f"/runs/{args.run_id}/recording.rrd", params={"control_stride": args.control_stride}).content)
+        body = with_service(
+            args.url,
+            None,
+            lambda client: (
+                request(
+                    client, "GET", f"/runs/{args.run_id}/recording.rrd", params={"control_stride": args.control_stride}
+                ).content
+            ),
+        )
     out.write_bytes(body)
     print(f"wrote {out} ({len(body) / 1e6:.1f} MB): open it with `rerun {out}`")
     return 0
 
 
 def search_choices() -> tuple[str, ...]:
-    """The config's ``search`` values (workers.config), for --search."""
-    from workers.config import ExperimentConfig
+    """The config's ``search`` values (engine.config), for --search."""
+    from engine.config import ExperimentConfig
 
     return get_args(ExperimentConfig.model_fields["search"].annotation)
 
@@ -236,7 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--workers", type=int, help="embedded worker processes (default: one per core)")
     serve.add_argument("--executor", help="local (default) or ray")
     serve.add_argument("--ray-address", help="the Ray cluster to run jobs on, with --executor ray")
-    serve.add_argument("--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 1GiB (default: 80 %% of the RAM)")
+    serve.add_argument(
+        "--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 1GiB (default: 80 %% of the RAM)"
+    )
     serve.set_defaults(func=cmd_serve)
 
     worker = sub.add_parser("worker", help="a standalone worker taking jobs from a running service over HTTP")
@@ -246,11 +303,15 @@ def build_parser() -> argparse.ArgumentParser:
     worker.set_defaults(func=cmd_worker)
 
     submit = sub.add_parser("submit", help="submit an experiment to a running service and follow its progress")
-    submit.add_argument("--preset", choices=["thesis", "quick", "demo"], help="a whole protocol (see service/client.py)")
+    submit.add_argument(
+        "--preset", choices=["thesis", "quick", "demo"], help="a whole protocol (see service/client.py)"
+    )
     submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed")
     submit.add_argument("--seeds", help="comma-separated integers")
     submit.add_argument("--config", help="a JSON file of config overrides")
-    submit.add_argument("--search", choices=search_choices(), help="the action search: pycma (default) or the lean CMA-ES")
+    submit.add_argument(
+        "--search", choices=search_choices(), help="the action search: pycma (default) or the lean CMA-ES"
+    )
     submit.add_argument("--name", help="the experiment's name")
     submit.add_argument("--force", action="store_true", help="a new experiment even if the same one exists")
     submit.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")
@@ -260,7 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     report = sub.add_parser("report", help="print an experiment's report (Markdown) from a running service")
     report.add_argument("experiment_id")
-    report.add_argument("--checkpoints", help="comma-separated episode counts (default: quarters of the stored episodes)")
+    report.add_argument(
+        "--checkpoints", help="comma-separated episode counts (default: quarters of the stored episodes)"
+    )
     report.add_argument("--format", choices=["markdown", "json", "html"], default="markdown")
     report.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")
     report.set_defaults(func=cmd_report)

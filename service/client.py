@@ -10,13 +10,23 @@ import httpx
 # Presets of `sanex submit --preset`: the thesis' protocol, and small ones that finish here.
 PRESETS: dict[str, dict[str, Any]] = {
     "thesis": {  # Chapter 5 and A.8: 3 variants x 5 seeds x 200 episodes x 200 decision steps
-        "name": "thesis", "variants": ["baseline", "pca", "autoencoder"], "seeds": [0, 1, 2, 3, 4], "config": {}},
+        "name": "thesis",
+        "variants": ["baseline", "pca", "autoencoder"],
+        "seeds": [0, 1, 2, 3, 4],
+        "config": {},
+    },
     "quick": {  # all five strategies, 2 seeds; a few minutes on 2 cores
-        "name": "quick", "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"], "seeds": [0, 1],
-        "config": {"episodes": 20, "steps_per_episode": 50}},
+        "name": "quick",
+        "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
+        "seeds": [0, 1],
+        "config": {"episodes": 20, "steps_per_episode": 50},
+    },
     "demo": {  # the README's first command: well under a minute
-        "name": "demo", "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"], "seeds": [0],
-        "config": {"episodes": 5, "steps_per_episode": 30}},
+        "name": "demo",
+        "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
+        "seeds": [0],
+        "config": {"episodes": 5, "steps_per_episode": 30},
+    },
 }
 POLL_SECONDS = 0.5
 ACTIVE = ("queued", "running")
@@ -55,9 +65,17 @@ def follow(client: httpx.Client, experiment_id: str, show_progress: bool = True)
     from tqdm import tqdm
 
     experiment = request(client, "GET", f"/experiments/{experiment_id}").json()
-    bars = {r["id"]: tqdm(total=r["episodes_total"], desc=f"{r['variant']:>11} seed {r['seed']}", unit="ep",
-                          position=i, leave=True, disable=not show_progress)
-            for i, r in enumerate(experiment["runs"])}
+    bars = {
+        r["id"]: tqdm(
+            total=r["episodes_total"],
+            desc=f"{r['variant']:>11} seed {r['seed']}",
+            unit="ep",
+            position=i,
+            leave=True,
+            disable=not show_progress,
+        )
+        for i, r in enumerate(experiment["runs"])
+    }
     try:
         while True:
             for run in experiment["runs"]:

@@ -1,5 +1,5 @@
 """Evaluation over what is stored: load runs from the catalog, compute metrics and reports
-with ``workers.evaluation``, and keep the values in DuckDB with the metric's version, so they
+with ``evaluation.evaluation``, and keep the values in DuckDB with the metric's version, so they
 are recomputed only when missing or stale (another version, or more stored episodes)."""
 
 from __future__ import annotations
@@ -10,10 +10,8 @@ from typing import Any
 
 import pyarrow as pa
 
-from service import reports
-from storage.catalog import Catalog, RunRecord
-from workers.config import ExperimentConfig
-from workers.evaluation import (
+from engine.config import ExperimentConfig
+from evaluation.evaluation import (
     METRICS_VERSION,
     RunData,
     check_checkpoints,
@@ -22,6 +20,8 @@ from workers.evaluation import (
     run_data_from_tables,
     run_metrics,
 )
+from service import reports
+from storage.catalog import Catalog, RunRecord
 
 ENCODERS = ("own", "pca", "autoencoder", "shared")
 CHECKPOINT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # the thesis reports after 50, 100, 150, 200 of 200 episodes
@@ -39,15 +39,19 @@ def default_checkpoints(episodes: int) -> list[int]:
     return sorted({max(1, round(f * episodes)) for f in CHECKPOINT_FRACTIONS}) if episodes else []
 
 
-def load_run(catalog: Catalog, run: RunRecord, pairs: pa.Table | None = None,
-             control_steps: pa.Table | None = None) -> RunData:
+def load_run(
+    catalog: Catalog, run: RunRecord, pairs: pa.Table | None = None, control_steps: pa.Table | None = None
+) -> RunData:
     """A run's stored data as arrays; tables the caller has loaded already are not read again."""
     return run_data_from_tables(
-        run.id, run.variant, ExperimentConfig(**run.config),
+        run.id,
+        run.variant,
+        ExperimentConfig(**run.config),
         catalog.pairs_table(run.id) if pairs is None else pairs,
         catalog.commanded_velocity_table(run.id) if control_steps is None else control_steps,
         catalog.checkpoints(run.id) if run.variant == "autoencoder" else None,
-        {e["episode"]: list(e["train_losses"]) for e in catalog.episodes(run.id) if e["train_losses"]})
+        {e["episode"]: list(e["train_losses"]) for e in catalog.episodes(run.id) if e["train_losses"]},
+    )
 
 
 def _checkpoints(requested: list[int] | None, available: int) -> list[int]:
@@ -70,7 +74,9 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
     if encoder not in ENCODERS:
         raise EvaluationError("encoder", f"unknown encoder {encoder!r}; one of {', '.join(ENCODERS)}")
     if encoder == "own" and run.variant not in ("pca", "autoencoder"):
-        raise EvaluationError("encoder", f"a {run.variant} run has no encoder of its own: ask for pca, autoencoder or shared")
+        raise EvaluationError(
+            "encoder", f"a {run.variant} run has no encoder of its own: ask for pca, autoencoder or shared"
+        )
     cps = _checkpoints(checkpoints, run.episodes_done)
     peers = catalog.list_runs(run.experiment_id) if encoder == "shared" and run.experiment_id else [run]
     # A checkpoint's data (episodes 0..c-1) never changes once stored; a shared encoder also
@@ -86,15 +92,25 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
         data = load_run(catalog, run)
         shared = None
         if encoder == "shared":
-            peer_data = [data if p.id == run.id else load_run(catalog, p) for p in peers if p.episodes_done >= max(missing)]
+            peer_data = [
+                data if p.id == run.id else load_run(catalog, p) for p in peers if p.episodes_done >= max(missing)
+            ]
             shared = fit_shared_encoders(peer_data, missing)
         for entry in run_metrics(data, missing, encoder, shared):
             values[entry["checkpoint"]] = entry
-            catalog.put_metrics(run.id, entry["checkpoint"], encoder, METRICS_VERSION,
-                                shared_key or f"c{entry['checkpoint']}", entry)
-    return {"run_id": run.id, "variant": run.variant, "seed": run.seed, "encoder": encoder,
-            "metrics_version": METRICS_VERSION, "episodes_available": run.episodes_done,
-            "partial": run.status != "succeeded", "checkpoints": [values[c] for c in cps]}
+            catalog.put_metrics(
+                run.id, entry["checkpoint"], encoder, METRICS_VERSION, shared_key or f"c{entry['checkpoint']}", entry
+            )
+    return {
+        "run_id": run.id,
+        "variant": run.variant,
+        "seed": run.seed,
+        "encoder": encoder,
+        "metrics_version": METRICS_VERSION,
+        "episodes_available": run.episodes_done,
+        "partial": run.status != "succeeded",
+        "checkpoints": [values[c] for c in cps],
+    }
 
 
 def _experiment_runs(catalog: Catalog, experiment_id: str) -> list[RunRecord]:

@@ -16,10 +16,10 @@ from typing import Protocol
 
 import pyarrow as pa
 
+from engine.config import ExperimentConfig
+from engine.runner import JobSpec, ResumeState
 from storage.catalog import CANCELLED, SUCCEEDED, TERMINAL, Catalog, Claim, RunRecord, StaleAttempt
-from workers.config import ExperimentConfig
 from workers.executors import Episode, Executor, Failed, Finished, JobHandle
-from workers.runner import JobSpec, ResumeState
 
 log = logging.getLogger("sanex.jobs")
 
@@ -42,8 +42,9 @@ class EpisodeListener(Protocol):
 
 
 class JobManager:
-    def __init__(self, catalog: Catalog, executor: Executor, lease_seconds: float,
-                 listeners: Sequence[EpisodeListener] = ()) -> None:
+    def __init__(
+        self, catalog: Catalog, executor: Executor, lease_seconds: float, listeners: Sequence[EpisodeListener] = ()
+    ) -> None:
         self.catalog = catalog
         self.executor = executor
         self.lease_seconds = lease_seconds
@@ -114,8 +115,9 @@ class JobManager:
                     continue
                 if isinstance(event, Episode):
                     r = event.result
-                    stop = self.store_episode(run.id, attempt, r.episode, r.pairs, r.control_steps, r.checkpoint,
-                                              r.timings, r.train_losses)
+                    stop = self.store_episode(
+                        run.id, attempt, r.episode, r.pairs, r.control_steps, r.checkpoint, r.timings, r.train_losses
+                    )
                     last_renewal = time.monotonic()
                     handle.reply(not stop)
                 elif isinstance(event, Finished):
@@ -131,11 +133,21 @@ class JobManager:
             with self._lock:
                 self._handles.pop(run.id, None)
 
-    def store_episode(self, run_id: str, attempt: int, episode: int, pairs: pa.Table, control_steps: pa.Table,
-                      checkpoint: bytes, timings: dict[str, float], train_losses: list[float]) -> bool:
+    def store_episode(
+        self,
+        run_id: str,
+        attempt: int,
+        episode: int,
+        pairs: pa.Table,
+        control_steps: pa.Table,
+        checkpoint: bytes,
+        timings: dict[str, float],
+        train_losses: list[float],
+    ) -> bool:
         """Store one episode (for embedded and standalone workers alike); True: the job should stop."""
-        stop = self.catalog.store_episode(run_id, attempt, episode, pairs, control_steps, checkpoint, timings,
-                                          train_losses, self.lease_seconds)
+        stop = self.catalog.store_episode(
+            run_id, attempt, episode, pairs, control_steps, checkpoint, timings, train_losses, self.lease_seconds
+        )
         for listener in self.listeners:
             listener.episode_stored(run_id, pairs, control_steps)
         return stop
@@ -143,8 +155,11 @@ class JobManager:
     def finish(self, run_id: str, attempt: int, outcome: str | None = None, error: str | None = None) -> RunRecord:
         """End an attempt: ``outcome`` None means the job ended by itself (succeeded if every
         episode is stored, else cancelled); else ``lost``, ``error`` or ``interrupted``."""
-        run = finish_outcome(self.catalog, run_id, attempt) if outcome is None else \
-            self.catalog.finish_attempt(run_id, attempt, outcome, error)
+        run = (
+            finish_outcome(self.catalog, run_id, attempt)
+            if outcome is None
+            else self.catalog.finish_attempt(run_id, attempt, outcome, error)
+        )
         if run.status in TERMINAL:
             for listener in self.listeners:
                 listener.run_ended(run_id)

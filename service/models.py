@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic.json_schema import SkipJsonSchema
 
-from workers.config import ExperimentConfig, Seed, Variant
+from engine.config import ExperimentConfig, Seed, Variant
 
 Status = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -25,8 +25,10 @@ class ExperimentCreate(BaseModel):
     name: Annotated[str | None, Field(max_length=200)] = None
     variants: Annotated[list[Variant], Field(min_length=1, max_length=5, json_schema_extra={"uniqueItems": True})]
     seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000, json_schema_extra={"uniqueItems": True})]
-    config: ExperimentSettings = Field(default_factory=ExperimentSettings,
-                                       description="Overrides of the experiment config; the seed comes from `seeds`.")
+    config: ExperimentSettings = Field(
+        default_factory=ExperimentSettings,
+        description="Overrides of the experiment config; the seed comes from `seeds`.",
+    )
     force: bool = Field(False, description="Create a new experiment even if the same specification exists.")
 
     @field_validator("variants", "seeds")
@@ -61,8 +63,9 @@ class EpisodeInfo(BaseModel):
     decide_s: float
     fit_s: float
     train_losses: list[float] = Field(description="the autoencoder's mean loss per epoch after this episode")
-    peak_rss_mb: float | None = Field(description="peak resident memory of the worker process that ran it, up to "
-                                                  "its end (MiB)")
+    peak_rss_mb: float | None = Field(
+        description="peak resident memory of the worker process that ran it, up to its end (MiB)"
+    )
 
 
 class Run(BaseModel):
@@ -93,15 +96,21 @@ class Run(BaseModel):
 
 class RunDetail(Run):
     attempt_history: list[Attempt]
-    timings: dict[str, float] = Field(description="seconds over the stored episodes: physics, decide (search), fit, total")
-    peak_rss_mb: float | None = Field(description="the largest peak resident memory of a worker process over the "
-                                                  "stored episodes (MiB); null before the first")
+    timings: dict[str, float] = Field(
+        description="seconds over the stored episodes: physics, decide (search), fit, total"
+    )
+    peak_rss_mb: float | None = Field(
+        description="the largest peak resident memory of a worker process over the "
+        "stored episodes (MiB); null before the first"
+    )
 
 
 class Experiment(BaseModel):
     id: str
     name: str | None
-    status: Status = Field(description="running while any run is queued or running; else failed, cancelled or succeeded")
+    status: Status = Field(
+        description="running while any run is queued or running; else failed, cancelled or succeeded"
+    )
     created_at: dt.datetime
     variants: list[str]
     seeds: list[int]
@@ -147,8 +156,11 @@ class ValidationErrorBody(BaseModel):
 
 
 NOT_FOUND: dict[int | str, dict[str, Any]] = {
-    404: {"model": Error, "description": "No such id", "content": {"application/json": {}}}}
-INVALID: dict[int | str, dict[str, Any]] = {422: {"model": ValidationErrorBody, "description": "Invalid input; `loc` names the field"}}
+    404: {"model": Error, "description": "No such id", "content": {"application/json": {}}}
+}
+INVALID: dict[int | str, dict[str, Any]] = {
+    422: {"model": ValidationErrorBody, "description": "Invalid input; `loc` names the field"}
+}
 
 
 # -- the standalone worker protocol ----------------------------------------------------------------

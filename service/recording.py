@@ -3,7 +3,7 @@
 What a recording holds, for a run logged under ``prefix`` ("" for a single-run file,
 ``<variant>/seed_<seed>/`` inside an experiment file)::
 
-    {prefix}robot/lbr_iiwa/...              the KUKA iiwa of workers.env.urdf_file() (static meshes)
+    {prefix}robot/lbr_iiwa/...              the KUKA iiwa of engine.env.urdf_file() (static meshes)
     {prefix}robot/tf_static                 the URDF's joint origins (static, named frames)
     {prefix}robot/mount                     static edge tf#/{prefix}robot -> {frames}lbr_iiwa_link_0
     {prefix}robot/joints/lbr_iiwa_joint_k   the joint transform at every control step (q1..q7)
@@ -38,8 +38,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun.urdf as rru
 
-from workers.env import urdf_file
-from workers.records import EE, Q, A
+from engine.env import urdf_file
+from engine.records import EE, A, Q
 
 APP_RUN = "sanex-run"
 APP_EXPERIMENT = "sanex-experiment"
@@ -72,10 +72,17 @@ class RunInfo:
 
     @classmethod
     def from_config(cls, run_id: str, variant: str, config, experiment_id: str | None = None) -> RunInfo:
-        """From a ``workers.config.ExperimentConfig``."""
-        return cls(run_id=run_id, variant=variant, seed=config.seed, steps_per_episode=config.steps_per_episode,
-                   control_steps_per_decision=config.control_steps_per_decision,
-                   control_step_s=config.control_step_s, experiment_id=experiment_id, episodes=config.episodes)
+        """From a ``engine.config.ExperimentConfig``."""
+        return cls(
+            run_id=run_id,
+            variant=variant,
+            seed=config.seed,
+            steps_per_episode=config.steps_per_episode,
+            control_steps_per_decision=config.control_steps_per_decision,
+            control_step_s=config.control_step_s,
+            experiment_id=experiment_id,
+            episodes=config.episodes,
+        )
 
 
 RunData = tuple[RunInfo, pa.Table, pa.Table, "np.ndarray | None", "np.ndarray | None", "list[dict] | None"]
@@ -84,19 +91,35 @@ RunData = tuple[RunInfo, pa.Table, pa.Table, "np.ndarray | None", "np.ndarray | 
 # ----------------------------------------------------------------------------- public API
 
 
-def run_recording(run: RunInfo, pairs: pa.Table, control_steps: pa.Table, latent: np.ndarray | None,
-                  latent_density: np.ndarray | None, episode_metrics: list[dict] | None = None,
-                  *, control_stride: int = 1) -> bytes:
+def run_recording(
+    run: RunInfo,
+    pairs: pa.Table,
+    control_steps: pa.Table,
+    latent: np.ndarray | None,
+    latent_density: np.ndarray | None,
+    episode_metrics: list[dict] | None = None,
+    *,
+    control_stride: int = 1,
+) -> bytes:
     """One run as the bytes of one valid .rrd file (entities at the root, blueprint included).
 
-    ``pairs``/``control_steps``: the run's tables (workers.records), all episodes concatenated.
+    ``pairs``/``control_steps``: the run's tables (engine.records), all episodes concatenated.
     ``latent``: (n, d) compressed pairs, ``latent_density``: (n,) their density (either may be
     None). ``episode_metrics``: [{"episode": e, "<name>": value, ...}, ...]."""
     rec = _new_stream(APP_RUN, run.run_id)
     memory = rec.memory_recording()
     rec.send_recording_name(f"{run.variant} seed {run.seed} ({run.run_id})")
-    log_run(rec, run, pairs, control_steps, latent, latent_density, episode_metrics, prefix="",
-            control_stride=control_stride)
+    log_run(
+        rec,
+        run,
+        pairs,
+        control_steps,
+        latent,
+        latent_density,
+        episode_metrics,
+        prefix="",
+        control_stride=control_stride,
+    )
     rec.send_blueprint(run_blueprint(""))
     return _finish(rec, memory)
 
@@ -113,15 +136,25 @@ def experiment_recording(runs: Sequence[RunData], *, control_stride: int = 1) ->
     memory = rec.memory_recording()
     rec.send_recording_name(f"experiment {experiment_id}")
     for run, pairs, control_steps, latent, density, metrics in runs:
-        log_run(rec, run, pairs, control_steps, latent, density, metrics, prefix=run.prefix,
-                control_stride=control_stride)
+        log_run(
+            rec, run, pairs, control_steps, latent, density, metrics, prefix=run.prefix, control_stride=control_stride
+        )
     rec.send_blueprint(experiment_blueprint(prefixes))
     return _finish(rec, memory)
 
 
-def log_run(rec: rr.RecordingStream, run: RunInfo, pairs: pa.Table, control_steps: pa.Table,
-            latent: np.ndarray | None, latent_density: np.ndarray | None,
-            episode_metrics: list[dict] | None = None, prefix: str = "", *, control_stride: int = 1) -> None:
+def log_run(
+    rec: rr.RecordingStream,
+    run: RunInfo,
+    pairs: pa.Table,
+    control_steps: pa.Table,
+    latent: np.ndarray | None,
+    latent_density: np.ndarray | None,
+    episode_metrics: list[dict] | None = None,
+    prefix: str = "",
+    *,
+    control_stride: int = 1,
+) -> None:
     """Everything of one run into ``rec`` under ``prefix`` (the one per-run logging path)."""
     log_robot_model(rec, prefix)
     append_episodes(rec, run, pairs, control_steps, prefix, control_stride=control_stride)
@@ -144,13 +177,21 @@ def log_robot_model(rec: rr.RecordingStream, prefix: str = "") -> None:
         chunks.append(chunk if path.startswith(base + "/") else chunk.with_entity_path(base + path))
     rec.send_chunks(chunks)
     root_frame = f"{_frame_prefix(prefix) or ''}{tree.root_link().name}"
-    rec.log(_path(prefix, "robot/mount"), rr.Transform3D(parent_frame=f"tf#{base}", child_frame=root_frame),
-            static=True)
+    rec.log(
+        _path(prefix, "robot/mount"), rr.Transform3D(parent_frame=f"tf#{base}", child_frame=root_frame), static=True
+    )
     rec.log(_path(prefix, "") or "/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # PyBullet: z up
 
 
-def append_episodes(rec: rr.RecordingStream, run: RunInfo, pairs: pa.Table, control_steps: pa.Table,
-                    prefix: str = "", *, control_stride: int = 1) -> None:
+def append_episodes(
+    rec: rr.RecordingStream,
+    run: RunInfo,
+    pairs: pa.Table,
+    control_steps: pa.Table,
+    prefix: str = "",
+    *,
+    control_stride: int = 1,
+) -> None:
     """The time-indexed data of some episodes (any number, in any order): the end-effector
     trail and the actions per decision step; the robot's joint transforms and the commanded and
     measured joint velocities per control step.
@@ -164,12 +205,19 @@ def append_episodes(rec: rr.RecordingStream, run: RunInfo, pairs: pa.Table, cont
         step = episode * run.steps_per_episode + _ints(pairs, "step")
         times = _time_columns(step * run.decision_step_s, step, episode)
         xyz = np.column_stack([_floats(pairs, c) for c in EE])
-        rec.send_columns(_path(prefix, "end_effector/trail"), indexes=times,
-                         columns=rr.Points3D.columns(positions=xyz, colors=episode_colors(episode, run.episodes),
-                                                     radii=np.full(len(xyz), -3.0, np.float32)))
+        rec.send_columns(
+            _path(prefix, "end_effector/trail"),
+            indexes=times,
+            columns=rr.Points3D.columns(
+                positions=xyz, colors=episode_colors(episode, run.episodes), radii=np.full(len(xyz), -3.0, np.float32)
+            ),
+        )
         for name in A:
-            rec.send_columns(_path(prefix, f"actions/{name}"), indexes=times,
-                             columns=rr.Scalars.columns(scalars=_floats(pairs, name)))
+            rec.send_columns(
+                _path(prefix, f"actions/{name}"),
+                indexes=times,
+                columns=rr.Scalars.columns(scalars=_floats(pairs, name)),
+            )
     control_steps = _thin(control_steps, run.control_steps_per_decision, control_stride)
     joints = _revolute_joints(_urdf_tree(prefix))
     for start in range(0, control_steps.num_rows, CONTROL_BLOCK_ROWS):
@@ -178,12 +226,21 @@ def append_episodes(rec: rr.RecordingStream, run: RunInfo, pairs: pa.Table, cont
         step = episode * run.steps_per_episode + _ints(block, "step")
         times = _time_columns(_floats(block, "t"), step, episode)
         for k, joint in enumerate(joints, start=1):
-            rec.send_columns(_path(prefix, f"robot/joints/{joint.name}"), indexes=times,
-                             columns=joint.compute_transform_columns(_floats(block, f"q{k}"), clamp=False))
-            rec.send_columns(_path(prefix, f"joints/j{k}/commanded"), indexes=times,
-                             columns=rr.Scalars.columns(scalars=_floats(block, f"v{k}")))
-            rec.send_columns(_path(prefix, f"joints/j{k}/measured"), indexes=times,
-                             columns=rr.Scalars.columns(scalars=_floats(block, f"dq{k}")))
+            rec.send_columns(
+                _path(prefix, f"robot/joints/{joint.name}"),
+                indexes=times,
+                columns=joint.compute_transform_columns(_floats(block, f"q{k}"), clamp=False),
+            )
+            rec.send_columns(
+                _path(prefix, f"joints/j{k}/commanded"),
+                indexes=times,
+                columns=rr.Scalars.columns(scalars=_floats(block, f"v{k}")),
+            )
+            rec.send_columns(
+                _path(prefix, f"joints/j{k}/measured"),
+                indexes=times,
+                columns=rr.Scalars.columns(scalars=_floats(block, f"dq{k}")),
+            )
 
 
 def log_latent(rec: rr.RecordingStream, latent: np.ndarray, density: np.ndarray | None, prefix: str = "") -> None:
@@ -221,10 +278,12 @@ def log_metrics(rec: rr.RecordingStream, run: RunInfo, episode_metrics: list[dic
         path = _path(prefix, f"metrics/{rr.escape_entity_path_part(name)}")
         label = f"{run.variant} seed {run.seed}: {name}"
         width = values.shape[1]
-        rec.log(path, rr.SeriesLines(names=[label] if width == 1 else [f"{label}[{i}]" for i in range(width)]),
-                static=True)
-        rec.send_columns(path, indexes=times,
-                         columns=rr.Scalars.columns(scalars=values[:, 0] if width == 1 else values))
+        rec.log(
+            path, rr.SeriesLines(names=[label] if width == 1 else [f"{label}[{i}]" for i in range(width)]), static=True
+        )
+        rec.send_columns(
+            path, indexes=times, columns=rr.Scalars.columns(scalars=values[:, 0] if width == 1 else values)
+        )
 
 
 # ----------------------------------------------------------------------------- blueprints
@@ -239,9 +298,14 @@ def run_blueprint(prefix: str = "") -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.Spatial3DView(name="latent pairs (colour: density)", origin=f"{root}/latent"),
                 rrb.Tabs(
-                    *[rrb.TimeSeriesView(name=f"joint {k} velocity", origin=f"{root}/joints/j{k}",
-                                         contents=["$origin/commanded", "$origin/measured"])
-                      for k in range(1, N_JOINTS + 1)],
+                    *[
+                        rrb.TimeSeriesView(
+                            name=f"joint {k} velocity",
+                            origin=f"{root}/joints/j{k}",
+                            contents=["$origin/commanded", "$origin/measured"],
+                        )
+                        for k in range(1, N_JOINTS + 1)
+                    ],
                     rrb.TimeSeriesView(name="actions", origin=f"{root}/actions"),
                     rrb.TimeSeriesView(name="metrics", origin=f"{root}/metrics"),
                 ),
@@ -256,10 +320,8 @@ def run_blueprint(prefix: str = "") -> rrb.Blueprint:
 def experiment_blueprint(prefixes: Sequence[str]) -> rrb.Blueprint:
     """One 3D robot view per run, side by side, and the runs' metrics below."""
     views = [_robot_view(p, name=p.replace("/", " ")) for p in prefixes]
-    metrics = rrb.TimeSeriesView(name="metrics (all runs)", origin="/",
-                                 contents=[f"/{p}/metrics/**" for p in prefixes])
-    return rrb.Blueprint(rrb.Vertical(rrb.Grid(*views), metrics, row_shares=[3, 1]),
-                         rrb.TimePanel(timeline="sim_time"))
+    metrics = rrb.TimeSeriesView(name="metrics (all runs)", origin="/", contents=[f"/{p}/metrics/**" for p in prefixes])
+    return rrb.Blueprint(rrb.Vertical(rrb.Grid(*views), metrics, row_shares=[3, 1]), rrb.TimePanel(timeline="sim_time"))
 
 
 def _robot_view(prefix: str, name: str) -> rrb.Spatial3DView:
@@ -268,11 +330,14 @@ def _robot_view(prefix: str, name: str) -> rrb.Spatial3DView:
     start, cursor = rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.cursor_relative()
     everything_so_far = rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=cursor) for t in TIMELINES])
     return rrb.Spatial3DView(
-        name=name, origin=root or "/",
+        name=name,
+        origin=root or "/",
         contents=["$origin/robot/**", "$origin/end_effector/**"],
         eye_controls=rrb.EyeControls3D(position=[1.9, -1.9, 1.5], look_target=[0.0, 0.0, 0.55], eye_up=[0, 0, 1]),
-        overrides={trail: [everything_so_far],  # the trail up to the time cursor
-                   f"{root}/robot/lbr_iiwa/collision_geometries": [rrb.EntityBehavior(visible=False)]},
+        overrides={
+            trail: [everything_so_far],  # the trail up to the time cursor
+            f"{root}/robot/lbr_iiwa/collision_geometries": [rrb.EntityBehavior(visible=False)],
+        },
     )
 
 
@@ -293,8 +358,16 @@ class LiveRecording:
     as the bytes of one valid .rrd file (what a viewer connected from the start received).
     """
 
-    def __init__(self, run: RunInfo, port: int = 9876, *, bind_ip: str = "127.0.0.1",
-                 server_memory_limit: str = "1GiB", keep_copy: bool = False, control_stride: int = 1) -> None:
+    def __init__(
+        self,
+        run: RunInfo,
+        port: int = 9876,
+        *,
+        bind_ip: str = "127.0.0.1",
+        server_memory_limit: str = "1GiB",
+        keep_copy: bool = False,
+        control_stride: int = 1,
+    ) -> None:
         if not 0 < port < 65536:
             raise ValueError(f"port must be in 1..65535 (rerun 0.41 does not report a port 0 picks), got {port}")
         self.run = run
@@ -370,8 +443,21 @@ def colormap(values01: np.ndarray) -> np.ndarray:
     return np.column_stack([np.round(rgb).astype(np.uint8), np.full(len(x), 255, np.uint8)])
 
 
-_CYCLE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-                   [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], dtype=np.uint8)
+_CYCLE = np.array(
+    [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [127, 127, 127],
+        [188, 189, 34],
+        [23, 190, 207],
+    ],
+    dtype=np.uint8,
+)
 
 
 def episode_colors(episode: np.ndarray, episodes: int | None = None) -> np.ndarray:
@@ -424,8 +510,9 @@ def _frame_prefix(prefix: str) -> str | None:
 def _urdf_tree(prefix: str) -> rru.UrdfTree:
     """The URDF, its frames named ``{prefix}/lbr_iiwa_link_i`` and its static joint origins at
     ``{prefix}/robot/tf_static`` (parsed once per prefix)."""
-    return rru.UrdfTree.from_file_path(urdf_file(), frame_prefix=_frame_prefix(prefix),
-                                       static_transform_entity_path=_path(prefix, "robot/tf_static"))
+    return rru.UrdfTree.from_file_path(
+        urdf_file(), frame_prefix=_frame_prefix(prefix), static_transform_entity_path=_path(prefix, "robot/tf_static")
+    )
 
 
 def _revolute_joints(tree: rru.UrdfTree) -> list:
@@ -445,9 +532,11 @@ def _thin(control_steps: pa.Table, per_decision: int, stride: int) -> pa.Table:
 
 
 def _time_columns(sim_time_s: np.ndarray, step: np.ndarray, episode: np.ndarray) -> list[rr.TimeColumn]:
-    return [rr.TimeColumn("sim_time", duration=np.asarray(sim_time_s, dtype=np.float64)),
-            rr.TimeColumn("step", sequence=np.asarray(step, dtype=np.int64)),
-            rr.TimeColumn("episode", sequence=np.asarray(episode, dtype=np.int64))]
+    return [
+        rr.TimeColumn("sim_time", duration=np.asarray(sim_time_s, dtype=np.float64)),
+        rr.TimeColumn("step", sequence=np.asarray(step, dtype=np.int64)),
+        rr.TimeColumn("episode", sequence=np.asarray(episode, dtype=np.int64)),
+    ]
 
 
 def _ints(table: pa.Table, name: str) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Rendering of an experiment report (``workers.evaluation.experiment_report``): GitHub Markdown,
+"""Rendering of an experiment report (``evaluation.evaluation.experiment_report``): GitHub Markdown,
 self-contained HTML, and the thesis' figures as PNGs (matplotlib, Agg canvas, no pyplot state).
 
 Figures: "end_effector" (Fig. 5.4), "latent_density" (Fig. 5.5), "joint_positions"
@@ -19,9 +19,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the "3d" projection)
 
-from workers.config import JOINT_LIMITS_DEG, N_JOINTS
-from workers.density import gaussian_kde_log_density
-from workers.evaluation import LABELS, RunData, check_checkpoints, column_codes, runs_by_variant
+from engine.config import JOINT_LIMITS_DEG, N_JOINTS
+from engine.density import gaussian_kde_log_density
+from evaluation.evaluation import LABELS, RunData, check_checkpoints, column_codes, runs_by_variant
 
 FIGURE_NAMES: tuple[str, ...] = ("end_effector", "latent_density", "joint_positions", "autoencoder_loss")
 FIGURE_CAPTIONS = {
@@ -89,7 +89,7 @@ def _bold_best(cells: list[_Cell], means: list[Any], highest: bool) -> list[_Cel
     values = [m for m in means if m is not None]
     if len(values) > 1:
         best = max(values) if highest else min(values)
-        for cell, m in zip(cells, means):
+        for cell, m in zip(cells, means, strict=False):
             cell.bold = m is not None and m == best
     return cells
 
@@ -110,13 +110,16 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
                 cells.append(_Cell(format_stat(mean, var)))
                 means.append(mean)
             rows.append([_Cell(str(row["checkpoint"])), _Cell(str(d + 1))] + _bold_best(cells, means, highest=True))
-    tables.append(_Table(
-        f"Table 5.2 — {t['title']} (Eq. {t['equation']})",
-        ["Episodes", "Dimension"] + [c["label"] for c in t["columns"]],
-        rows,
-        "Mean ± variance over seeds of the entropy (1000 bins over each dimension's own range). "
-        "Novelty data on its own encoder; other data on an encoder of that kind fitted on it. Best (highest) in bold.",
-    ))
+    tables.append(
+        _Table(
+            f"Table 5.2 — {t['title']} (Eq. {t['equation']})",
+            ["Episodes", "Dimension"] + [c["label"] for c in t["columns"]],
+            rows,
+            "Mean ± variance over seeds of the entropy (1000 bins over each dimension's own range). "
+            "Novelty data on its own encoder; other data on an encoder of that kind fitted on it. "
+            "Best (highest) in bold.",
+        )
+    )
 
     t = report["table_5_3"]
     for kind in t["encoder_kinds"]:
@@ -131,13 +134,16 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
             body = [_Cell(format_stat(c["mean"], c["variance"])) for c in cells]
             rows.append([_Cell(str(row["checkpoint"]))] + _bold_best(body, [c["mean"] for c in cells], highest=False))
         name = "autoencoder" if kind == "autoencoder" else "PCA"
-        tables.append(_Table(
-            f"Table 5.3 ({name}) — {t['title']} under the {name} (Eq. {t['equation']})",
-            ["Episodes"] + labels,
-            rows,
-            "Mean ± variance over seeds of the mean KDE density (bandwidth 0.5) of the codes. Best (lowest) in bold.",
-            [f"{label}: {source}" for label, source in sources.items()],
-        ))
+        tables.append(
+            _Table(
+                f"Table 5.3 ({name}) — {t['title']} under the {name} (Eq. {t['equation']})",
+                ["Episodes"] + labels,
+                rows,
+                "Mean ± variance over seeds of the mean KDE density (bandwidth 0.5) of the codes. "
+                "Best (lowest) in bold.",
+                [f"{label}: {source}" for label, source in sources.items()],
+            )
+        )
 
     t = report["table_5_6"]
     rows = []
@@ -145,13 +151,15 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
         cells = [row["cells"][c["key"]] for c in t["columns"]]
         body = [_Cell(format_stat(c["mean"], c["variance"])) for c in cells]
         rows.append([_Cell(str(row["checkpoint"]))] + _bold_best(body, [c["mean"] for c in cells], highest=False))
-    tables.append(_Table(
-        f"Table 5.6 — {t['title']} (Eq. {t['equation']})",
-        ["Episodes"] + [c["label"] for c in t["columns"]],
-        rows,
-        "Mean ± variance over seeds of the reconstruction MSE of each novelty variant's own encoder on its data. "
-        "Best (lowest) in bold." + ("" if t["columns"] else " No novelty variant in this experiment."),
-    ))
+    tables.append(
+        _Table(
+            f"Table 5.6 — {t['title']} (Eq. {t['equation']})",
+            ["Episodes"] + [c["label"] for c in t["columns"]],
+            rows,
+            "Mean ± variance over seeds of the reconstruction MSE of each novelty variant's own encoder on its data. "
+            "Best (lowest) in bold." + ("" if t["columns"] else " No novelty variant in this experiment."),
+        )
+    )
 
     t = report["shared_encoder"]
     rows = []
@@ -161,19 +169,28 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
             h = cell["entropy_shared_range"]
             dims = max(dims, len(h["mean"]) if h["mean"] is not None else 0)
             body = [
-                _Cell(format_stat(None if h["mean"] is None else h["mean"][d], None if h["variance"] is None else h["variance"][d]))
+                _Cell(
+                    format_stat(
+                        None if h["mean"] is None else h["mean"][d], None if h["variance"] is None else h["variance"][d]
+                    )
+                )
                 for d in range(len(h["mean"] or []))
             ]
             density = cell["mean_density"]
-            rows.append([_Cell(str(row["checkpoint"])), _Cell(LABELS.get(variant, variant))] + body
-                        + [_Cell(format_stat(density["mean"], density["variance"]))])
-    tables.append(_Table(
-        f"Shared encoder — {t['title']}",
-        ["Episodes", "Variant"] + [f"H dim {d + 1}" for d in range(dims)] + ["Mean density"],
-        rows,
-        "Every run encoded by one PCA fitted on all runs' data up to the checkpoint; entropy on fixed bins over "
-        "the min..max of all runs' codes, so the columns compare variants directly.",
-    ))
+            rows.append(
+                [_Cell(str(row["checkpoint"])), _Cell(LABELS.get(variant, variant))]
+                + body
+                + [_Cell(format_stat(density["mean"], density["variance"]))]
+            )
+    tables.append(
+        _Table(
+            f"Shared encoder — {t['title']}",
+            ["Episodes", "Variant"] + [f"H dim {d + 1}" for d in range(dims)] + ["Mean density"],
+            rows,
+            "Every run encoded by one PCA fitted on all runs' data up to the checkpoint; entropy on fixed bins over "
+            "the min..max of all runs' codes, so the columns compare variants directly.",
+        )
+    )
 
     cov = report["coverage"]
     measures = cov["measures"]
@@ -183,42 +200,53 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
         for variant, stats in row["variants"].items():
             cells = [_Cell(format_stat(stats[m]["mean"], stats[m]["variance"])) for m in measures]
             body.append([_Cell(LABELS.get(variant, variant))] + cells)
-        best = "; ".join(f"{MEASURE_LABELS[m]}: {', '.join(LABELS.get(v, v) for v in vs) or 'n/a'}"
-                         for m, vs in row["best"].items())
-        tables.append(_Table(
-            f"Coverage after {_episodes(c)}",
-            ["Variant"] + [MEASURE_LABELS[m] for m in measures],
-            body,
-            "Encoder-independent measures, mean ± variance over seeds.",
-            [f"Explores most — {best}"],
-        ))
+        best = "; ".join(
+            f"{MEASURE_LABELS[m]}: {', '.join(LABELS.get(v, v) for v in vs) or 'n/a'}" for m, vs in row["best"].items()
+        )
+        tables.append(
+            _Table(
+                f"Coverage after {_episodes(c)}",
+                ["Variant"] + [MEASURE_LABELS[m] for m in measures],
+                body,
+                "Encoder-independent measures, mean ± variance over seeds.",
+                [f"Explores most — {best}"],
+            )
+        )
         if row["vs_baseline"]:
             body = []
             for variant, comps in row["vs_baseline"].items():
-                body.append([_Cell(f"{LABELS.get(variant, variant)} − Baseline")]
-                            + [_Cell(_format_comparison(comps[m])) for m in measures])
-            tables.append(_Table(
-                f"Coverage after {_episodes(c)}: each variant against the baseline",
-                ["Comparison"] + [MEASURE_LABELS[m] for m in measures],
-                body,
-                f"Difference of means (verdict: beyond {cov['spread_factor']:g} × pooled standard deviation of the "
-                "seeds, or within that spread; n/a with one seed).",
-            ))
+                body.append(
+                    [_Cell(f"{LABELS.get(variant, variant)} − Baseline")]
+                    + [_Cell(_format_comparison(comps[m])) for m in measures]
+                )
+            tables.append(
+                _Table(
+                    f"Coverage after {_episodes(c)}: each variant against the baseline",
+                    ["Comparison"] + [MEASURE_LABELS[m] for m in measures],
+                    body,
+                    f"Difference of means (verdict: beyond {cov['spread_factor']:g} × pooled standard deviation of the "
+                    "seeds, or within that spread; n/a with one seed).",
+                )
+            )
         if row["vs_controls"]:
             explore = cov["exploration_measures"]
             body = []
             for variant, controls in row["vs_controls"].items():
                 for ctrl, comp in controls.items():
                     speed = comp["mean_abs_action_deg_s"]
-                    body.append([_Cell(f"{LABELS.get(variant, variant)} − {LABELS.get(ctrl, ctrl)}")]
-                                + [_Cell(_format_comparison(comp["measures"][m])) for m in explore]
-                                + [_Cell(f"{format_number(speed['variant'])} vs {format_number(speed['control'])}")])
-            tables.append(_Table(
-                f"Coverage after {_episodes(c)}: smarter or only faster?",
-                ["Comparison"] + [MEASURE_LABELS[m] for m in explore] + ["mean |a| (deg/s)"],
-                body,
-                "Novelty variants against the uniform and max-speed controls, with both mean |a| beside.",
-            ))
+                    body.append(
+                        [_Cell(f"{LABELS.get(variant, variant)} − {LABELS.get(ctrl, ctrl)}")]
+                        + [_Cell(_format_comparison(comp["measures"][m])) for m in explore]
+                        + [_Cell(f"{format_number(speed['variant'])} vs {format_number(speed['control'])}")]
+                    )
+            tables.append(
+                _Table(
+                    f"Coverage after {_episodes(c)}: smarter or only faster?",
+                    ["Comparison"] + [MEASURE_LABELS[m] for m in explore] + ["mean |a| (deg/s)"],
+                    body,
+                    "Novelty variants against the uniform and max-speed controls, with both mean |a| beside.",
+                )
+            )
     return tables
 
 
@@ -233,7 +261,9 @@ def _format_comparison(comp: dict[str, Any]) -> str:
 
 
 def _preamble(report: dict[str, Any]) -> tuple[str, list[str]]:
-    seeds = ", ".join(f"{LABELS.get(v, v)} ({len(s)} seed{'s' if len(s) != 1 else ''})" for v, s in report["seeds"].items())
+    seeds = ", ".join(
+        f"{LABELS.get(v, v)} ({len(s)} seed{'s' if len(s) != 1 else ''})" for v, s in report["seeds"].items()
+    )
     lines = [
         f"Metrics version {report['metrics_version']}; checkpoints (episodes): "
         f"{', '.join(str(c) for c in report['checkpoints'])}; variants: {seeds}.",
@@ -260,7 +290,9 @@ def render_markdown(report: dict[str, Any]) -> str:
         out.append("| " + " | ".join(_md_escape(h) for h in table.header) + " |")
         out.append("|" + "|".join("---" for _ in table.header) + "|")
         for row in table.rows:
-            out.append("| " + " | ".join(f"**{_md_escape(c.text)}**" if c.bold else _md_escape(c.text) for c in row) + " |")
+            out.append(
+                "| " + " | ".join(f"**{_md_escape(c.text)}**" if c.bold else _md_escape(c.text) for c in row) + " |"
+            )
         out.append("")
         for note in table.notes:
             out += [f"- {note}"]
@@ -284,9 +316,17 @@ def render_html(report: dict[str, Any], figures: dict[str, bytes]) -> str:
     e = html.escape
     intro, choices = _preamble(report)
     out = [
-        "<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
-        "<title>sanex experiment report</title>", f"<style>{_CSS}</style>", "</head>", "<body>",
-        "<h1>Experiment report</h1>", f"<p>{e(intro)}</p>", "<ul>",
+        "<!DOCTYPE html>",
+        '<html lang="en">',
+        "<head>",
+        '<meta charset="utf-8">',
+        "<title>sanex experiment report</title>",
+        f"<style>{_CSS}</style>",
+        "</head>",
+        "<body>",
+        "<h1>Experiment report</h1>",
+        f"<p>{e(intro)}</p>",
+        "<ul>",
     ]
     out += [f"<li>{e(c)}</li>" for c in choices] + ["</ul>"]
     for table in _tables(report):
@@ -297,7 +337,11 @@ def render_html(report: dict[str, Any], figures: dict[str, bytes]) -> str:
         out.append("<thead><tr>" + "".join(f"<th>{e(h)}</th>" for h in table.header) + "</tr></thead>")
         out.append("<tbody>")
         for row in table.rows:
-            out.append("<tr>" + "".join(f"<td><b>{e(c.text)}</b></td>" if c.bold else f"<td>{e(c.text)}</td>" for c in row) + "</tr>")
+            out.append(
+                "<tr>"
+                + "".join(f"<td><b>{e(c.text)}</b></td>" if c.bold else f"<td>{e(c.text)}</td>" for c in row)
+                + "</tr>"
+            )
         out.append("</tbody></table>")
         if table.notes:
             out.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in table.notes) + "</ul>")
@@ -307,8 +351,10 @@ def render_html(report: dict[str, Any], figures: dict[str, bytes]) -> str:
     for name in names:
         caption = FIGURE_CAPTIONS.get(name, name)
         data = base64.b64encode(figures[name]).decode("ascii")
-        out.append(f'<figure id="{e(name)}"><img src="data:image/png;base64,{data}" alt="{e(caption)}">'
-                   f"<figcaption>{e(caption)}</figcaption></figure>")
+        out.append(
+            f'<figure id="{e(name)}"><img src="data:image/png;base64,{data}" alt="{e(caption)}">'
+            f"<figcaption>{e(caption)}</figcaption></figure>"
+        )
     out += ["</body>", "</html>", ""]
     return "\n".join(out)
 
@@ -357,7 +403,9 @@ def _end_effector_figure(runs: Sequence[RunData], checkpoints: list[int]) -> byt
             k = run.rows(c)
             idx = _subsample(k, MAX_SCATTER_POINTS)
             p = run.ee[idx]
-            ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=run.episode[idx], cmap="viridis", s=2, vmin=0, vmax=max(checkpoints) - 1)
+            ax.scatter(
+                p[:, 0], p[:, 1], p[:, 2], c=run.episode[idx], cmap="viridis", s=2, vmin=0, vmax=max(checkpoints) - 1
+            )
             ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
             ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
             ax.set_zlim(lo[2] - pad[2], hi[2] + pad[2])
@@ -435,7 +483,9 @@ def _loss_episodes(checkpoints: list[int]) -> list[int]:
 def _autoencoder_loss_figure(runs: Sequence[RunData], checkpoints: list[int]) -> bytes:
     ae_runs = [r for r in runs if r.variant == "autoencoder" and r.train_losses]
     if not ae_runs:
-        return _placeholder("Autoencoder loss (Fig. 5.7)", "no autoencoder runs with training losses in this experiment")
+        return _placeholder(
+            "Autoencoder loss (Fig. 5.7)", "no autoencoder runs with training losses in this experiment"
+        )
     episodes = _loss_episodes(checkpoints)
     fig = Figure(figsize=(3.6 * len(episodes), 3.0))
     for i, e in enumerate(episodes):

@@ -10,8 +10,17 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-_UNITS = {"B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "TB": 10**12,
-          "KiB": 2**10, "MiB": 2**20, "GiB": 2**30, "TiB": 2**40}
+_UNITS = {
+    "B": 1,
+    "KB": 10**3,
+    "MB": 10**6,
+    "GB": 10**9,
+    "TB": 10**12,
+    "KiB": 2**10,
+    "MiB": 2**20,
+    "GiB": 2**30,
+    "TiB": 2**40,
+}
 _SIZE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*(" + "|".join(_UNITS) + r")$")  # a size as DuckDB reads it
 # A floor, not DuckDB's own minimum (10,000 B fails on connecting): a cap far below the working
 # memory of an episode's bulk insert only trades speed for out-of-memory errors. The tests run
@@ -25,18 +34,23 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     data_dir: Path = Path("data")
-    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=0,
-                         description="embedded worker processes (0: only standalone `sanex worker`s run jobs)")
+    workers: int = Field(
+        default_factory=lambda: os.cpu_count() or 1,
+        ge=0,
+        description="embedded worker processes (0: only standalone `sanex worker`s run jobs)",
+    )
     executor: Literal["local", "ray"] = "local"
     ray_address: str | None = None
     max_attempts: int = Field(3, ge=1, description="failed or lost attempts before a run is failed")
     lease_seconds: float = Field(120.0, gt=0, description="a worker that stays silent this long has lost its job")
     max_decision_steps: int = Field(
-        2_000_000, ge=1, description="cap on variants x seeds x episodes x steps of one experiment")
+        2_000_000, ge=1, description="cap on variants x seeds x episodes x steps of one experiment"
+    )
     duckdb_memory_limit: str | None = Field(
         None,
         description="cap on DuckDB's buffer pool for the catalog, e.g. '1GiB' (default: DuckDB's, 80 % of the RAM)."
-                    " Over a protocol's 2 GB file the service otherwise grows to about 2.7 GiB")
+        " Over a protocol's 2 GB file the service otherwise grows to about 2.7 GiB",
+    )
 
     @field_validator("duckdb_memory_limit")
     @classmethod

@@ -10,13 +10,13 @@ import threading
 import numpy as np
 import pyarrow as pa
 
+from engine.config import ExperimentConfig
+from engine.density import gaussian_kde_log_density
+from evaluation.evaluation import RunData, default_joint_limits, fit_encoder, own_encoder
+from evaluation.metrics import entropy_per_dimension, joint_grid_cells, workspace_voxels
 from service.evaluation import load_run
 from service.recording import LiveRecording, RunInfo, experiment_recording, run_recording
 from storage.catalog import TERMINAL, Catalog, RunRecord
-from workers.config import ExperimentConfig
-from workers.density import gaussian_kde_log_density
-from workers.evaluation import RunData, default_joint_limits, fit_encoder, own_encoder
-from workers.metrics import entropy_per_dimension, joint_grid_cells, workspace_voxels
 
 log = logging.getLogger("sanex.visualise")
 
@@ -28,7 +28,7 @@ def latent_view(data: RunData) -> tuple[np.ndarray, np.ndarray]:
     c = data.episodes_available
     encoder = own_encoder(data, c) or fit_encoder("pca", data.data(c), data.config, seed=data.seed)
     codes = encoder.encode(data.pairs)
-    window = codes[data.rows(max(0, c - data.config.kde_window_episodes)):]
+    window = codes[data.rows(max(0, c - data.config.kde_window_episodes)) :]
     return codes, gaussian_kde_log_density(codes, window, data.config.kde_bandwidth)
 
 
@@ -55,13 +55,21 @@ def episode_metrics(data: RunData, codes: np.ndarray, pairs: pa.Table) -> list[d
     return out
 
 
-def _run_parts(catalog: Catalog, run: RunRecord) -> tuple[RunInfo, pa.Table, pa.Table, np.ndarray, np.ndarray, list[dict]]:
+def _run_parts(
+    catalog: Catalog, run: RunRecord
+) -> tuple[RunInfo, pa.Table, pa.Table, np.ndarray, np.ndarray, list[dict]]:
     config = ExperimentConfig(**run.config)
     pairs, control = catalog.pairs_table(run.id), catalog.control_steps_table(run.id)
     data = load_run(catalog, run, pairs, control)
     codes, density = latent_view(data)
-    return (RunInfo.from_config(run.id, run.variant, config, run.experiment_id), pairs, control, codes, density,
-            episode_metrics(data, codes, pairs))
+    return (
+        RunInfo.from_config(run.id, run.variant, config, run.experiment_id),
+        pairs,
+        control,
+        codes,
+        density,
+        episode_metrics(data, codes, pairs),
+    )
 
 
 def run_rrd(catalog: Catalog, run: RunRecord, control_stride: int = 1) -> bytes:

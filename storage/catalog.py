@@ -119,7 +119,7 @@ def _first(rows: list[tuple]) -> tuple | None:
 
 
 def _now() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc)
+    return dt.datetime.now(dt.UTC)
 
 
 def new_id(prefix: str) -> str:
@@ -175,28 +175,57 @@ class Catalog:
         return self._cursor().execute("SELECT current_setting('memory_limit')").fetchall()[0][0]
 
     # -- experiments and runs --------------------------------------------------------------
-    def create_experiment(self, name: str | None, spec: dict[str, Any], spec_hash: str, runs: list[NewRun],
-                          *, code_version: str, package_versions: dict[str, str], max_attempts: int,
-                          force: bool = False) -> tuple[ExperimentRecord, bool]:
+    def create_experiment(
+        self,
+        name: str | None,
+        spec: dict[str, Any],
+        spec_hash: str,
+        runs: list[NewRun],
+        *,
+        code_version: str,
+        package_versions: dict[str, str],
+        max_attempts: int,
+        force: bool = False,
+    ) -> tuple[ExperimentRecord, bool]:
         """Create an experiment and its queued runs; returns (experiment, created). Unless
         ``force``, an experiment of the same spec hash is returned instead of a new one."""
         with self._transaction() as cur:
             if not force:
-                row = _first(cur.execute(
-                    "SELECT id, name, spec_hash, spec, created_at FROM experiments WHERE spec_hash = ? "
-                    "ORDER BY created_at LIMIT 1", [spec_hash]).fetchall())
+                row = _first(
+                    cur.execute(
+                        "SELECT id, name, spec_hash, spec, created_at FROM experiments WHERE spec_hash = ? "
+                        "ORDER BY created_at LIMIT 1",
+                        [spec_hash],
+                    ).fetchall()
+                )
                 if row:
                     return self._experiment(row), False
             now = _now()
             exp_id = new_id("exp")
-            cur.execute("INSERT INTO experiments VALUES (?, ?, ?, ?, ?)", [exp_id, name, spec_hash, json.dumps(spec), now])
+            cur.execute(
+                "INSERT INTO experiments VALUES (?, ?, ?, ?, ?)", [exp_id, name, spec_hash, json.dumps(spec), now]
+            )
             versions = json.dumps(package_versions)
             for run in runs:
                 cur.execute(
-                    f"INSERT INTO runs ({RUN_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, '{QUEUED}', 0, ?, 0, ?, NULL, FALSE, FALSE, "
+                    f"INSERT INTO runs ({RUN_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, '{QUEUED}', 0, ?, 0, ?, NULL, "
+                    "FALSE, FALSE, "
                     "?, ?, NULL, NULL, ?, NULL, NULL, ?)",
-                    [new_id("run"), exp_id, run.variant, run.seed, json.dumps(run.config), run.config_hash,
-                     run.episodes_total, max_attempts, code_version, versions, now, now])
+                    [
+                        new_id("run"),
+                        exp_id,
+                        run.variant,
+                        run.seed,
+                        json.dumps(run.config),
+                        run.config_hash,
+                        run.episodes_total,
+                        max_attempts,
+                        code_version,
+                        versions,
+                        now,
+                        now,
+                    ],
+                )
             return ExperimentRecord(exp_id, name, spec_hash, spec, now), True
 
     @staticmethod
@@ -204,14 +233,23 @@ class Catalog:
         return ExperimentRecord(row[0], row[1], row[2], json.loads(row[3]), row[4])
 
     def get_experiment(self, experiment_id: str) -> ExperimentRecord | None:
-        row = _first(self._cursor().execute(
-            "SELECT id, name, spec_hash, spec, created_at FROM experiments WHERE id = ?", [experiment_id]).fetchall())
+        row = _first(
+            self._cursor()
+            .execute("SELECT id, name, spec_hash, spec, created_at FROM experiments WHERE id = ?", [experiment_id])
+            .fetchall()
+        )
         return self._experiment(row) if row else None
 
     def list_experiments(self, limit: int = 100, offset: int = 0) -> list[ExperimentRecord]:
-        rows = self._cursor().execute(
-            "SELECT id, name, spec_hash, spec, created_at FROM experiments ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-            [limit, offset]).fetchall()
+        rows = (
+            self._cursor()
+            .execute(
+                "SELECT id, name, spec_hash, spec, created_at FROM experiments "
+                "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                [limit, offset],
+            )
+            .fetchall()
+        )
         return [self._experiment(r) for r in rows]
 
     def get_run(self, run_id: str) -> RunRecord | None:
@@ -222,21 +260,48 @@ class Catalog:
         if experiment_id is None:
             rows = self._cursor().execute(f"SELECT {RUN_COLUMNS} FROM runs ORDER BY queue_order").fetchall()
         else:
-            rows = self._cursor().execute(
-                f"SELECT {RUN_COLUMNS} FROM runs WHERE experiment_id = ? ORDER BY queue_order",
-                [experiment_id]).fetchall()
+            rows = (
+                self._cursor()
+                .execute(
+                    f"SELECT {RUN_COLUMNS} FROM runs WHERE experiment_id = ? ORDER BY queue_order", [experiment_id]
+                )
+                .fetchall()
+            )
         return [_run(r) for r in rows]
 
-    def create_run(self, run_id: str, variant: str, seed: int, config: dict[str, Any], config_hash: str,
-                   episodes_total: int, *, code_version: str, package_versions: dict[str, str]) -> RunRecord:
+    def create_run(
+        self,
+        run_id: str,
+        variant: str,
+        seed: int,
+        config: dict[str, Any],
+        config_hash: str,
+        episodes_total: int,
+        *,
+        code_version: str,
+        package_versions: dict[str, str],
+    ) -> RunRecord:
         """A run outside any experiment (``sanex run``), created directly as running."""
         with self._transaction() as cur:
             now = _now()
             cur.execute(
-                f"INSERT INTO runs ({RUN_COLUMNS}) VALUES (?, NULL, ?, ?, ?, ?, '{RUNNING}', 0, ?, 1, 1, NULL, FALSE, FALSE, "
+                f"INSERT INTO runs ({RUN_COLUMNS}) VALUES (?, NULL, ?, ?, ?, ?, '{RUNNING}', 0, ?, 1, 1, NULL, "
+                "FALSE, FALSE, "
                 "?, ?, 'cli', NULL, ?, ?, NULL, ?)",
-                [run_id, variant, seed, json.dumps(config), config_hash, episodes_total, code_version,
-                 json.dumps(package_versions), now, now, now])
+                [
+                    run_id,
+                    variant,
+                    seed,
+                    json.dumps(config),
+                    config_hash,
+                    episodes_total,
+                    code_version,
+                    json.dumps(package_versions),
+                    now,
+                    now,
+                    now,
+                ],
+            )
             cur.execute("INSERT INTO attempts VALUES (?, 1, 'cli', 0, ?, NULL, NULL, NULL)", [run_id, now])
         run = self.get_run(run_id)
         assert run is not None
@@ -246,8 +311,11 @@ class Catalog:
     def claim_next(self, worker: str, lease_seconds: float) -> Claim | None:
         """The oldest queued run becomes running under a new attempt held by ``worker``."""
         with self._transaction() as cur:
-            row = _first(cur.execute(
-                f"SELECT id, episodes_done FROM runs WHERE status = '{QUEUED}' ORDER BY queue_order LIMIT 1").fetchall())
+            row = _first(
+                cur.execute(
+                    f"SELECT id, episodes_done FROM runs WHERE status = '{QUEUED}' ORDER BY queue_order LIMIT 1"
+                ).fetchall()
+            )
             if row is None:
                 return None
             run_id, first_episode = row
@@ -255,18 +323,25 @@ class Catalog:
             cur.execute(
                 f"UPDATE runs SET status = '{RUNNING}', attempts = attempts + 1, worker = ?, lease_expires_at = ?, "
                 "started_at = coalesce(started_at, ?), updated_at = ? WHERE id = ?",
-                [worker, now + dt.timedelta(seconds=lease_seconds), now, now, run_id])
+                [worker, now + dt.timedelta(seconds=lease_seconds), now, now, run_id],
+            )
             attempt = _first(cur.execute("SELECT attempts FROM runs WHERE id = ?", [run_id]).fetchall())[0]
-            cur.execute("INSERT INTO attempts VALUES (?, ?, ?, ?, ?, NULL, NULL, NULL)",
-                        [run_id, attempt, worker, first_episode, now])
+            cur.execute(
+                "INSERT INTO attempts VALUES (?, ?, ?, ?, ?, NULL, NULL, NULL)",
+                [run_id, attempt, worker, first_episode, now],
+            )
         run = self.get_run(run_id)
         assert run is not None
         return Claim(run, attempt)
 
     def _current(self, cur: duckdb.DuckDBPyConnection, run_id: str, attempt: int) -> tuple:
-        row = _first(cur.execute(
-            "SELECT status, attempts, episodes_done, episodes_total, cancel_requested, max_attempts FROM runs WHERE id = ?",
-            [run_id]).fetchall())
+        row = _first(
+            cur.execute(
+                "SELECT status, attempts, episodes_done, episodes_total, cancel_requested, max_attempts "
+                "FROM runs WHERE id = ?",
+                [run_id],
+            ).fetchall()
+        )
         if row is None or row[0] != RUNNING or row[1] != attempt:
             raise StaleAttempt(f"run {run_id} attempt {attempt} is not the running attempt")
         return row
@@ -275,13 +350,24 @@ class Catalog:
         """Extend the lease; returns whether a cancel was requested."""
         with self._transaction() as cur:
             row = self._current(cur, run_id, attempt)
-            cur.execute("UPDATE runs SET lease_expires_at = ? WHERE id = ?",
-                        [_now() + dt.timedelta(seconds=lease_seconds), run_id])
+            cur.execute(
+                "UPDATE runs SET lease_expires_at = ? WHERE id = ?",
+                [_now() + dt.timedelta(seconds=lease_seconds), run_id],
+            )
             return bool(row[4])
 
-    def store_episode(self, run_id: str, attempt: int, episode: int, pairs: pa.Table, control_steps: pa.Table,
-                      checkpoint: bytes, timings: dict[str, float], train_losses: list[float],
-                      lease_seconds: float = 600.0) -> bool:
+    def store_episode(
+        self,
+        run_id: str,
+        attempt: int,
+        episode: int,
+        pairs: pa.Table,
+        control_steps: pa.Table,
+        checkpoint: bytes,
+        timings: dict[str, float],
+        train_losses: list[float],
+        lease_seconds: float = 600.0,
+    ) -> bool:
         """Commit one whole episode; returns whether the run should stop (cancel requested)."""
         with self._transaction() as cur:
             _, _, done, total, cancel, _ = self._current(cur, run_id, attempt)
@@ -296,14 +382,27 @@ class Catalog:
                 cur.unregister("_pairs")
                 cur.unregister("_control")
             now = _now()
-            cur.execute("INSERT INTO episodes (run_id, episode, attempt, stored_at, seconds, physics_s, decide_s, fit_s, "
-                        "train_losses, peak_rss_mb) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                        [run_id, episode, attempt, now, timings.get("total", 0.0), timings.get("physics", 0.0),
-                         timings.get("decide", 0.0), timings.get("fit", 0.0), list(train_losses),
-                         timings.get("peak_rss_mb")])
+            cur.execute(
+                "INSERT INTO episodes (run_id, episode, attempt, stored_at, seconds, physics_s, decide_s, fit_s, "
+                "train_losses, peak_rss_mb) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    run_id,
+                    episode,
+                    attempt,
+                    now,
+                    timings.get("total", 0.0),
+                    timings.get("physics", 0.0),
+                    timings.get("decide", 0.0),
+                    timings.get("fit", 0.0),
+                    list(train_losses),
+                    timings.get("peak_rss_mb"),
+                ],
+            )
             cur.execute("INSERT INTO checkpoints VALUES (?, ?, ?)", [run_id, episode, checkpoint])
-            cur.execute("UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = ?, updated_at = ? WHERE id = ?",
-                        [now + dt.timedelta(seconds=lease_seconds), now, run_id])
+            cur.execute(
+                "UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = ?, updated_at = ? WHERE id = ?",
+                [now + dt.timedelta(seconds=lease_seconds), now, run_id],
+            )
             return bool(cancel)
 
     def finish_attempt(self, run_id: str, attempt: int, outcome: str, error: str | None = None) -> RunRecord:
@@ -318,8 +417,10 @@ class Catalog:
             raise IllegalTransition(f"unknown outcome {outcome!r}")
         with self._transaction() as cur:
             _, _, done, total, cancel, max_attempts = self._current(cur, run_id, attempt)
-            cur.execute("UPDATE attempts SET finished_at = ?, outcome = ?, error = ? WHERE run_id = ? AND attempt = ?",
-                        [_now(), outcome, error, run_id, attempt])
+            cur.execute(
+                "UPDATE attempts SET finished_at = ?, outcome = ?, error = ? WHERE run_id = ? AND attempt = ?",
+                [_now(), outcome, error, run_id, attempt],
+            )
             if outcome == SUCCEEDED and done != total:
                 raise IllegalTransition(f"run {run_id} has {done} of {total} episodes")
             if outcome in (SUCCEEDED, CANCELLED):
@@ -327,9 +428,11 @@ class Catalog:
             elif outcome == "interrupted":
                 status = QUEUED
             else:
-                failures = _first(cur.execute(
-                    "SELECT count(*) FROM attempts WHERE run_id = ? AND outcome IN ('lost', 'error')",
-                    [run_id]).fetchall())[0]
+                failures = _first(
+                    cur.execute(
+                        "SELECT count(*) FROM attempts WHERE run_id = ? AND outcome IN ('lost', 'error')", [run_id]
+                    ).fetchall()
+                )[0]
                 status = QUEUED if failures < max_attempts else FAILED
                 if status == FAILED:
                     error = f"gave up after {failures} failed attempts; last: {error}"
@@ -346,8 +449,16 @@ class Catalog:
             cur.execute("UPDATE runs SET worker = ? WHERE id = ?", [worker, run_id])
             cur.execute("UPDATE attempts SET worker = ? WHERE run_id = ? AND attempt = ?", [worker, run_id, attempt])
 
-    def _transition(self, cur: duckdb.DuckDBPyConnection, run_id: str, old: str, new: str, *,
-                    error: str | None = None, partial: bool = False) -> None:
+    def _transition(
+        self,
+        cur: duckdb.DuckDBPyConnection,
+        run_id: str,
+        old: str,
+        new: str,
+        *,
+        error: str | None = None,
+        partial: bool = False,
+    ) -> None:
         if new not in TRANSITIONS[old]:
             raise IllegalTransition(f"{old} -> {new}")
         now = _now()
@@ -357,7 +468,8 @@ class Catalog:
             "finished_at = CASE WHEN ? THEN ? ELSE finished_at END, "
             "lease_expires_at = CASE WHEN ? = 'running' THEN lease_expires_at ELSE NULL END "
             "WHERE id = ? AND status = ?",
-            [new, error, partial, now, final, now, new, run_id, old])
+            [new, error, partial, now, final, now, new, run_id, old],
+        )
 
     def request_cancel(self, run_id: str) -> RunRecord | None:
         """A queued run is cancelled at once; a running one stops after its current episode."""
@@ -381,8 +493,13 @@ class Catalog:
 
     def expire_leases(self) -> list[str]:
         """Running runs whose holder stopped renewing its lease: the attempt is lost."""
-        rows = self._cursor().execute(
-            f"SELECT id, attempts, worker FROM runs WHERE status = '{RUNNING}' AND lease_expires_at < ?", [_now()]).fetchall()
+        rows = (
+            self._cursor()
+            .execute(
+                f"SELECT id, attempts, worker FROM runs WHERE status = '{RUNNING}' AND lease_expires_at < ?", [_now()]
+            )
+            .fetchall()
+        )
         expired = []
         for run_id, attempt, worker in rows:
             try:
@@ -396,23 +513,31 @@ class Catalog:
     def attempts(self, run_id: str) -> list[dict[str, Any]]:
         cur = self._cursor().execute(
             "SELECT attempt, worker, first_episode, started_at, finished_at, outcome, error FROM attempts "
-            "WHERE run_id = ? ORDER BY attempt", [run_id])
+            "WHERE run_id = ? ORDER BY attempt",
+            [run_id],
+        )
         names = [d[0] for d in cur.description]
-        return [dict(zip(names, row)) for row in cur.fetchall()]
+        return [dict(zip(names, row, strict=False)) for row in cur.fetchall()]
 
     def episodes(self, run_id: str) -> list[dict[str, Any]]:
         cur = self._cursor().execute(
-            "SELECT episode, attempt, stored_at, seconds, physics_s, decide_s, fit_s, train_losses, peak_rss_mb FROM episodes "
-            "WHERE run_id = ? ORDER BY episode", [run_id])
+            "SELECT episode, attempt, stored_at, seconds, physics_s, decide_s, fit_s, train_losses, peak_rss_mb "
+            "FROM episodes "
+            "WHERE run_id = ? ORDER BY episode",
+            [run_id],
+        )
         names = [d[0] for d in cur.description]
-        return [dict(zip(names, row)) for row in cur.fetchall()]
+        return [dict(zip(names, row, strict=False)) for row in cur.fetchall()]
 
     def resume_point(self, run_id: str) -> tuple[int, pa.Table, bytes | None]:
         """(episodes stored, their pairs in order, the checkpoint written with the last one)."""
         cur = self._cursor()
         done = _first(cur.execute("SELECT episodes_done FROM runs WHERE id = ?", [run_id]).fetchall())[0]
-        row = _first(cur.execute("SELECT episode, state FROM checkpoints WHERE run_id = ? ORDER BY episode DESC LIMIT 1",
-                                 [run_id]).fetchall())
+        row = _first(
+            cur.execute(
+                "SELECT episode, state FROM checkpoints WHERE run_id = ? ORDER BY episode DESC LIMIT 1", [run_id]
+            ).fetchall()
+        )
         pairs = self.pairs_table(run_id)
         if done and (row is None or row[0] != done - 1):
             raise RuntimeError(f"run {run_id}: checkpoint does not match {done} stored episodes")
@@ -420,12 +545,16 @@ class Catalog:
 
     def checkpoint(self, run_id: str, episode: int) -> bytes | None:
         """The strategy state stored with ``episode`` (0-based) of a run."""
-        row = _first(self._cursor().execute("SELECT state FROM checkpoints WHERE run_id = ? AND episode = ?",
-                                            [run_id, episode]).fetchall())
+        row = _first(
+            self._cursor()
+            .execute("SELECT state FROM checkpoints WHERE run_id = ? AND episode = ?", [run_id, episode])
+            .fetchall()
+        )
         return row[0] if row else None
 
-    def _select(self, table: str, run_id: str, episode_from: int | None, episode_to: int | None,
-                order: str) -> tuple[str, list[Any]]:
+    def _select(
+        self, table: str, run_id: str, episode_from: int | None, episode_to: int | None, order: str
+    ) -> tuple[str, list[Any]]:
         sql = f"SELECT * FROM {table} WHERE run_id = ?"
         params: list[Any] = [run_id]
         if episode_from is not None:
@@ -440,51 +569,80 @@ class Catalog:
         sql, params = self._select("pairs", run_id, episode_from, episode_to, "episode, step")
         return self._cursor().sql(sql, params=params).to_arrow_table()
 
-    def pairs_reader(self, run_id: str, episode_from: int | None = None, episode_to: int | None = None,
-                     batch_rows: int = 10_000) -> pa.RecordBatchReader:
+    def pairs_reader(
+        self, run_id: str, episode_from: int | None = None, episode_to: int | None = None, batch_rows: int = 10_000
+    ) -> pa.RecordBatchReader:
         """The pairs as a stream of record batches, never the whole table in memory."""
         sql, params = self._select("pairs", run_id, episode_from, episode_to, "episode, step")
         return self._con.cursor().sql(sql, params=params).to_arrow_reader(batch_rows)
 
-    def control_steps_table(self, run_id: str, episode_from: int | None = None, episode_to: int | None = None) -> pa.Table:
+    def control_steps_table(
+        self, run_id: str, episode_from: int | None = None, episode_to: int | None = None
+    ) -> pa.Table:
         sql, params = self._select("control_steps", run_id, episode_from, episode_to, "episode, step, control_step")
         return self._cursor().sql(sql, params=params).to_arrow_table()
 
     # -- metric values, stored with the metric's version --------------------------------------------
     def get_metrics(self, run_id: str, checkpoint: int, encoder: str, version: str, data_key: str) -> dict | None:
         """Stored values, or None when missing or stale (another version or other data)."""
-        row = _first(self._cursor().execute(
-            "SELECT values FROM metrics WHERE run_id = ? AND checkpoint = ? AND encoder = ? AND version = ? AND data_key = ?",
-            [run_id, checkpoint, encoder, version, data_key]).fetchall())
+        row = _first(
+            self._cursor()
+            .execute(
+                "SELECT values FROM metrics "
+                "WHERE run_id = ? AND checkpoint = ? AND encoder = ? AND version = ? AND data_key = ?",
+                [run_id, checkpoint, encoder, version, data_key],
+            )
+            .fetchall()
+        )
         return json.loads(row[0]) if row else None
 
-    def put_metrics(self, run_id: str, checkpoint: int, encoder: str, version: str, data_key: str, values: dict) -> None:
+    def put_metrics(
+        self, run_id: str, checkpoint: int, encoder: str, version: str, data_key: str, values: dict
+    ) -> None:
         with self._transaction() as cur:
-            cur.execute("INSERT OR REPLACE INTO metrics VALUES (?, ?, ?, ?, ?, ?, ?)",
-                        [run_id, checkpoint, encoder, version, data_key, json.dumps(values), _now()])
+            cur.execute(
+                "INSERT OR REPLACE INTO metrics VALUES (?, ?, ?, ?, ?, ?, ?)",
+                [run_id, checkpoint, encoder, version, data_key, json.dumps(values), _now()],
+            )
 
     def get_report(self, experiment_id: str, key: str, version: str, data_key: str) -> bytes | None:
-        row = _first(self._cursor().execute(
-            "SELECT body FROM reports WHERE experiment_id = ? AND key = ? AND version = ? AND data_key = ?",
-            [experiment_id, key, version, data_key]).fetchall())
+        row = _first(
+            self._cursor()
+            .execute(
+                "SELECT body FROM reports WHERE experiment_id = ? AND key = ? AND version = ? AND data_key = ?",
+                [experiment_id, key, version, data_key],
+            )
+            .fetchall()
+        )
         return row[0] if row else None
 
     def put_report(self, experiment_id: str, key: str, version: str, data_key: str, body: bytes) -> None:
         with self._transaction() as cur:
-            cur.execute("INSERT OR REPLACE INTO reports VALUES (?, ?, ?, ?, ?, ?)",
-                        [experiment_id, key, version, data_key, body, _now()])
+            cur.execute(
+                "INSERT OR REPLACE INTO reports VALUES (?, ?, ?, ?, ?, ?)",
+                [experiment_id, key, version, data_key, body, _now()],
+            )
 
     def checkpoints(self, run_id: str) -> dict[int, bytes]:
         """Every stored strategy checkpoint of a run, by episode."""
-        rows = self._cursor().execute("SELECT episode, state FROM checkpoints WHERE run_id = ? ORDER BY episode",
-                                      [run_id]).fetchall()
+        rows = (
+            self._cursor()
+            .execute("SELECT episode, state FROM checkpoints WHERE run_id = ? ORDER BY episode", [run_id])
+            .fetchall()
+        )
         return {int(e): bytes(state) for e, state in rows}
 
     def commanded_velocity_table(self, run_id: str) -> pa.Table:
         """The blended velocity commands of a run at control-step resolution (for smoothness)."""
-        return self._cursor().sql(
-            "SELECT episode, step, control_step, v1, v2, v3, v4, v5, v6, v7 FROM control_steps WHERE run_id = ? "
-            "ORDER BY episode, step, control_step", params=[run_id]).to_arrow_table()
+        return (
+            self._cursor()
+            .sql(
+                "SELECT episode, step, control_step, v1, v2, v3, v4, v5, v6, v7 FROM control_steps WHERE run_id = ? "
+                "ORDER BY episode, step, control_step",
+                params=[run_id],
+            )
+            .to_arrow_table()
+        )
 
     def count_pairs(self, run_id: str) -> int:
         return _first(self._cursor().execute("SELECT count(*) FROM pairs WHERE run_id = ?", [run_id]).fetchall())[0]

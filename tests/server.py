@@ -22,8 +22,14 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, data_dir: Path, workers: int = 2, port: int | None = None, env: dict | None = None,
-                 extra_args: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        data_dir: Path,
+        workers: int = 2,
+        port: int | None = None,
+        env: dict | None = None,
+        extra_args: list[str] | None = None,
+    ) -> None:
         self.data_dir, self.workers = data_dir, workers
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -32,13 +38,28 @@ class Server:
         self.proc: subprocess.Popen | None = None
         self.log = data_dir / f"serve-{self.port}.log"
 
-    def start(self, timeout: float = 60.0) -> "Server":
+    def start(self, timeout: float = 60.0) -> Server:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = open(self.log, "ab")
         self.proc = subprocess.Popen(
-            [SANEX, "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir),
-             "--workers", str(self.workers), *self.extra_args],
-            stdout=self._log_file, stderr=subprocess.STDOUT, env=self.env)
+            [
+                SANEX,
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--data-dir",
+                str(self.data_dir),
+                "--workers",
+                str(self.workers),
+                *self.extra_args,
+            ],
+            stdout=self._log_file,
+            stderr=subprocess.STDOUT,
+            env=self.env,
+        )
+
         def up() -> bool:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"sanex serve exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")

@@ -53,10 +53,16 @@ GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps
         ({**GOOD, "config": {"seed": True}}, ["body", "config", "seed"]),
         ({**GOOD, "config": {"seed": 3}}, ["body", "config", "seed"]),
         ({**GOOD, "config": {"cma_popsize": True}}, ["body", "config", "cma_popsize"]),
-        ({**GOOD, "config": {"initial_joint_positions": [0, 3, 0, 0, 0, 0, 0]}}, ["body", "config", "initial_joint_positions", 1]),
+        (
+            {**GOOD, "config": {"initial_joint_positions": [0, 3, 0, 0, 0, 0, 0]}},
+            ["body", "config", "initial_joint_positions", 1],
+        ),
         ({**GOOD, "unknown": 1}, ["body", "unknown"]),
         ({"seeds": [0]}, ["body", "variants"]),
-        ({**GOOD, "seeds": list(range(10)), "config": {"episodes": 20, "steps_per_episode": 20}}, ["body", "config", "episodes"]),
+        (
+            {**GOOD, "seeds": list(range(10)), "config": {"episodes": 20, "steps_per_episode": 20}},
+            ["body", "config", "episodes"],
+        ),
     ],
 )
 def test_bad_experiments_are_refused_naming_the_field_and_nothing_is_written(client, body, loc):
@@ -76,11 +82,18 @@ def test_a_malformed_body_is_a_422(client, content):
     assert count(client) == before
 
 
-@pytest.mark.parametrize("method, path", [
-    ("GET", "/runs/run_nope"), ("GET", "/experiments/exp_nope"), ("POST", "/runs/run_nope/cancel"),
-    ("POST", "/experiments/exp_nope/cancel"), ("GET", "/runs/run_nope/pairs"), ("GET", "/runs/run_nope/events"),
-    ("GET", "/runs/run_nope/episodes"),
-])
+@pytest.mark.parametrize(
+    "method, path",
+    [
+        ("GET", "/runs/run_nope"),
+        ("GET", "/experiments/exp_nope"),
+        ("POST", "/runs/run_nope/cancel"),
+        ("POST", "/experiments/exp_nope/cancel"),
+        ("GET", "/runs/run_nope/pairs"),
+        ("GET", "/runs/run_nope/events"),
+        ("GET", "/runs/run_nope/episodes"),
+    ],
+)
 def test_unknown_ids_are_404(client, method, path):
     response = client.request(method, path)
     assert response.status_code == 404 and "nope" in response.json()["detail"]
@@ -88,8 +101,12 @@ def test_unknown_ids_are_404(client, method, path):
 
 def test_bad_pairs_queries_are_422(client):
     run_id = client.post("/experiments", json={**GOOD, "name": "pairs-query"}).json()["runs"][0]["id"]
-    for params, field in [({"format": "xml"}, "format"), ({"episode_from": -1}, "episode_from"),
-                          ({"episode_from": 3, "episode_to": 1}, "episode_to"), ({"episode_to": "x"}, "episode_to")]:
+    for params, field in [
+        ({"format": "xml"}, "format"),
+        ({"episode_from": -1}, "episode_from"),
+        ({"episode_from": 3, "episode_to": 1}, "episode_to"),
+        ({"episode_to": "x"}, "episode_to"),
+    ]:
         response = client.get(f"/runs/{run_id}/pairs", params=params)
         assert response.status_code == 422 and field in str(response.json()["detail"]), (params, response.text)
 
@@ -104,13 +121,26 @@ def test_booleans_are_not_integers_in_query_parameters(client):
     assert client.get("/experiments", params={"limit": "true"}).status_code == 422
 
 
-@pytest.mark.parametrize("route, body, field", [
-    ("heartbeat", {"attempt": True}, "attempt"),
-    ("finish", {"attempt": True, "outcome": "succeeded"}, "attempt"),
-    ("episodes", {"attempt": 1, "episode": False, "pairs": "", "control_steps": "", "checkpoint": ""}, "episode"),
-    ("episodes", {"attempt": 1, "episode": 0, "pairs": "", "control_steps": "", "checkpoint": "",
-                  "timings": {"physics_s": True}}, "physics_s"),
-])
+@pytest.mark.parametrize(
+    "route, body, field",
+    [
+        ("heartbeat", {"attempt": True}, "attempt"),
+        ("finish", {"attempt": True, "outcome": "succeeded"}, "attempt"),
+        ("episodes", {"attempt": 1, "episode": False, "pairs": "", "control_steps": "", "checkpoint": ""}, "episode"),
+        (
+            "episodes",
+            {
+                "attempt": 1,
+                "episode": 0,
+                "pairs": "",
+                "control_steps": "",
+                "checkpoint": "",
+                "timings": {"physics_s": True},
+            },
+            "physics_s",
+        ),
+    ],
+)
 def test_booleans_are_not_numbers_in_a_workers_requests(client, route, body, field):
     """Found by schemathesis: a heartbeat with "attempt": true was taken for attempt 1."""
     exp = client.post("/experiments", json={**GOOD, "name": f"strict {route} {field}"}).json()
@@ -126,16 +156,40 @@ def test_schemathesis_finds_no_server_error_and_no_response_contradicting_the_sc
     uniqueness of an idempotent submission) refuse some schema-valid bodies by design."""
     cli = Path(sys.executable).with_name("schemathesis")
     proc = subprocess.run(
-        [str(cli), "run", f"{server.url}/openapi.json", "--checks", "all", "--exclude-checks", "positive_data_acceptance",
-         "-n", "30", "--seed", "1", "--request-timeout", "20"],
-        capture_output=True, text=True, timeout=600)
+        [
+            str(cli),
+            "run",
+            f"{server.url}/openapi.json",
+            "--checks",
+            "all",
+            "--exclude-checks",
+            "positive_data_acceptance",
+            "-n",
+            "30",
+            "--seed",
+            "1",
+            "--request-timeout",
+            "20",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-6000:]
     assert "passed" in proc.stdout and " 5xx" not in proc.stdout
     assert " 500 " not in server.log.read_text()
 
 
-@pytest.mark.parametrize("path", ["/runs/{run}/recording.rrd", "/runs/{run}/metrics", "/experiments/{exp}/report",
-                                  "/experiments/{exp}/recording.rrd", "/experiments/{exp}/figures/end_effector.png"])
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/runs/{run}/recording.rrd",
+        "/runs/{run}/metrics",
+        "/experiments/{exp}/report",
+        "/experiments/{exp}/recording.rrd",
+        "/experiments/{exp}/figures/end_effector.png",
+    ],
+)
 def test_results_of_a_run_with_no_stored_episode_are_409(client, path):
     exp = client.post("/experiments", json={**GOOD, "name": "nothing stored"}).json()
     response = client.get(path.format(run=exp["runs"][0]["id"], exp=exp["id"]))

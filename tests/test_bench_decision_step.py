@@ -2,10 +2,10 @@
 how rounds are averaged and how the ratios are formed. The measurements themselves are the
 benchmark's, not a test's."""
 
-import pytest
-
 import json
 import math
+
+import pytest
 
 from benchmarks.bench_decision_step import PARTS, mean_row, ratio, without_nan
 
@@ -15,8 +15,18 @@ EXTRA = ("fit_in_step", "fit_episode_end_amortised", "queries", "kernels", "epis
 def measured(physics, fit, decide, actions, rss=500.0, load=(0.5, 1.0)):
     """A row as measure_steps + task_row give it (encode, density, search: parts of decide)."""
     row = {p: 0.0 for p in PARTS} | {k: 0.0 for k in EXTRA}
-    row.update(physics=physics, fit=fit, decide=decide, search=decide, total=physics + fit + decide,
-               actions=actions, peak_rss_mb=rss, load_average=list(load), variant="pca", impl="x")
+    row.update(
+        physics=physics,
+        fit=fit,
+        decide=decide,
+        search=decide,
+        total=physics + fit + decide,
+        actions=actions,
+        peak_rss_mb=rss,
+        load_average=list(load),
+        variant="pca",
+        impl="x",
+    )
     return row
 
 

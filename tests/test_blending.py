@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from workers.blending import blend_acceleration, blend_velocity, control_taus
+from engine.blending import blend_acceleration, blend_velocity, control_taus
 
 VC = np.array([1.0, -0.5, 0.2, 0.0, 0.3, -0.1, 0.05])
 VN = np.array([-1.0, 0.5, 0.1, 0.4, 0.3, 0.2, -0.05])
@@ -28,7 +28,7 @@ def test_acceleration_is_the_numerical_derivative_of_the_velocity():
 def test_velocity_and_acceleration_are_continuous_across_decision_steps():
     actions = [VC, VN, VC * 0.5, -VN]
     h = 1e-6
-    for v_prev, v_mid, v_next in zip(actions, actions[1:], actions[2:]):
+    for v_prev, v_mid, v_next in zip(actions, actions[1:], actions[2:], strict=False):
         # The decision step blending v_prev -> v_mid ends where the next (v_mid -> v_next) starts.
         np.testing.assert_allclose(blend_velocity(1.0, v_prev, v_mid), blend_velocity(0.0, v_mid, v_next), atol=1e-15)
         left = blend_acceleration(1.0 - h, v_prev, v_mid)

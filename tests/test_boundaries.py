@@ -39,11 +39,17 @@ def test_storage_knows_nothing_of_the_http_layer_or_the_engine():
 
 
 def test_every_rerun_import_is_in_one_module():
-    users = [p for pkg in ("service", "workers", "storage", "benchmarks") for p in modules(pkg) if "rerun" in imports(p)]
+    users = [
+        p for pkg in ("service", "workers", "storage", "benchmarks") for p in modules(pkg) if "rerun" in imports(p)
+    ]
     assert [p.relative_to(ROOT).as_posix() for p in users] == ["service/recording.py"]
 
 
 def test_ray_is_imported_only_by_its_executor():
-    users = [p.relative_to(ROOT).as_posix() for pkg in ("service", "workers", "storage") for p in modules(pkg)
-             if "ray" in imports(p)]
+    users = [
+        p.relative_to(ROOT).as_posix()
+        for pkg in ("service", "workers", "storage")
+        for p in modules(pkg)
+        if "ray" in imports(p)
+    ]
     assert users in ([], ["workers/ray_executor.py"])

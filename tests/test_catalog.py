@@ -5,9 +5,9 @@ from __future__ import annotations
 import pyarrow as pa
 import pytest
 
+from engine.config import ExperimentConfig
+from engine.runner import JobSpec, run_job
 from storage.catalog import Catalog, IllegalTransition, NewRun, StaleAttempt
-from workers.config import ExperimentConfig
-from workers.runner import JobSpec, run_job
 
 CONFIG = ExperimentConfig(episodes=2, steps_per_episode=3)
 
@@ -29,17 +29,29 @@ def catalog(tmp_path):
 
 
 def new_experiment(catalog: Catalog, n_runs: int = 1, max_attempts: int = 2) -> list[str]:
-    runs = [NewRun("baseline", i, CONFIG.model_dump(mode="json"), CONFIG.config_hash(), CONFIG.episodes) for i in range(n_runs)]
-    exp, created = catalog.create_experiment("e", {"k": n_runs}, f"hash{n_runs}", runs, code_version="test",
-                                             package_versions={}, max_attempts=max_attempts)
+    runs = [
+        NewRun("baseline", i, CONFIG.model_dump(mode="json"), CONFIG.config_hash(), CONFIG.episodes)
+        for i in range(n_runs)
+    ]
+    exp, created = catalog.create_experiment(
+        "e", {"k": n_runs}, f"hash{n_runs}", runs, code_version="test", package_versions={}, max_attempts=max_attempts
+    )
     assert created
     return [r.id for r in catalog.list_runs(exp.id)]
 
 
 def store(catalog, run_id, attempt, episodes, i):
     r = episodes[i]
-    return catalog.store_episode(run_id, attempt, i, with_run_id(r.pairs, run_id), with_run_id(r.control_steps, run_id),
-                                 r.checkpoint, r.timings, r.train_losses)
+    return catalog.store_episode(
+        run_id,
+        attempt,
+        i,
+        with_run_id(r.pairs, run_id),
+        with_run_id(r.control_steps, run_id),
+        r.checkpoint,
+        r.timings,
+        r.train_losses,
+    )
 
 
 def test_a_run_goes_queued_running_succeeded(catalog, episodes):
@@ -75,7 +87,7 @@ def test_an_episode_is_stored_whole_or_not_at_all(catalog, episodes):
     catalog.claim_next("w", 60)
     r = episodes[0]
     broken_control = with_run_id(r.control_steps, run_id).drop_columns(["v7"])  # the second insert fails
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017  (whichever error DuckDB raises for the missing column)
         catalog.store_episode(run_id, 1, 0, with_run_id(r.pairs, run_id), broken_control, r.checkpoint, r.timings, [])
     assert catalog.count_pairs(run_id) == 0 and catalog.get_run(run_id).episodes_done == 0
     assert catalog.resume_point(run_id)[2] is None
@@ -136,9 +148,14 @@ def test_orphans_and_expired_leases_lose_their_attempt(catalog):
 
 def test_idempotent_experiments_and_forced_copies(catalog):
     run = NewRun("pca", 0, CONFIG.model_dump(mode="json"), CONFIG.config_hash(), 2)
-    first, created = catalog.create_experiment("x", {}, "same", [run], code_version="t", package_versions={}, max_attempts=1)
-    again, created_again = catalog.create_experiment("x", {}, "same", [run], code_version="t", package_versions={}, max_attempts=1)
-    forced, created_forced = catalog.create_experiment("x", {}, "same", [run], code_version="t", package_versions={},
-                                                       max_attempts=1, force=True)
+    first, created = catalog.create_experiment(
+        "x", {}, "same", [run], code_version="t", package_versions={}, max_attempts=1
+    )
+    again, created_again = catalog.create_experiment(
+        "x", {}, "same", [run], code_version="t", package_versions={}, max_attempts=1
+    )
+    forced, created_forced = catalog.create_experiment(
+        "x", {}, "same", [run], code_version="t", package_versions={}, max_attempts=1, force=True
+    )
     assert (created, created_again, created_forced) == (True, False, True)
     assert again.id == first.id != forced.id and len(catalog.list_runs()) == 2

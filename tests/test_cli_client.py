@@ -25,7 +25,9 @@ def server(tmp_path_factory):
 
 
 def submit(server, *args, timeout=180):
-    return subprocess.run([SANEX, "submit", "--url", server.url, *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [SANEX, "submit", "--url", server.url, *args], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_submit_waits_with_progress_and_reports_success(server, tmp_path):
@@ -62,16 +64,27 @@ def test_submit_bad_input_exits_2_naming_the_field(server, tmp_path):
 
 
 def test_submit_to_an_unreachable_service_exits_1():
-    proc = subprocess.run([SANEX, "submit", "--preset", "demo", "--url", f"http://127.0.0.1:{free_port()}"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [SANEX, "submit", "--preset", "demo", "--url", f"http://127.0.0.1:{free_port()}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1 and "cannot reach" in proc.stderr
 
 
 def test_the_readme_demo_command_runs_the_demo_to_completion(tmp_path):
     port = free_port()
     env = {**os.environ, "SANEX_PORT": str(port), "SANEX_DATA_DIR": str(tmp_path / "data")}
-    proc = subprocess.Popen(["bash", str(ROOT / "scripts" / "demo.sh")], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        ["bash", str(ROOT / "scripts" / "demo.sh")],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     lines = []
     try:
         deadline = time.monotonic() + 300

@@ -6,15 +6,23 @@ import subprocess
 import duckdb
 import pytest
 
-PAIR_COLUMNS = ["run_id", "episode", "step"] + [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] \
-    + [f"a{i}" for i in range(1, 8)] + ["ee_x", "ee_y", "ee_z"]
+PAIR_COLUMNS = (
+    ["run_id", "episode", "step"]
+    + [f"q{i}" for i in range(1, 8)]
+    + [f"dq{i}" for i in range(1, 8)]
+    + [f"a{i}" for i in range(1, 8)]
+    + ["ee_x", "ee_y", "ee_z"]
+)
 
 
 @pytest.mark.parametrize("variant", ["baseline", "pca", "autoencoder", "uniform", "max_speed"])
 def test_a_short_run_writes_one_row_per_decision_step(tmp_path, sanex_cmd, variant):
     db = tmp_path / "runs.duckdb"
-    proc = subprocess.run([sanex_cmd, "run", "--variant", variant, "--episodes", "3", "--steps", "7", "--seed", "0",
-                           "--db", str(db)], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sanex_cmd, "run", "--variant", variant, "--episodes", "3", "--steps", "7", "--seed", "0", "--db", str(db)],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     con = duckdb.connect(str(db), read_only=True)
     columns = [r[0] for r in con.execute("DESCRIBE pairs").fetchall()]
@@ -22,7 +30,8 @@ def test_a_short_run_writes_one_row_per_decision_step(tmp_path, sanex_cmd, varia
     assert con.execute("SELECT count(*), count(DISTINCT episode) FROM pairs").fetchall() == [(21, 3)]
     assert con.execute("SELECT count(*) FROM control_steps").fetchall() == [(21 * 20,)]
     status, variant_, config_hash, versions = con.execute(
-        "SELECT status, variant, config_hash, package_versions FROM runs").fetchall()[0]
+        "SELECT status, variant, config_hash, package_versions FROM runs"
+    ).fetchall()[0]
     assert (status, variant_) == ("succeeded", variant) and len(config_hash) == 64
     assert "torch" in json.loads(versions)
 
@@ -31,8 +40,11 @@ def test_a_config_file_sets_any_field(tmp_path, sanex_cmd):
     config = tmp_path / "c.json"
     config.write_text(json.dumps({"episodes": 2, "steps_per_episode": 4, "velocity_limit_deg_s": 5.0}))
     db = tmp_path / "r.duckdb"
-    proc = subprocess.run([sanex_cmd, "run", "--variant", "max_speed", "--config", str(config), "--db", str(db), "--quiet"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sanex_cmd, "run", "--variant", "max_speed", "--config", str(config), "--db", str(db), "--quiet"],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     con = duckdb.connect(str(db), read_only=True)
     assert con.execute("SELECT count(*), max(abs(a1)) FROM pairs").fetchall()[0][0] == 8
@@ -41,8 +53,25 @@ def test_a_config_file_sets_any_field(tmp_path, sanex_cmd):
 
 def test_search_flag_picks_the_lean_search_and_episodes_record_the_worker_memory(tmp_path, sanex_cmd):
     db = tmp_path / "lean.duckdb"
-    proc = subprocess.run([sanex_cmd, "run", "--variant", "pca", "--episodes", "2", "--steps", "6", "--search", "lean",
-                           "--db", str(db), "--quiet"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sanex_cmd,
+            "run",
+            "--variant",
+            "pca",
+            "--episodes",
+            "2",
+            "--steps",
+            "6",
+            "--search",
+            "lean",
+            "--db",
+            str(db),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     con = duckdb.connect(str(db), read_only=True)
     assert json.loads(con.execute("SELECT config FROM runs").fetchall()[0][0])["search"] == "lean"
@@ -50,8 +79,11 @@ def test_search_flag_picks_the_lean_search_and_episodes_record_the_worker_memory
     assert con.execute("SELECT DISTINCT stop_reason FROM pairs WHERE episode = 1").fetchall() == [("maxiter",)]
     peaks = [r[0] for r in con.execute("SELECT peak_rss_mb FROM episodes ORDER BY episode").fetchall()]
     assert len(peaks) == 2 and 100 < peaks[0] <= peaks[1] < 4096  # torch and PyBullet are loaded: > 100 MiB
-    bad = subprocess.run([sanex_cmd, "run", "--variant", "pca", "--search", "cmaes", "--db", str(tmp_path / "no.duckdb")],
-                         capture_output=True, text=True)
+    bad = subprocess.run(
+        [sanex_cmd, "run", "--variant", "pca", "--search", "cmaes", "--db", str(tmp_path / "no.duckdb")],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "--search" in bad.stderr and not (tmp_path / "no.duckdb").exists()
 
 
@@ -86,7 +118,8 @@ def test_a_bad_config_file_exits_2(tmp_path, sanex_cmd, config, field):
     path = tmp_path / "c.json"
     path.write_text(json.dumps(config).replace('"nan"', "NaN"))
     db = tmp_path / "r.duckdb"
-    proc = subprocess.run([sanex_cmd, "run", "--variant", "pca", "--config", str(path), "--db", str(db)],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sanex_cmd, "run", "--variant", "pca", "--config", str(path), "--db", str(db)], capture_output=True, text=True
+    )
     assert proc.returncode == 2 and field in proc.stderr, proc.stderr
     assert not db.exists()

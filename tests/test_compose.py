@@ -14,8 +14,11 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_compose_file_validates_against_the_compose_specification():
     cli = Path(sys.executable).with_name("check-jsonschema")
-    proc = subprocess.run([str(cli), "--builtin-schema", "vendor.compose-spec", str(ROOT / "compose.yaml")],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [str(cli), "--builtin-schema", "vendor.compose-spec", str(ROOT / "compose.yaml")],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 

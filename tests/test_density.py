@@ -1,4 +1,4 @@
-"""The exact Gaussian KDE (workers/density.py) against the definition and hand values.
+"""The exact Gaussian KDE (engine/density.py) against the definition and hand values.
 
 The reference is the definition computed the slow, safe way: every squared distance, then
 log-sum-exp. (sklearn's tree-based ``score_samples`` is not used as the reference: even at
@@ -12,15 +12,18 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from workers import density
-from workers.density import GaussianKDE
+from engine import density
+from engine.density import GaussianKDE
 
 
 def reference_log_density(queries, points, bandwidth):
     d2 = ((queries[:, None, :] - points[None, :, :]) ** 2).sum(axis=-1)
     d = points.shape[1]
-    return (logsumexp(-d2 / (2 * bandwidth**2), axis=1) - math.log(len(points))
-            - 0.5 * d * math.log(2 * math.pi * bandwidth**2))
+    return (
+        logsumexp(-d2 / (2 * bandwidth**2), axis=1)
+        - math.log(len(points))
+        - 0.5 * d * math.log(2 * math.pi * bandwidth**2)
+    )
 
 
 def test_one_point_by_hand():
@@ -36,8 +39,9 @@ def test_one_instance_many_calls_of_other_sizes_equals_the_definition():
     kde = GaussianKDE(points, bandwidth=0.5)
     for rows in (16, 3, 1, 16, 40, 7):
         queries = rng.normal(size=(rows, 5)) * 2 + 3.0
-        np.testing.assert_allclose(kde.log_density(queries), reference_log_density(queries, points, 0.5),
-                                   rtol=1e-12, atol=0)
+        np.testing.assert_allclose(
+            kde.log_density(queries), reference_log_density(queries, points, 0.5), rtol=1e-12, atol=0
+        )
 
 
 def test_blocks_and_far_queries_equal_the_definition(monkeypatch):
@@ -64,8 +68,9 @@ def test_kernels_that_underflow_beside_ones_that_do_not_equal_the_definition():
     radius = np.linalg.norm(centred, axis=1).max()
     assert kde._floor_norm2 == pytest.approx((np.sqrt(700.0 / 2.0) - radius) ** 2, rel=1e-9)
     assert (np.sum((queries - points.mean(axis=0)) ** 2, axis=1) > kde._floor_norm2).all()
-    np.testing.assert_allclose(kde.log_density(queries), reference_log_density(queries, points, 0.5),
-                               rtol=1e-12, atol=0)
+    np.testing.assert_allclose(
+        kde.log_density(queries), reference_log_density(queries, points, 0.5), rtol=1e-12, atol=0
+    )
 
 
 def test_near_sums_over_the_points_that_matter_and_equals_the_definition():
@@ -86,11 +91,14 @@ def test_near_sums_over_the_points_that_matter_and_equals_the_definition():
     expected = reference_log_density(cluster, points, 0.5)
     # a density within RTOL relative = its log within RTOL (plus the rounding of large logs)
     np.testing.assert_allclose(got, expected, rtol=1e-15, atol=2 * density.RTOL)
-    for queries in (reference + rng.normal(size=(8, 5)),  # wider than a search's candidates
-                    np.full((3, 5), 60.0),  # every kernel underflows
-                    np.vstack([cluster[:4], np.full((1, 5), -9.0)])):  # one query far from the rest
-        np.testing.assert_allclose(view.log_density(queries), reference_log_density(queries, points, 0.5),
-                                   rtol=1e-15, atol=2 * density.RTOL)
+    for queries in (
+        reference + rng.normal(size=(8, 5)),  # wider than a search's candidates
+        np.full((3, 5), 60.0),  # every kernel underflows
+        np.vstack([cluster[:4], np.full((1, 5), -9.0)]),
+    ):  # one query far from the rest
+        np.testing.assert_allclose(
+            view.log_density(queries), reference_log_density(queries, points, 0.5), rtol=1e-15, atol=2 * density.RTOL
+        )
     far = kde.near(np.full(5, 50.0))  # a useless reference: every point kept
     np.testing.assert_allclose(far.log_density(cluster), expected, rtol=1e-12, atol=0)
     assert far.kernel_evaluations == 16 * 4000

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from benchmarks.naive import AutogradAutoencoder
-from workers.config import ExperimentConfig
-from workers.encoders import AutoencoderEncoder
-from workers.runner import configure_determinism
+from engine.config import ExperimentConfig
+from engine.encoders import AutoencoderEncoder
+from engine.runner import configure_determinism
 
 
 def pairs(rows: int, seed: int) -> np.ndarray:
@@ -35,10 +35,13 @@ def assert_same_tensors(a: dict, b: dict, rtol: float = 0.0) -> None:
             assert a[key] == b[key], key
 
 
-@pytest.mark.parametrize("overrides", [
-    {},  # the thesis' net and batch
-    {"standardize": True, "ae_hidden": 9, "latent_dim": 3, "ae_batch_size": 64, "ae_learning_rate": 3e-3},
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},  # the thesis' net and batch
+        {"standardize": True, "ae_hidden": 9, "latent_dim": 3, "ae_batch_size": 64, "ae_learning_rate": 3e-3},
+    ],
+)
 def test_hand_written_training_is_autograd_and_adam_bit_for_bit(overrides):
     """Two episode ends in a row (Adam's state carries over), batches that leave a remainder of
     one row and of many: the same losses, weights and optimiser state, bit for bit."""
@@ -77,12 +80,15 @@ def test_training_continues_bit_for_bit_from_a_checkpoint(torch_exact):
     assert_same_tensors(straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"])
 
 
-@pytest.mark.parametrize("overrides", [
-    {},  # the thesis' net and batch
-    {"standardize": True, "ae_hidden": 9, "latent_dim": 3, "ae_batch_size": 64, "ae_learning_rate": 3e-3},
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},  # the thesis' net and batch
+        {"standardize": True, "ae_hidden": 9, "latent_dim": 3, "ae_batch_size": 64, "ae_learning_rate": 3e-3},
+    ],
+)
 def test_compiled_training_is_torchs_to_float32_rounding(overrides):
-    """``torch_exact=False`` (search: lean) trains with workers.kernels.train_autoencoder: from
+    """``torch_exact=False`` (search: lean) trains with engine.kernels.train_autoencoder: from
     the same weights, on the same minibatches, over two episode ends, the losses, the weights and
     Adam's moments stay within float32 rounding (grown over the steps) of torch's, Adam counts
     the same steps, and it does learn. Adam's update does not see a gradient's scale, but its
@@ -100,8 +106,9 @@ def test_compiled_training_is_torchs_to_float32_rounding(overrides):
         compiled_opt, torch_opt = compiled.optimizer.state_dict(), torch_trained.optimizer.state_dict()
         assert compiled_opt["param_groups"] == torch_opt["param_groups"]
         assert_same_tensors(torch_opt["state"], compiled_opt["state"], rtol=1e-3)
-        assert [float(st["step"]) for st in compiled_opt["state"].values()] == \
-            [float(st["step"]) for st in torch_opt["state"].values()]
+        assert [float(st["step"]) for st in compiled_opt["state"].values()] == [
+            float(st["step"]) for st in torch_opt["state"].values()
+        ]
         np.testing.assert_allclose(compiled.encode(data), torch_trained.encode(data), rtol=1e-3, atol=1e-4)
 
 

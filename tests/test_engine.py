@@ -11,13 +11,13 @@ import pybullet
 import pytest
 import torch
 
-from workers.config import ExperimentConfig
-from workers.encoders import AutoencoderEncoder, PCAEncoder
-from workers.env import KukaEnv
-from workers.runner import JobSpec, ResumeState, run_job
-from workers.strategies import History, make_strategy
-from workers.strategies.baseline import sample_baseline_action
-from workers.strategies.novelty import SEED_BOUND, constraint_penalty
+from engine.config import ExperimentConfig
+from engine.encoders import AutoencoderEncoder, PCAEncoder
+from engine.env import KukaEnv
+from engine.runner import JobSpec, ResumeState, run_job
+from engine.strategies import History, make_strategy
+from engine.strategies.baseline import sample_baseline_action
+from engine.strategies.novelty import SEED_BOUND, constraint_penalty
 
 LIMIT = np.radians(10.0)
 
@@ -89,15 +89,21 @@ def test_switching_collision_detection_off_changes_no_bit():
 def test_constraint_penalty_is_eq_a1_first_case():
     """B + the total excess over the box where some |a_i| > a_c, else 0; by hand, and against the
     same sum written in numpy on random populations (bit for bit: it is the same left-to-right sum)."""
-    actions = np.array([[0.1, -0.2, 0.0, 0.3, -0.5, 0.5, 0.2],  # on the boundary: feasible
-                        [0.7, 0.0, 0.0, 0.0, 0.0, 0.0, -0.6],  # 0.2 + 0.1 over
-                        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    actions = np.array(
+        [
+            [0.1, -0.2, 0.0, 0.3, -0.5, 0.5, 0.2],  # on the boundary: feasible
+            [0.7, 0.0, 0.0, 0.0, 0.0, 0.0, -0.6],  # 0.2 + 0.1 over
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ]
+    )
     np.testing.assert_allclose(constraint_penalty(actions, 0.5, 10.0), [0.0, 10.3, 0.0], rtol=0, atol=1e-15)
     rng = np.random.default_rng(8)
     for _ in range(200):
         population = rng.normal(0.0, rng.uniform(0.05, 1.0), (int(rng.integers(1, 20)), 7))
         excess = np.maximum(np.abs(population) - 0.5, 0.0).sum(axis=1)
-        np.testing.assert_array_equal(constraint_penalty(population, 0.5, 10.0), np.where(excess > 0, 10.0 + excess, 0.0))
+        np.testing.assert_array_equal(
+            constraint_penalty(population, 0.5, 10.0), np.where(excess > 0, 10.0 + excess, 0.0)
+        )
 
 
 @pytest.mark.parametrize("standardize", [False, True])
@@ -113,7 +119,7 @@ def test_candidate_encoders_give_the_codes_of_the_whole_pairs(standardize):
     ae.train(data, seed=4)
     state = rng.normal(size=14)
     by_state = {pca: pca.candidate_encoder(state), ae: ae.candidate_encoder(state)}
-    # the compiled encoder (workers.kernels) where it is torch's arithmetic on this machine, else torch's
+    # the compiled encoder (engine.kernels) where it is torch's arithmetic on this machine, else torch's
     assert (by_state[ae].kernel_args is not None) == ae.compiled_matches_torch()
     lean = ae.candidate_encoder(state, torch_codes=False)  # search: lean's, compiled on any machine
     assert lean.kernel_args is not None
@@ -131,8 +137,16 @@ def _history_of_baseline(config, episodes=2):
     rng = np.random.default_rng(11)
     pairs = []
     for r in run_job(JobSpec("h", "baseline", config)):
-        pairs.append(np.column_stack([r.pairs.column(c).to_numpy() for c in
-                                      [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]]))
+        pairs.append(
+            np.column_stack(
+                [
+                    r.pairs.column(c).to_numpy()
+                    for c in [f"q{i}" for i in range(1, 8)]
+                    + [f"dq{i}" for i in range(1, 8)]
+                    + [f"a{i}" for i in range(1, 8)]
+                ]
+            )
+        )
     return History(pairs[:episodes]), rng
 
 
@@ -204,7 +218,7 @@ def test_resuming_from_a_checkpoint_continues_exactly(variant):
     resume = ResumeState(2, pa.concat_tables([r.pairs for r in full[:2]]), full[1].checkpoint)
     rest = list(run_job(JobSpec("r", variant, config), resume))
     assert [r.episode for r in rest] == [2, 3]
-    for a, b in zip(full[2:], rest):
+    for a, b in zip(full[2:], rest, strict=False):
         assert a.pairs.equals(b.pairs) and a.control_steps.equals(b.control_steps)
 
 
@@ -216,8 +230,9 @@ def test_the_search_chooses_how_the_autoencoder_trains():
     history, _ = _history_of_baseline(ExperimentConfig(episodes=2, steps_per_episode=30, seed=5))
     trained = {}
     for search, torch_exact in (("cma", True), ("lean", False)):
-        strategy = make_strategy("autoencoder", ExperimentConfig(seed=5, ae_epochs=4, search=search),
-                                 np.random.default_rng(5))
+        strategy = make_strategy(
+            "autoencoder", ExperimentConfig(seed=5, ae_epochs=4, search=search), np.random.default_rng(5)
+        )
         reference = copy.deepcopy(strategy.encoder)
         seed = int(copy.deepcopy(strategy.rng).integers(1, SEED_BOUND))  # the training seed end_episode draws
         reference.train(history.all(), seed=seed, torch_exact=torch_exact)
@@ -233,5 +248,6 @@ def test_autoencoder_trains_at_every_episode_end_and_its_loss_falls():
     config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=1)
     results = list(run_job(JobSpec("r", "autoencoder", config)))
     losses = [r.train_losses for r in results]
-    assert all(len(l) == config.ae_epochs for l in losses)
-    assert all(l[-1] < l[0] for l in losses)  # each training lowers the loss on its data
+    assert all(len(epoch_losses) == config.ae_epochs for epoch_losses in losses)
+    # each training lowers the loss on its data
+    assert all(epoch_losses[-1] < epoch_losses[0] for epoch_losses in losses)

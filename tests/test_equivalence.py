@@ -13,10 +13,10 @@ import pyarrow as pa
 import pytest
 
 from benchmarks.naive import make_naive_strategy, run_strategy
-from workers.config import ExperimentConfig
-from workers.runner import JobSpec, run_job
-from workers.strategies import make_strategy
-from workers.strategies.novelty import constraint_penalty
+from engine.config import ExperimentConfig
+from engine.runner import JobSpec, run_job
+from engine.strategies import make_strategy
+from engine.strategies.novelty import constraint_penalty
 
 COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
 
@@ -49,7 +49,7 @@ def test_fast_engine_and_naive_reference_choose_the_same_actions(variant, kde_re
 
     # Episode 0 draws the baseline; episodes 1-2 search at 6 steps x 50 iterations each.
     assert len(fast_calls) == len(naive_calls) == 2 * 6 * 50
-    for (fast_x, fast_f), (naive_x, naive_f) in zip(fast_calls, naive_calls):
+    for (fast_x, fast_f), (naive_x, naive_f) in zip(fast_calls, naive_calls, strict=False):
         np.testing.assert_array_equal(fast_x, naive_x)  # same candidates, bit for bit
         infeasible = constraint_penalty(fast_x, config.velocity_limit, config.constraint_penalty) > 0
         np.testing.assert_array_equal(fast_f[infeasible], naive_f[infeasible])
@@ -57,10 +57,10 @@ def test_fast_engine_and_naive_reference_choose_the_same_actions(variant, kde_re
         assert np.argmin(fast_f) == np.argmin(naive_f)
     assert (~np.isfinite(np.concatenate([f for _, f in fast_calls]))).sum() == 0
 
-    for a, b in zip(fast_run, naive_run):
+    for a, b in zip(fast_run, naive_run, strict=False):
         np.testing.assert_array_equal(a.states, b.states)
         np.testing.assert_array_equal(a.actions, b.actions)
-        for ca, cb in zip(a.choices, b.choices):
+        for ca, cb in zip(a.choices, b.choices, strict=False):
             assert (ca.iterations, ca.evaluations, ca.stop_reason) == (cb.iterations, cb.evaluations, cb.stop_reason)
             assert ca.log_density == pytest.approx(cb.log_density, abs=1e-9, nan_ok=True)
 

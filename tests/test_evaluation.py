@@ -1,5 +1,5 @@
-"""workers.evaluation on runs of the real engine (tiny configs), checked against the pure metric
-functions of workers.metrics and against hand-computed means and variances over seeds."""
+"""evaluation.evaluation on runs of the real engine (tiny configs), checked against the pure metric
+functions of evaluation.metrics and against hand-computed means and variances over seeds."""
 
 from __future__ import annotations
 
@@ -10,10 +10,12 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from workers.config import ExperimentConfig
-from workers.encoders import AutoencoderEncoder, PCAEncoder
-from workers.env import KukaEnv
-from workers.evaluation import (
+from engine.config import ExperimentConfig
+from engine.encoders import AutoencoderEncoder, PCAEncoder
+from engine.env import KukaEnv
+from engine.records import CMD, EE, PAIR_COLUMNS
+from engine.runner import JobSpec, run_job
+from evaluation.evaluation import (
     METRICS_VERSION,
     RunData,
     check_checkpoints,
@@ -27,7 +29,7 @@ from workers.evaluation import (
     run_data_from_results,
     run_metrics,
 )
-from workers.metrics import (
+from evaluation.metrics import (
     acceleration_jumps,
     entropy_per_dimension,
     joint_grid_cells,
@@ -37,8 +39,6 @@ from workers.metrics import (
     reconstruction_mse,
     workspace_voxels,
 )
-from workers.records import CMD, EE, PAIR_COLUMNS
-from workers.runner import JobSpec, run_job
 
 VARIANTS = ("baseline", "pca", "autoencoder", "uniform", "max_speed")
 SEEDS = (0, 1)
@@ -48,8 +48,16 @@ CHECKPOINTS = [1, 3]
 
 def tiny_config(seed: int) -> ExperimentConfig:
     # pca_window_episodes=2 < episodes: the own PCA after 3 episodes sees episodes 1-2 only.
-    return ExperimentConfig(episodes=EPISODES, steps_per_episode=STEPS, seed=seed, cma_maxiter=4, cma_popsize=8,
-                            ae_epochs=4, pca_window_episodes=2, kde_window_episodes=2)
+    return ExperimentConfig(
+        episodes=EPISODES,
+        steps_per_episode=STEPS,
+        seed=seed,
+        cma_maxiter=4,
+        cma_popsize=8,
+        ae_epochs=4,
+        pca_window_episodes=2,
+        kde_window_episodes=2,
+    )
 
 
 def run_data(variant: str, seed: int) -> tuple[RunData, list]:
@@ -68,7 +76,8 @@ def run_data(variant: str, seed: int) -> tuple[RunData, list]:
         ee=np.column_stack([pairs.column(c).to_numpy() for c in EE]),
         episode=pairs.column("episode").to_numpy(),
         autoencoder_states={r.episode: pickle.loads(r.checkpoint)["encoder"] for r in results}
-        if variant == "autoencoder" else None,
+        if variant == "autoencoder"
+        else None,
         train_losses={r.episode: r.train_losses for r in results if r.train_losses} or None,
         commanded_velocity=np.column_stack([control.column(c).to_numpy() for c in CMD]),
     ), results
@@ -102,8 +111,11 @@ def stat_by_hand(values):
 
 
 def entry(report, run_id, c, encoder, encoder_run=None):
-    matches = [e for e in report["runs"][run_id]
-               if e["checkpoint"] == c and e["encoder"] == encoder and (encoder_run is None or e["encoder_run"] == encoder_run)]
+    matches = [
+        e
+        for e in report["runs"][run_id]
+        if e["checkpoint"] == c and e["encoder"] == encoder and (encoder_run is None or e["encoder_run"] == encoder_run)
+    ]
     assert len(matches) == 1, (run_id, c, encoder, matches)
     return matches[0]
 
@@ -172,8 +184,10 @@ def test_run_metrics_equal_the_pure_functions_by_hand(runs, limits):
     assert m["mean_abs_action_deg_s"] == pytest.approx(np.degrees(np.abs(data[:, 14:]).mean()), rel=1e-12)
     per = 20 * STEPS  # control steps per episode
     v = run.commanded_velocity[: c * per]
-    assert m["smoothness"]["acceleration_jumps"] == pytest.approx(max(acceleration_jumps(v[e * per:(e + 1) * per]) for e in range(c)))
-    assert m["smoothness"]["peak_jerk"] == pytest.approx(max(peak_jerk(v[e * per:(e + 1) * per]) for e in range(c)))
+    assert m["smoothness"]["acceleration_jumps"] == pytest.approx(
+        max(acceleration_jumps(v[e * per : (e + 1) * per]) for e in range(c))
+    )
+    assert m["smoothness"]["peak_jerk"] == pytest.approx(max(peak_jerk(v[e * per : (e + 1) * per]) for e in range(c)))
 
 
 def test_own_autoencoder_is_the_stored_one_and_fitted_encoders_are_fit_on_the_data(runs, limits):
@@ -206,7 +220,9 @@ def test_shared_encoder_fixes_the_bins_for_all_runs(runs, limits):
     run = runs[("uniform", 1)]
     m = run_metrics(run, [2, 3], "shared", shared, *limits)
     own_codes = shared[3][0].encode(run.pairs[run.episode < 3])
-    np.testing.assert_allclose(m[1]["entropy_shared_range"], entropy_per_dimension(own_codes, value_ranges=shared[3][1]))
+    np.testing.assert_allclose(
+        m[1]["entropy_shared_range"], entropy_per_dimension(own_codes, value_ranges=shared[3][1])
+    )
 
 
 # --------------------------------------------------------------------------- the report
@@ -225,7 +241,9 @@ def test_cross_matrix_has_one_cell_per_data_and_encoder(report, runs):
         assert len(pairs) == len(set(pairs)) == len(VARIANTS) * 2
         assert set(pairs) == {(v, k) for v in VARIANTS for k in ("autoencoder", "pca")}
     # "PCA on AE" = pca data under the autoencoder run's own encoder of the same seed, by hand.
-    cell = next(c for c in report["table_5_3"]["rows"][1]["cells"] if c["data"] == "pca" and c["encoder"] == "autoencoder")
+    cell = next(
+        c for c in report["table_5_3"]["rows"][1]["cells"] if c["data"] == "pca" and c["encoder"] == "autoencoder"
+    )
     assert cell["label"] == "PCA on AE" and cell["encoder_runs"] == ["autoencoder-0", "autoencoder-1"]
     values = []
     for seed in SEEDS:
@@ -257,8 +275,10 @@ def test_report_mean_and_variance_match_a_hand_computation(report):
     # Coverage: EE voxels and the comparison against the baseline.
     cov = report["coverage"]["rows"][1]
     for variant in VARIANTS:
-        values = [entry(report, f"{variant}-{s}", c, "own" if variant in ("pca", "autoencoder") else "pca")["ee_voxels"]
-                  for s in SEEDS]
+        values = [
+            entry(report, f"{variant}-{s}", c, "own" if variant in ("pca", "autoencoder") else "pca")["ee_voxels"]
+            for s in SEEDS
+        ]
         mean, var = stat_by_hand(values)
         assert cov["variants"][variant]["ee_voxels"]["mean"] == pytest.approx(mean)
         assert cov["variants"][variant]["ee_voxels"]["variance"] == pytest.approx(var)
@@ -280,7 +300,9 @@ def test_one_seed_gives_no_variance_and_missing_variants_are_fine(runs, limits):
     for cell in rep["table_5_2"]["rows"][0]["cells"].values():
         assert cell["n"] == 1 and cell["variance"] is None and len(cell["mean"]) == 5
     cells = rep["table_5_3"]["rows"][0]["cells"]
-    assert {(x["data"], x["encoder"]) for x in cells} == {(v, k) for v in ("pca", "baseline") for k in ("autoencoder", "pca")}
+    assert {(x["data"], x["encoder"]) for x in cells} == {
+        (v, k) for v in ("pca", "baseline") for k in ("autoencoder", "pca")
+    }
     assert all(x["variance"] is None for x in cells)
     ae_cells = [x for x in cells if x["encoder"] == "autoencoder"]
     assert all("fitted" in x["encoder_source"] and x["encoder_runs"] == [None] for x in ae_cells)

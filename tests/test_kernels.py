@@ -1,6 +1,6 @@
-"""The compiled novelty search (workers/kernels.py) against the same steps run from Python.
+"""The compiled novelty search (engine/kernels.py) against the same steps run from Python.
 
-``lean_novelty_search`` runs workers.search.lean_search's loop with Eq. A.1 compiled into it:
+``lean_novelty_search`` runs engine.search.lean_search's loop with Eq. A.1 compiled into it:
 its asks, values and tells must be the Python loop's bit for bit, whether the Python loop calls
 the compiled objective once per population or composes it from its parts (penalty, the
 candidate encoder, GaussianKDE.near's log_density; for the autoencoder through torch). The KDE
@@ -10,12 +10,12 @@ and the encoders are checked against their definitions in test_density.py and te
 import numpy as np
 import pytest
 
-from workers.config import N_JOINTS, ExperimentConfig
-from workers.encoders import AutoencoderEncoder, CandidateEncoder
-from workers.runner import JobSpec, run_job
-from workers.search import lean_search
-from workers.strategies import History, make_strategy
-from workers.strategies.novelty import NoveltyObjective
+from engine.config import N_JOINTS, ExperimentConfig
+from engine.encoders import AutoencoderEncoder, CandidateEncoder
+from engine.runner import JobSpec, run_job
+from engine.search import lean_search
+from engine.strategies import History, make_strategy
+from engine.strategies.novelty import NoveltyObjective
 
 PAIRS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
 
@@ -23,8 +23,12 @@ PAIRS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{
 @pytest.fixture(scope="module")
 def baseline_history():
     config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7)
-    return History([np.column_stack([r.pairs.column(c).to_numpy() for c in PAIRS])
-                    for r in run_job(JobSpec("h", "baseline", config))])
+    return History(
+        [
+            np.column_stack([r.pairs.column(c).to_numpy() for c in PAIRS])
+            for r in run_job(JobSpec("h", "baseline", config))
+        ]
+    )
 
 
 def fitted(variant, history, standardize=False, search="lean"):
@@ -84,8 +88,9 @@ def test_the_autoencoder_searches_through_torch_where_the_compiled_encoder_diffe
     objective = strategy.search_objective(state)
     assert not objective.compiled and objective.encode_actions.kernel_args is None
     through_torch = search(objective, state, 5)
-    by_pairs = search(NoveltyObjective(config, pair_encoder(strategy, state), strategy.search_objective(state).kde),
-                      state, 5)
+    by_pairs = search(
+        NoveltyObjective(config, pair_encoder(strategy, state), strategy.search_objective(state).kde), state, 5
+    )
     assert same(through_torch, by_pairs) and np.isfinite(by_pairs.best_value)
     assert same(through_torch, compiled) or not genuine
 
@@ -94,7 +99,7 @@ def test_the_check_of_the_compiled_encoder_sees_another_summation_order(baseline
     """compiled_matches_torch compares against torch on random rows: an encoder that sums in
     another order (here: the first layer's bias added first) is found out, and the check says
     what a comparison on other random rows says."""
-    from workers import encoders, kernels
+    from engine import encoders, kernels
 
     strategy, _ = fitted("autoencoder", baseline_history)
     original = kernels.autoencoder_candidates

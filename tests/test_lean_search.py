@@ -1,4 +1,4 @@
-"""The lean CMA-ES (workers.search.lean_search, config ``search="lean"``).
+"""The lean CMA-ES (engine.search.lean_search, config ``search="lean"``).
 
 (a) As an optimiser: it minimises a sphere and a rotated ill-conditioned ellipsoid in 7-D, as
     fast as pycma, and keeps ``cma_search``'s contract.
@@ -6,7 +6,8 @@
     the exploration they produce must come from the same distribution, for pca and for the
     autoencoder. Criterion, per variant and statistic: Welch's two-sided t-test between the
     per-run values of the pycma runs and the lean runs (SEEDS runs each; a run is one seed, the
-    independent unit) must NOT reject equality at alpha = 0.01. The statistics: coverage (joint grid cells, workspace voxels),
+    independent unit) must NOT reject equality at alpha = 0.01. The statistics: coverage (joint grid cells,
+    workspace voxels),
     the k-NN entropy of the pairs, mean |a|, and two densities (Eq. 5.2 under a PCA fitted on
     the run, and the mean log density of the chosen pairs under the search's own KDE window).
     Six statistics at 0.01 keep the chance of a false alarm, were the two searches equivalent,
@@ -26,13 +27,13 @@ import pytest
 from pydantic import ValidationError
 from scipy import stats
 
-from workers import metrics
-from workers.config import ExperimentConfig
-from workers.encoders import PCAEncoder
-from workers.env import KukaEnv
-from workers.runner import JobSpec, run_job
-from workers.kernels import ask, tell
-from workers.search import SEARCHES, _tutorial_constants, cma_search, lean_search
+from engine.config import ExperimentConfig
+from engine.encoders import PCAEncoder
+from engine.env import KukaEnv
+from engine.kernels import ask, tell
+from engine.runner import JobSpec, run_job
+from engine.search import SEARCHES, _tutorial_constants, cma_search, lean_search
+from evaluation import metrics
 
 DIM = 7
 
@@ -95,15 +96,18 @@ def reference_update(z, values, g, m, sigma, C, B, p_sigma, p_c, n, lam):
     delta_h = 0.0 if h_sigma else k.c_c * (2 - k.c_c)
     w_circ = weights.copy()
     w_circ[mu:] *= n / np.sum(z_r[mu:] ** 2, axis=1)
-    C = ((1 + k.c_1 * delta_h - k.c_1 - k.c_mu * weights.sum()) * C + k.c_1 * np.outer(p_c, p_c)
-         + k.c_mu * sum(w * np.outer(v, v) for w, v in zip(w_circ, y_r)))
+    C = (
+        (1 + k.c_1 * delta_h - k.c_1 - k.c_mu * weights.sum()) * C
+        + k.c_1 * np.outer(p_c, p_c)
+        + k.c_mu * sum(w * np.outer(v, v) for w, v in zip(w_circ, y_r, strict=False))
+    )
     sigma = sigma * np.exp((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1))
     return y, order[0], m, sigma, C, p_sigma, p_c, h_sigma
 
 
 @pytest.mark.parametrize("stalled", [False, True])
 def test_the_compiled_update_is_the_tutorials(stalled):
-    """``ask`` and ``tell`` (workers.kernels) against the equations in numpy, from a random state (an SPD C, paths
+    """``ask`` and ``tell`` (engine.kernels) against the equations in numpy, from a random state (an SPD C, paths
     off zero); ``stalled`` makes |p_sigma| large, so h_sigma = 0 takes the other branch."""
     rng = np.random.default_rng(5)
     n, lam, g = DIM, 16, 3
@@ -124,7 +128,7 @@ def test_the_compiled_update_is_the_tutorials(stalled):
     np.testing.assert_allclose(candidates, m + sigma[0] * want[0], rtol=1e-12, atol=1e-14)
     first = tell(z, y, values, g, weights, mu, constants, m, sigma, C, B, BD_t, p_sigma, p_c)
     assert first == want[1] == int(np.argmin(values))
-    for got, expected in zip((m, sigma[0], C, p_sigma, p_c), want[2:7]):
+    for got, expected in zip((m, sigma[0], C, p_sigma, p_c), want[2:7], strict=False):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-14)
     assert np.array_equal(C, C.T)  # exactly symmetric
     # B and BD_t are the eigendecomposition of the new C.
@@ -137,8 +141,17 @@ def test_the_config_chooses_the_search():
     assert ExperimentConfig().search == "cma"
     with pytest.raises(ValidationError):
         ExperimentConfig(search="cmaes")
-    runs = {s: pa.concat_tables([r.pairs for r in run_job(JobSpec("r", "pca", ExperimentConfig(
-        episodes=2, steps_per_episode=8, seed=2, search=s)))]) for s in ("cma", "lean")}
+    runs = {
+        s: pa.concat_tables(
+            [
+                r.pairs
+                for r in run_job(
+                    JobSpec("r", "pca", ExperimentConfig(episodes=2, steps_per_episode=8, seed=2, search=s))
+                )
+            ]
+        )
+        for s in ("cma", "lean")
+    }
     lean, cma = runs["lean"].slice(8), runs["cma"].slice(8)  # episode 1 searches
     assert set(lean.column("stop_reason").to_pylist()) == {"maxiter"}
     assert set(lean.column("search_iterations").to_pylist()) == {50}
@@ -149,8 +162,14 @@ def test_the_config_chooses_the_search():
 # -- (b) the exploration it produces ---------------------------------------------------------
 SEEDS = range(1, 9)
 EPISODES, STEPS = 4, 20
-STATISTICS = ("joint_grid_cells", "workspace_voxels", "knn_entropy", "mean_abs_action_deg", "mean_density",
-              "chosen_log_density")
+STATISTICS = (
+    "joint_grid_cells",
+    "workspace_voxels",
+    "knn_entropy",
+    "mean_abs_action_deg",
+    "mean_density",
+    "chosen_log_density",
+)
 
 
 def exploration_statistics(variant, search, seed):
@@ -201,8 +220,10 @@ def test_lean_and_pycma_explore_alike(variant, baseline_runs):
     runs = {s: [exploration_statistics(variant, s, seed) for seed in SEEDS] for s in ("cma", "lean")}
     runs["baseline"] = baseline_runs
     values = {s: {k: [r[k] for r in rs] for k in STATISTICS} for s, rs in runs.items()}
-    report = {k: (np.mean(values["cma"][k]), np.mean(values["lean"][k]), welch_p(values["cma"][k], values["lean"][k]))
-              for k in STATISTICS}
+    report = {
+        k: (np.mean(values["cma"][k]), np.mean(values["lean"][k]), welch_p(values["cma"][k], values["lean"][k]))
+        for k in STATISTICS
+    }
     for k, (mean_cma, mean_lean, p) in report.items():
         assert p > 0.01, f"{k}: pycma {mean_cma:.3f} vs lean {mean_lean:.3f}, Welch p = {p:.4f}; {report}"
     for k in ("mean_abs_action_deg", "knn_entropy"):  # the test has the power to see a real difference

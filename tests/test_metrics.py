@@ -1,4 +1,4 @@
-"""Tests of workers.metrics on arrays whose answers can be computed by hand."""
+"""Tests of evaluation.metrics on arrays whose answers can be computed by hand."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from workers.metrics import (
+from evaluation.metrics import (
     acceleration_jumps,
     entropy_bits,
     entropy_per_dimension,

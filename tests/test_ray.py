@@ -28,8 +28,10 @@ from tests.server import Server, free_port, wait_for
 from tests.test_service import reference_pairs, served_pairs, wait_experiment
 
 # Ray itself is imported only by the processes started here, never by pytest's.
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
-                                reason="the `ray` extra is not installed (bash scripts/setup.sh installs it)")
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None,
+    reason="the `ray` extra is not installed (bash scripts/setup.sh installs it)",
+)
 
 RAY = str(Path(sys.executable).with_name("ray"))
 SANEX = str(Path(sys.executable).with_name("sanex"))
@@ -41,21 +43,44 @@ class RayHead:
         self.root = root
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
-        self.env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-                    "RAY_USAGE_STATS_ENABLED": "0"}
+        self.env = {
+            **os.environ,
+            "RAY_AUTH_TOKEN": secrets.token_hex(32),
+            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+            "RAY_USAGE_STATS_ENABLED": "0",
+        }
         self.env.pop("RAY_ADDRESS", None)
         self.log = root / "ray-head.log"
         self.proc: subprocess.Popen | None = None
 
-    def start(self, timeout: float = 90.0) -> "RayHead":
+    def start(self, timeout: float = 90.0) -> RayHead:
         self._log = open(self.log, "ab")
         self.proc = subprocess.Popen(
-            [RAY, "start", "--head", "--block", f"--port={self.port}", "--node-ip-address=127.0.0.1", "--num-cpus=2",
-             "--include-dashboard=false", f"--dashboard-port={free_port()}",
-             f"--dashboard-agent-listen-port={free_port()}", f"--temp-dir={self.root}", "--disable-usage-stats"],
-            stdout=self._log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
-        wait_for(lambda: self.proc.poll() is not None or "Ray runtime started" in self.log.read_text(errors="replace"),
-                 timeout, interval=0.3, what="the Ray head to start")
+            [
+                RAY,
+                "start",
+                "--head",
+                "--block",
+                f"--port={self.port}",
+                "--node-ip-address=127.0.0.1",
+                "--num-cpus=2",
+                "--include-dashboard=false",
+                f"--dashboard-port={free_port()}",
+                f"--dashboard-agent-listen-port={free_port()}",
+                f"--temp-dir={self.root}",
+                "--disable-usage-stats",
+            ],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=self.env,
+            start_new_session=True,
+        )
+        wait_for(
+            lambda: self.proc.poll() is not None or "Ray runtime started" in self.log.read_text(errors="replace"),
+            timeout,
+            interval=0.3,
+            what="the Ray head to start",
+        )
         if self.proc.poll() is not None:
             raise RuntimeError(f"ray start exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")
         return self
@@ -85,12 +110,13 @@ class RayServer(Server):
     """A `sanex serve --executor ray`; up once /health lists a live Ray node (whose pid is None:
     a node is not one process, so tests.server's wait for every worker's pid does not fit)."""
 
-    def start(self, timeout: float = 90.0) -> "RayServer":
+    def start(self, timeout: float = 90.0) -> RayServer:
         return super().start(timeout)
 
     def ready(self, health: dict) -> bool:
-        return health["executor"] == "ray" and any(w["alive"] and w["name"].startswith("ray-node:")
-                                                   for w in health["workers"])
+        return health["executor"] == "ray" and any(
+            w["alive"] and w["name"].startswith("ray-node:") for w in health["workers"]
+        )
 
 
 @pytest.fixture(scope="module")
@@ -107,8 +133,12 @@ def ray_head():
 
 @pytest.fixture(scope="module")
 def server(ray_head, tmp_path_factory):
-    s = RayServer(tmp_path_factory.mktemp("ray-serve"), workers=2, env=ray_head.env,
-                  extra_args=["--executor", "ray", "--ray-address", ray_head.address]).start()
+    s = RayServer(
+        tmp_path_factory.mktemp("ray-serve"),
+        workers=2,
+        env=ray_head.env,
+        extra_args=["--executor", "ray", "--ray-address", ray_head.address],
+    ).start()
     yield s
     code = s.stop()
     assert code in (0, -signal.SIGTERM), s.log.read_text()[-3000:]  # a clean shutdown, Ray and all
@@ -143,11 +173,14 @@ def test_an_experiment_on_ray_computes_what_the_local_pool_computes(client):
 
 def test_cancel_stops_a_running_ray_job_and_keeps_what_it_stored(client):
     config = {"episodes": 200, "steps_per_episode": 10}
-    exp = client.post("/experiments", json={"name": "ray-cancel", "variants": ["baseline"], "seeds": [0],
-                                            "config": config}).json()
+    exp = client.post(
+        "/experiments", json={"name": "ray-cancel", "variants": ["baseline"], "seeds": [0], "config": config}
+    ).json()
     run_id = exp["runs"][0]["id"]
-    running = wait_for(lambda: (r := client.get(f"/runs/{run_id}").json())["status"] == "running"
-                       and r["episodes_done"] >= 1 and r, what="a stored episode")
+    running = wait_for(
+        lambda: (r := client.get(f"/runs/{run_id}").json())["status"] == "running" and r["episodes_done"] >= 1 and r,
+        what="a stored episode",
+    )
     stopped = client.post(f"/runs/{run_id}/cancel").json()
     assert stopped["cancel_requested"]
     exp = wait_experiment(client, exp["id"])
@@ -162,7 +195,9 @@ def test_cancel_stops_a_running_ray_job_and_keeps_what_it_stored(client):
 
 def test_a_ray_worker_killed_mid_run_is_requeued_and_the_run_resumes_bit_identically(client):
     config = {"episodes": 10, "steps_per_episode": 8}
-    exp = client.post("/experiments", json={"name": "ray-kill", "variants": ["pca"], "seeds": [2], "config": config}).json()
+    exp = client.post(
+        "/experiments", json={"name": "ray-kill", "variants": ["pca"], "seeds": [2], "config": config}
+    ).json()
     run_id = exp["runs"][0]["id"]
     wait_for(lambda: client.get(f"/runs/{run_id}").json()["episodes_done"] >= 2, what="two stored episodes")
     worker = next(w for w in client.get("/health").json()["workers"] if w["run_id"] == run_id)
@@ -179,10 +214,10 @@ def test_a_ray_worker_killed_mid_run_is_requeued_and_the_run_resumes_bit_identic
 
 DRIVE = """
 import sys
-from workers.config import ExperimentConfig
+from engine.config import ExperimentConfig
 from workers.executors import Episode
 from workers.ray_executor import RayExecutor
-from workers.runner import JobSpec
+from engine.runner import JobSpec
 
 executor = RayExecutor(sys.argv[1], 1)
 executor.start()
@@ -202,8 +237,14 @@ executor.shutdown()
 def test_the_executor_reports_a_job_that_raised_as_not_lost_and_a_stop_as_stopped(ray_head):
     """RayExecutor driven directly (no service): a job raising in the task is Failed(lost=False) with the
     remote traceback; reply(go_on=False) cancels the task and ends it as Finished(stopped=True)."""
-    proc = subprocess.run([sys.executable, "-c", DRIVE, ray_head.address], capture_output=True, text=True,
-                          env=ray_head.env, timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    proc = subprocess.run(
+        [sys.executable, "-c", DRIVE, ray_head.address],
+        capture_output=True,
+        text=True,
+        env=ray_head.env,
+        timeout=120,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
     lines = [line for line in proc.stdout.splitlines() if line.startswith(("no-such-variant ", "baseline "))]
     assert proc.returncode == 0 and len(lines) == 2, proc.stdout[-2000:] + proc.stderr[-3000:]
     failed, stopped = lines
@@ -215,9 +256,25 @@ def test_the_executor_reports_a_job_that_raised_as_not_lost_and_a_stop_as_stoppe
 def test_an_unreachable_ray_cluster_stops_the_service_from_starting(tmp_path, address, reason):
     address = address or f"127.0.0.1:{free_port()}"  # nothing listens there
     started = time.monotonic()
-    proc = subprocess.run([SANEX, "serve", "--port", str(free_port()), "--data-dir", str(tmp_path), "--workers", "1",
-                           "--executor", "ray", "--ray-address", address],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            SANEX,
+            "serve",
+            "--port",
+            str(free_port()),
+            "--data-dir",
+            str(tmp_path),
+            "--workers",
+            "1",
+            "--executor",
+            "ray",
+            "--ray-address",
+            address,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode != 0
     assert f"cannot reach the Ray cluster at {address}" in proc.stderr + proc.stdout and reason in proc.stderr
     assert time.monotonic() - started < 30

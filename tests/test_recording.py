@@ -22,13 +22,12 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from service.recording import (LiveRecording, RunInfo, append_episodes, experiment_recording,
-                               run_recording)
-from workers.config import ExperimentConfig
-from workers.density import gaussian_kde_log_density
-from workers.encoders import PCAEncoder
-from workers.records import pairs_from_table
-from workers.runner import JobSpec, run_job
+from engine.config import ExperimentConfig
+from engine.density import gaussian_kde_log_density
+from engine.encoders import PCAEncoder
+from engine.records import pairs_from_table
+from engine.runner import JobSpec, run_job
+from service.recording import LiveRecording, RunInfo, append_episodes, experiment_recording, run_recording
 
 RERUN = str(Path(sys.executable).with_name("rerun"))  # the console script (a wrapper process)
 
@@ -39,6 +38,8 @@ def _rerun_binary() -> str:
     import rerun_cli
 
     return str(Path(rerun_cli.__file__).with_name("rerun"))
+
+
 TIMELINES = {"sim_time", "step", "episode"}
 JOINTS = [f"lbr_iiwa_joint_{k}" for k in range(1, 8)]
 
@@ -59,10 +60,23 @@ def _engine_run(run_id: str, variant: str, seed: int) -> dict:
     for r in results:
         xyz = np.column_stack([r.pairs.column(c).to_numpy() for c in ("ee_x", "ee_y", "ee_z")])
         path_m = float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum())
-        metrics.append({"episode": r.episode, "ee_path_m": path_m, "ee_mean_xyz": xyz.mean(axis=0).tolist(),
-                        "stop_reason": "not a number"})
-    return {"run": RunInfo.from_config(run_id, variant, config, experiment_id="exp1"), "results": results,
-            "pairs": pairs, "control": control, "latent": latent, "density": density, "metrics": metrics}
+        metrics.append(
+            {
+                "episode": r.episode,
+                "ee_path_m": path_m,
+                "ee_mean_xyz": xyz.mean(axis=0).tolist(),
+                "stop_reason": "not a number",
+            }
+        )
+    return {
+        "run": RunInfo.from_config(run_id, variant, config, experiment_id="exp1"),
+        "results": results,
+        "pairs": pairs,
+        "control": control,
+        "latent": latent,
+        "density": density,
+        "metrics": metrics,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +98,13 @@ def rerun_env(tmp_path_factory):
     """Environment for the rerun CLI: its config/analytics files in a temporary home, analytics
     off before the first real command (it prints a notice and writes a config on first use)."""
     home = tmp_path_factory.mktemp("rerun_home")
-    env = dict(os.environ, XDG_CONFIG_HOME=str(home / "config"), XDG_DATA_HOME=str(home / "data"),
-               XDG_CACHE_HOME=str(home / "cache"), HOME=str(home))
+    env = dict(
+        os.environ,
+        XDG_CONFIG_HOME=str(home / "config"),
+        XDG_DATA_HOME=str(home / "data"),
+        XDG_CACHE_HOME=str(home / "cache"),
+        HOME=str(home),
+    )
     subprocess.run([RERUN, "analytics", "disable"], env=env, capture_output=True, timeout=30, check=True)
     return env
 
@@ -126,9 +145,12 @@ def _column(grouped, path: str, name: str) -> list:
             continue
         column = batch.column(names.index(name))
         values = column.cast(pa.int64()).to_pylist() if name == "sim_time" else column.to_pylist()
-        sim = (batch.column(names.index("sim_time")).cast(pa.int64()).to_pylist() if "sim_time" in names
-               else [0] * len(values))
-        rows.extend(zip(sim, range(len(values)), values))
+        sim = (
+            batch.column(names.index("sim_time")).cast(pa.int64()).to_pylist()
+            if "sim_time" in names
+            else [0] * len(values)
+        )
+        rows.extend(zip(sim, range(len(values)), values, strict=False))
     return [v for _, _, v in sorted(rows, key=lambda r: (r[0], r[1]))]
 
 
@@ -191,12 +213,15 @@ def _check_run(grouped, prefix: str, d: dict) -> None:
     decision = d["run"].decision_step_s
     global_step = pairs.column("episode").to_numpy() * m + pairs.column("step").to_numpy()
     for entity, t_expected, step_expected, episode_expected in (
-            (trail, global_step * decision, global_step, pairs.column("episode").to_numpy()),
-            (f"{p}/robot/joints/{JOINTS[0]}", control.column("t").to_numpy(),
-             control.column("episode").to_numpy() * m + control.column("step").to_numpy(),
-             control.column("episode").to_numpy()),
-            (f"{p}/metrics/ee_path_m", np.array([m, 2 * m]) * decision, np.array([m - 1, 2 * m - 1]),
-             np.array([0, 1]))):
+        (trail, global_step * decision, global_step, pairs.column("episode").to_numpy()),
+        (
+            f"{p}/robot/joints/{JOINTS[0]}",
+            control.column("t").to_numpy(),
+            control.column("episode").to_numpy() * m + control.column("step").to_numpy(),
+            control.column("episode").to_numpy(),
+        ),
+        (f"{p}/metrics/ee_path_m", np.array([m, 2 * m]) * decision, np.array([m - 1, 2 * m - 1]), np.array([0, 1])),
+    ):
         sim, step, episode = (_timeline(grouped, entity, t) for t in ("sim_time", "step", "episode"))
         assert np.all(np.diff(sim) > 0) and np.all(np.diff(step) >= 0) and np.all(np.diff(episode) >= 0), entity
         np.testing.assert_allclose(sim / 1e9, t_expected, atol=1e-9)
@@ -204,8 +229,7 @@ def _check_run(grouped, prefix: str, d: dict) -> None:
 
 
 def _verify(path: Path, env: dict) -> None:
-    result = subprocess.run([RERUN, "rrd", "verify", str(path)], env=env, capture_output=True, text=True,
-                            timeout=60)
+    result = subprocess.run([RERUN, "rrd", "verify", str(path)], env=env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "verified without error" in result.stdout + result.stderr
 
@@ -236,9 +260,9 @@ def test_robot_in_the_recording_is_where_the_simulation_put_it(baseline, tmp_pat
     control, pairs = baseline["control"], baseline["pairs"]
     per = baseline["run"].control_steps_per_decision
     columns = ("episode", "step", "ee_x", "ee_y", "ee_z")
-    ee = {(e, s): xyz for e, s, *xyz in zip(*(pairs.column(c).to_pylist() for c in columns))}
+    ee = {(e, s): xyz for e, s, *xyz in zip(*(pairs.column(c).to_pylist() for c in columns), strict=False)}
     checked = 0
-    control_index = zip(*(control.column(c).to_pylist() for c in ("episode", "step", "control_step")))
+    control_index = zip(*(control.column(c).to_pylist() for c in ("episode", "step", "control_step")), strict=False)
     for row, (e, s, k) in enumerate(control_index):
         if k != per - 1 or (e, s + 1) not in ee:
             continue
@@ -253,9 +277,11 @@ def test_robot_in_the_recording_is_where_the_simulation_put_it(baseline, tmp_pat
 def _matrix(translation, xyzw) -> np.ndarray:
     x, y, z, w = xyzw
     m = np.eye(4)
-    m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    m[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
     m[:3, 3] = translation
     return m
 
@@ -284,7 +310,8 @@ def test_experiment_recording_lays_runs_side_by_side(baseline, pca, tmp_path, re
     for chunk in _chunks(path, store=blueprint):
         batch = chunk.to_record_batch()
         names = batch.schema.names
-        def value(name):
+
+        def value(name, batch=batch, names=names):
             return batch.column(name).to_pylist()[0] if name in names else None
 
         if value("ViewBlueprint:class_identifier") == ["3D"]:
@@ -328,8 +355,12 @@ def test_live_recording_is_followed_episode_by_episode(baseline, tmp_path, rerun
     assert live.url.startswith("rerun+http://127.0.0.1:") and live.url.endswith("/proxy")
     out = tmp_path / "follower"
     out.mkdir()
-    follower = subprocess.Popen([_rerun_binary(), "download", live.url, "-o", str(out)], env=rerun_env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    follower = subprocess.Popen(
+        [_rerun_binary(), "download", live.url, "-o", str(out)],
+        env=rerun_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         expected = 0
         for result in baseline["results"]:
@@ -398,8 +429,10 @@ def test_episode_append_is_the_same_as_one_batch(baseline, tmp_path):
         assert _rows(grouped, f"/robot/joints/{joint}") == baseline["control"].num_rows
 
 
-@pytest.mark.skipif(os.environ.get("SANEX_VIEWER_TESTS") != "1",
-                    reason="needs a Vulkan adapter (GPU or lavapipe); set SANEX_VIEWER_TESTS=1")
+@pytest.mark.skipif(
+    os.environ.get("SANEX_VIEWER_TESTS") != "1",
+    reason="needs a Vulkan adapter (GPU or lavapipe); set SANEX_VIEWER_TESTS=1",
+)
 def test_live_recording_in_a_headless_viewer(baseline, rerun_env, monkeypatch):
     from rerun.experimental import ViewerClient
 
@@ -407,8 +440,7 @@ def test_live_recording_in_a_headless_viewer(baseline, rerun_env, monkeypatch):
         monkeypatch.setenv(key, rerun_env[key])
     m = baseline["run"].steps_per_episode
     with LiveRecording(baseline["run"], port=_free_port()) as live:
-        viewer = ViewerClient.spawn(headless=True, port=_free_port(), executable_path=RERUN,
-                                    hide_welcome_screen=True)
+        viewer = ViewerClient.spawn(headless=True, port=_free_port(), executable_path=RERUN, hide_welcome_screen=True)
         try:
             viewer.open(live.url)
             for result in baseline["results"]:
@@ -426,7 +458,7 @@ def test_live_recording_in_a_headless_viewer(baseline, rerun_env, monkeypatch):
             graph = viewer.get_transform_graph()
             edges = {(e["parent"], e["child"]) for e in graph["edges"]}
             assert ("tf#/robot", "lbr_iiwa_link_0") in edges  # the robot hangs below the scene root
-            assert {("lbr_iiwa_link_%d" % (k - 1), "lbr_iiwa_link_%d" % k) for k in range(1, 8)} <= edges
+            assert {(f"lbr_iiwa_link_{k - 1}", f"lbr_iiwa_link_{k}") for k in range(1, 8)} <= edges
             assert all(not view.reports for view in viewer.get_state().views)
             assert viewer.take_screenshot(max_size=640)[:8] == b"\x89PNG\r\n\x1a\n"
         finally:

@@ -8,18 +8,26 @@ from html.parser import HTMLParser
 
 import pytest
 
+from engine.config import ExperimentConfig
+from engine.runner import JobSpec, run_job
+from evaluation.evaluation import experiment_report, run_data_from_results
 from service.reports import FIGURE_NAMES, figures, render_html, render_markdown
-from workers.config import ExperimentConfig
-from workers.evaluation import experiment_report, run_data_from_results
-from workers.runner import JobSpec, run_job
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CHECKPOINTS = [1, 3]
 
 
 def make_run(variant: str, seed: int):
-    config = ExperimentConfig(episodes=3, steps_per_episode=10, seed=seed, cma_maxiter=4, cma_popsize=8,
-                              ae_epochs=3, pca_window_episodes=2, kde_window_episodes=2)
+    config = ExperimentConfig(
+        episodes=3,
+        steps_per_episode=10,
+        seed=seed,
+        cma_maxiter=4,
+        cma_popsize=8,
+        ae_epochs=3,
+        pca_window_episodes=2,
+        kde_window_episodes=2,
+    )
     run_id = f"{variant}-{seed}"
     return run_data_from_results(run_id, variant, config, run_job(JobSpec(run_id, variant, config)))
 
@@ -51,11 +59,27 @@ class Images(HTMLParser):
 
 def test_markdown_has_the_tables_and_the_report_numbers(report):
     md = render_markdown(report)
-    for heading in ("## Table 5.2", "## Table 5.3 (autoencoder)", "## Table 5.3 (PCA)", "## Table 5.6",
-                    "## Shared encoder", "## Coverage after 3 episodes", "smarter or only faster?"):
+    for heading in (
+        "## Table 5.2",
+        "## Table 5.3 (autoencoder)",
+        "## Table 5.3 (PCA)",
+        "## Table 5.6",
+        "## Shared encoder",
+        "## Coverage after 3 episodes",
+        "smarter or only faster?",
+    ):
         assert heading in md
-    for label in ("Autoencoder", "Baseline - AE", "Baseline - PCA", "Max speed - AE", "AE on AE", "PCA on AE",
-                  "BL on AE", "AE on PCA", "BL on PCA"):
+    for label in (
+        "Autoencoder",
+        "Baseline - AE",
+        "Baseline - PCA",
+        "Max speed - AE",
+        "AE on AE",
+        "PCA on AE",
+        "BL on AE",
+        "AE on PCA",
+        "BL on PCA",
+    ):
         assert f" {label} |" in md
     cell = report["table_5_6"]["rows"][1]["cells"]["pca"]
     assert f"{cell['mean']:.4g} ± {cell['variance']:.3g}" in md
@@ -91,7 +115,7 @@ def test_html_inlines_every_figure_as_a_valid_png(report, figs):
         assert image["alt"]
         prefix = "data:image/png;base64,"
         assert image["src"].startswith(prefix)
-        data = base64.b64decode(image["src"][len(prefix):], validate=True)
+        data = base64.b64decode(image["src"][len(prefix) :], validate=True)
         assert data.startswith(PNG_MAGIC) and len(data) > 1000
 
 

@@ -16,13 +16,21 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from engine.config import ExperimentConfig
+from evaluation.evaluation import run_data_from_tables, run_metrics
 from service.reports import FIGURE_NAMES
 from tests.server import SANEX, Server, wait_for
-from tests.test_recording import _by_entity, _chunks, _rerun_binary, _rows, _timeline, _trail_points, _verify
-from tests.test_recording import rerun_env  # noqa: F401 - a fixture
+from tests.test_recording import (
+    _by_entity,
+    _chunks,
+    _rerun_binary,
+    _rows,
+    _timeline,
+    _trail_points,
+    _verify,
+    rerun_env,  # noqa: F401 - a fixture
+)
 from tests.test_service import wait_experiment
-from workers.config import ExperimentConfig
-from workers.evaluation import run_data_from_tables, run_metrics
 
 CONFIG = {"episodes": 4, "steps_per_episode": 10}
 VARIANTS = ["baseline", "pca", "autoencoder", "uniform", "max_speed"]
@@ -38,7 +46,9 @@ def server(tmp_path_factory):
 @pytest.fixture(scope="module")
 def experiment(server):
     with server.client() as c:
-        exp = c.post("/experiments", json={"name": "results", "variants": VARIANTS, "seeds": [0, 1], "config": CONFIG}).json()
+        exp = c.post(
+            "/experiments", json={"name": "results", "variants": VARIANTS, "seeds": [0, 1], "config": CONFIG}
+        ).json()
         exp = wait_experiment(c, exp["id"], timeout=300)
     assert exp["status"] == "succeeded"
     return exp
@@ -66,7 +76,7 @@ def assert_close(a, b):
             assert_close(a[k], b[k])
     elif isinstance(a, list):
         assert len(a) == len(b)
-        for x, y in zip(a, b):
+        for x, y in zip(a, b, strict=False):
             assert_close(x, y)
     elif isinstance(a, float):
         assert a == pytest.approx(b, rel=1e-12, abs=1e-12)
@@ -74,16 +84,25 @@ def assert_close(a, b):
         assert a == b
 
 
-@pytest.mark.parametrize("variant, encoder", [("pca", "own"), ("pca", "pca"), ("baseline", "pca"), ("uniform", "autoencoder")])
+@pytest.mark.parametrize(
+    "variant, encoder", [("pca", "own"), ("pca", "pca"), ("baseline", "pca"), ("uniform", "autoencoder")]
+)
 def test_metrics_through_the_api_equal_the_pure_functions(client, experiment, variant, encoder):
     run = run_of(experiment, variant)
     body = client.get(f"/runs/{run['id']}/metrics", params={"checkpoints": "2,4", "encoder": encoder}).json()
     assert body["partial"] is False and body["episodes_available"] == 4
     expected = run_metrics(stored(client, run), [2, 4], encoder)
     assert_close(body["checkpoints"][0]["entropy"], expected[0]["entropy"])
-    for got, want in zip(body["checkpoints"], expected):
-        for key in ("entropy", "mean_density", "reconstruction_mse", "joint_grid_cells", "ee_voxels", "knn_entropy",
-                    "mean_abs_action_deg_s"):
+    for got, want in zip(body["checkpoints"], expected, strict=False):
+        for key in (
+            "entropy",
+            "mean_density",
+            "reconstruction_mse",
+            "joint_grid_cells",
+            "ee_voxels",
+            "knn_entropy",
+            "mean_abs_action_deg_s",
+        ):
             assert_close(got[key], want[key])
     again = client.get(f"/runs/{run['id']}/metrics", params={"checkpoints": "2,4", "encoder": encoder}).json()
     assert again == body  # served from the stored values the second time
@@ -95,10 +114,15 @@ def test_default_checkpoints_are_quarters_of_the_stored_episodes(client, experim
     assert all(c["encoder_kind"] == "autoencoder" for c in body["checkpoints"])
 
 
-@pytest.mark.parametrize("params, field", [
-    ({"checkpoints": "2,9"}, "checkpoints"), ({"checkpoints": "0"}, "checkpoints"), ({"checkpoints": "a,b"}, "checkpoints"),
-    ({"encoder": "tsne"}, "encoder"),
-])
+@pytest.mark.parametrize(
+    "params, field",
+    [
+        ({"checkpoints": "2,9"}, "checkpoints"),
+        ({"checkpoints": "0"}, "checkpoints"),
+        ({"checkpoints": "a,b"}, "checkpoints"),
+        ({"encoder": "tsne"}, "encoder"),
+    ],
+)
 def test_bad_metric_queries_are_422_naming_the_field(client, experiment, params, field):
     response = client.get(f"/runs/{run_of(experiment, 'pca')['id']}/metrics", params=params)
     assert response.status_code == 422 and response.json()["detail"][0]["loc"][-1] == field
@@ -112,15 +136,21 @@ def test_a_baseline_run_has_no_own_encoder(client, experiment):
 def test_the_report_aggregates_the_per_run_metrics_over_seeds_as_by_hand(client, experiment):
     report = client.get(f"/experiments/{experiment['id']}/report", params={"checkpoints": "2,4"}).json()
     for variant in ("autoencoder", "pca"):
-        per_seed = [client.get(f"/runs/{run_of(experiment, variant, s)['id']}/metrics",
-                               params={"checkpoints": "4", "encoder": "own"}).json()["checkpoints"][0] for s in (0, 1)]
+        per_seed = [
+            client.get(
+                f"/runs/{run_of(experiment, variant, s)['id']}/metrics", params={"checkpoints": "4", "encoder": "own"}
+            ).json()["checkpoints"][0]
+            for s in (0, 1)
+        ]
         row = next(r for r in report["table_5_2"]["rows"] if r["checkpoint"] == 4)["cells"][variant]
         entropy = np.array([m["entropy"] for m in per_seed])
         np.testing.assert_allclose(row["mean"], entropy.mean(axis=0), rtol=1e-12)
         np.testing.assert_allclose(row["variance"], entropy.var(axis=0, ddof=1), rtol=1e-9, atol=1e-15)
         mse = next(r for r in report["table_5_6"]["rows"] if r["checkpoint"] == 4)["cells"][variant]
         values = [m["reconstruction_mse"] for m in per_seed]
-        assert mse["mean"] == pytest.approx(np.mean(values)) and mse["variance"] == pytest.approx(np.var(values, ddof=1))
+        assert mse["mean"] == pytest.approx(np.mean(values)) and mse["variance"] == pytest.approx(
+            np.var(values, ddof=1)
+        )
     # Table 5.3's cross-matrix: one cell per (data variant, encoder) pair.
     table = report["table_5_3"]
     for row in table["rows"]:
@@ -130,8 +160,15 @@ def test_the_report_aggregates_the_per_run_metrics_over_seeds_as_by_hand(client,
 
 
 def test_a_one_seed_report_has_no_variance(client):
-    exp = client.post("/experiments", json={"name": "one seed", "variants": ["baseline", "pca"], "seeds": [3],
-                                            "config": {"episodes": 2, "steps_per_episode": 8}}).json()
+    exp = client.post(
+        "/experiments",
+        json={
+            "name": "one seed",
+            "variants": ["baseline", "pca"],
+            "seeds": [3],
+            "config": {"episodes": 2, "steps_per_episode": 8},
+        },
+    ).json()
     wait_experiment(client, exp["id"])
     report = client.get(f"/experiments/{exp['id']}/report").json()
     cells = [c for row in report["table_5_2"]["rows"] for c in row["cells"].values()]
@@ -140,8 +177,12 @@ def test_a_one_seed_report_has_no_variance(client):
 
 
 def test_sanex_report_prints_the_markdown_tables(server, experiment):
-    proc = subprocess.run([SANEX, "report", experiment["id"], "--url", server.url, "--checkpoints", "4"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [SANEX, "report", experiment["id"], "--url", server.url, "--checkpoints", "4"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Table 5.2" in proc.stdout and "Table 5.3" in proc.stdout and "Table 5.6" in proc.stdout
     assert "| 4 |" in proc.stdout
@@ -155,19 +196,38 @@ def test_every_figure_is_a_png_and_unknown_figures_are_404(client, experiment):
     assert client.get(f"/experiments/{experiment['id']}/figures/nope.png").status_code == 404
 
 
-@pytest.mark.skipif(shutil.which("chromium") is None and not os.environ.get("CI"),
-                    reason="Debian's chromium is not installed here (.ci/run installs it, and CI never skips this)")
+@pytest.mark.skipif(
+    shutil.which("chromium") is None and not os.environ.get("CI"),
+    reason="Debian's chromium is not installed here (.ci/run installs it, and CI never skips this)",
+)
 def test_the_html_report_renders_in_headless_chromium_with_every_figure_loaded(client, experiment, tmp_path):
     html = client.get(f"/experiments/{experiment['id']}/report", params={"format": "html"}).text
     assert html.count("<img") == len(FIGURE_NAMES)
-    probe = ("<script>window.addEventListener('load', () => { const s = [...document.images].map(i => "
-             "i.complete && i.naturalWidth > 0); document.body.setAttribute('data-images', JSON.stringify(s)); });</script>")
+    probe = (
+        "<script>window.addEventListener('load', () => { const s = [...document.images].map(i => "
+        "i.complete && i.naturalWidth > 0); document.body.setAttribute('data-images', JSON.stringify(s)); });</script>"
+    )
     page = tmp_path / "report.html"
     page.write_text(html.replace("</body>", probe + "</body>"))
     proc = subprocess.run(
-        ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         "--virtual-time-budget=5000", "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+        [
+            "chromium",
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            page.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     match = re.search(r'data-images="([^"]*)"', proc.stdout)
     assert match, proc.stderr[-2000:]
     loaded = json.loads(match.group(1).replace("&quot;", '"'))
@@ -192,8 +252,9 @@ def test_a_run_recording_holds_what_duckdb_holds(client, server, experiment, tmp
         assert len(values) == 40 and np.all(np.diff(values) >= 0)
     # `sanex record` writes the same recording from the command line.
     out = tmp_path / "cli.rrd"
-    proc = subprocess.run([SANEX, "record", run["id"], "-o", str(out), "--url", server.url], capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [SANEX, "record", run["id"], "-o", str(out), "--url", server.url], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
     cli = _by_entity(_chunks(out))
     assert {p: _rows(grouped, p) for p in grouped} == {p: _rows(cli, p) for p in grouped}
@@ -221,8 +282,12 @@ def test_a_running_run_is_followed_live_until_it_ends(client, tmp_path, rerun_en
     assert live["url"].startswith("rerun+http://127.0.0.1:") and live["run_id"] == run_id
     out = tmp_path / "follower"
     out.mkdir()
-    follower = subprocess.Popen([_rerun_binary(), "download", live["url"], "-o", str(out)], env=rerun_env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    follower = subprocess.Popen(
+        [_rerun_binary(), "download", live["url"], "-o", str(out)],
+        env=rerun_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         seen_while_running = set()
         while client.get(f"/runs/{run_id}").json()["status"] == "running":
@@ -233,8 +298,11 @@ def test_a_running_run_is_followed_live_until_it_ends(client, tmp_path, rerun_en
             time.sleep(0.2)
         assert client.get(f"/runs/{run_id}").json()["status"] == "succeeded"
         total = 8 * 15
-        wait_for(lambda: (files := list(out.glob("*.rrd"))) and _trail_points(files[0]) == total, timeout=30,
-                 what="every episode at the follower")
+        wait_for(
+            lambda: (files := list(out.glob("*.rrd"))) and _trail_points(files[0]) == total,
+            timeout=30,
+            what="every episode at the follower",
+        )
         assert any(p < total for p in seen_while_running)  # it grew while the run went on
         assert client.get(f"/runs/{run_id}/live").status_code == 409  # ended: download the recording instead
     finally:

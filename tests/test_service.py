@@ -16,10 +16,10 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
+from engine.config import ExperimentConfig
+from engine.runner import JobSpec, run_job
+from engine.strategies import DEAREST_FIRST, STRATEGIES
 from tests.server import Server, free_port, wait_for
-from workers.config import ExperimentConfig
-from workers.runner import JobSpec, run_job
-from workers.strategies import DEAREST_FIRST, STRATEGIES
 
 SMALL = {"episodes": 3, "steps_per_episode": 4}
 
@@ -41,6 +41,7 @@ def wait_experiment(client: httpx.Client, exp_id: str, timeout: float = 180.0) -
     def done():
         body = client.get(f"/experiments/{exp_id}").json()
         return body if body["status"] not in ("queued", "running") else None
+
     return wait_for(done, timeout, what=f"experiment {exp_id} to end")
 
 
@@ -65,7 +66,9 @@ def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_fo
     assert len(exp["runs"]) == 6 and {r["status"] for r in exp["runs"]} == {"queued"}
     assert {(r["variant"], r["seed"]) for r in exp["runs"]} == {(v, s) for v in body["variants"] for s in (0, 1)}
     # Queued dearest variant first (longest-processing-time-first), the seeds in the order given.
-    assert [(r["variant"], r["seed"]) for r in exp["runs"]] == [(v, s) for v in ("autoencoder", "pca", "baseline") for s in (0, 1)]
+    assert [(r["variant"], r["seed"]) for r in exp["runs"]] == [
+        (v, s) for v in ("autoencoder", "pca", "baseline") for s in (0, 1)
+    ]
     assert sorted(DEAREST_FIRST) == sorted(STRATEGIES)
 
     # Progress moves: follow one run's server-sent events to its end.
@@ -121,10 +124,21 @@ def test_resubmitting_the_same_specification_returns_the_existing_experiment(cli
 
 def test_cancel_stops_a_running_run_within_an_episode_and_keeps_what_it_stored(client):
     config = {"episodes": 200, "steps_per_episode": 10}
-    exp = client.post("/experiments", json={"name": "cancel", "variants": ["baseline", "uniform", "max_speed"],
-                                            "seeds": [0], "config": config}).json()
-    running = wait_for(lambda: next((r for r in client.get(f"/experiments/{exp['id']}").json()["runs"]
-                                     if r["status"] == "running" and r["episodes_done"] >= 1), None), what="a run with an episode")
+    exp = client.post(
+        "/experiments",
+        json={"name": "cancel", "variants": ["baseline", "uniform", "max_speed"], "seeds": [0], "config": config},
+    ).json()
+    running = wait_for(
+        lambda: next(
+            (
+                r
+                for r in client.get(f"/experiments/{exp['id']}").json()["runs"]
+                if r["status"] == "running" and r["episodes_done"] >= 1
+            ),
+            None,
+        ),
+        what="a run with an episode",
+    )
     stopped = client.post(f"/runs/{running['id']}/cancel")
     assert stopped.status_code == 200 and stopped.json()["cancel_requested"]
     result = client.post(f"/experiments/{exp['id']}/cancel").json()
@@ -153,8 +167,12 @@ def test_twenty_concurrent_submissions_and_reads_lose_nothing_and_duplicate_noth
     def submit(i: int) -> None:
         try:
             with server.client() as c:
-                body = {"name": f"concurrent-{i % 10}", "variants": ["baseline"], "seeds": [i % 10],
-                        "config": {"episodes": 1, "steps_per_episode": 1}}
+                body = {
+                    "name": f"concurrent-{i % 10}",
+                    "variants": ["baseline"],
+                    "seeds": [i % 10],
+                    "config": {"episodes": 1, "steps_per_episode": 1},
+                }
                 r = c.post("/experiments", json=body)
                 results.append((r.status_code, r.json()))
                 for _ in range(3):
@@ -204,7 +222,9 @@ def test_restarting_the_service_mid_experiment_completes_the_experiment(tmp_path
     config = {"episodes": 8, "steps_per_episode": 8}
     server = Server(tmp_path / "restart", workers=1).start()
     with server.client() as c:
-        exp = c.post("/experiments", json={"variants": ["autoencoder", "baseline"], "seeds": [1], "config": config}).json()
+        exp = c.post(
+            "/experiments", json={"variants": ["autoencoder", "baseline"], "seeds": [1], "config": config}
+        ).json()
         wait_for(lambda: c.get(f"/experiments/{exp['id']}").json()["episodes_done"] >= 2, what="progress")
     assert server.stop(signal.SIGTERM) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once shut down
     assert "Application shutdown complete" in server.log.read_text()
@@ -258,10 +278,26 @@ def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_
         server.stop()
 
 
-@pytest.mark.parametrize("value, message", [("lots", "a size such as 512MiB"), ("1MiB", "at least 64MiB"),
-                                            ("2 PB", "a size such as")])
+@pytest.mark.parametrize(
+    "value, message", [("lots", "a size such as 512MiB"), ("1MiB", "at least 64MiB"), ("2 PB", "a size such as")]
+)
 def test_a_bad_duckdb_memory_cap_exits_2_naming_the_setting_and_writes_nothing(tmp_path, sanex_cmd, value, message):
-    proc = subprocess.run([sanex_cmd, "serve", "--port", str(free_port()), "--data-dir", str(tmp_path / "d"),
-                           "--workers", "0", "--duckdb-memory-limit", value], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sanex_cmd,
+            "serve",
+            "--port",
+            str(free_port()),
+            "--data-dir",
+            str(tmp_path / "d"),
+            "--workers",
+            "0",
+            "--duckdb-memory-limit",
+            value,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "duckdb_memory_limit" in proc.stderr and message in proc.stderr, proc.stderr
     assert not (tmp_path / "d").exists()

@@ -29,10 +29,14 @@ def test_standalone_workers_run_jobs_and_a_killed_one_is_replaced(server, tmp_pa
     first = start_worker(server.url, log)
     try:
         with server.client() as c:
-            exp = c.post("/experiments", json={"variants": ["autoencoder", "uniform"], "seeds": [3], "config": config}).json()
+            exp = c.post(
+                "/experiments", json={"variants": ["autoencoder", "uniform"], "seeds": [3], "config": config}
+            ).json()
             runs = {r["variant"]: r["id"] for r in exp["runs"]}
             run_id = runs["autoencoder"]
-            wait_for(lambda: c.get(f"/runs/{run_id}").json()["episodes_done"] >= 2, what="progress on a standalone worker")
+            wait_for(
+                lambda: c.get(f"/runs/{run_id}").json()["episodes_done"] >= 2, what="progress on a standalone worker"
+            )
             assert c.get(f"/runs/{run_id}").json()["worker"].endswith(f":{first.pid}")
             os.kill(first.pid, signal.SIGKILL)
             first.wait(10)
@@ -56,7 +60,10 @@ def test_standalone_workers_run_jobs_and_a_killed_one_is_replaced(server, tmp_pa
 
 def test_an_upload_that_is_not_an_episode_of_the_run_is_refused(server):
     with server.client() as c:
-        exp = c.post("/experiments", json={"variants": ["baseline"], "seeds": [0], "config": {"episodes": 1, "steps_per_episode": 2}}).json()
+        exp = c.post(
+            "/experiments",
+            json={"variants": ["baseline"], "seeds": [0], "config": {"episodes": 1, "steps_per_episode": 2}},
+        ).json()
         run_id = exp["runs"][0]["id"]
         claim = c.post("/worker/claim", json={"worker": "test"}).json()
         assert claim["run_id"] == run_id and claim["attempt"] == 1 and claim["next_episode"] == 0

@@ -17,7 +17,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
-from workers.runner import EpisodeResult, JobSpec, ResumeState, run_job
+from engine.runner import EpisodeResult, JobSpec, ResumeState, run_job
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class JobHandle(ABC):
 class Executor(ABC):
     capacity: int  # jobs it can run at once
 
-    def start(self) -> None:
+    def start(self) -> None:  # noqa: B027  (optional hook: most executors need no start-up)
         """Bring up workers (called once, from the service's lifespan)."""
 
     @abstractmethod
@@ -69,11 +69,12 @@ class Executor(ABC):
         """What the executor runs on, for /health."""
         return []
 
-    def shutdown(self) -> None:
-        pass
+    def shutdown(self) -> None:  # noqa: B027  (optional hook)
+        """Stop the workers (called once, at the service's shutdown)."""
 
 
 # -- the local pool -----------------------------------------------------------------------------
+
 
 def worker_main(conn: Connection) -> None:
     """A pool process: run the jobs sent to it, one at a time, episode by episode."""
@@ -114,7 +115,7 @@ class _PoolProcess:
 
 
 class _LocalHandle(JobHandle):
-    def __init__(self, pool: "LocalPoolExecutor", proc: _PoolProcess) -> None:
+    def __init__(self, pool: LocalPoolExecutor, proc: _PoolProcess) -> None:
         self._pool, self._proc = pool, proc
         self.worker = proc.name
         self._done = False
@@ -125,11 +126,15 @@ class _LocalHandle(JobHandle):
             if not proc.conn.poll(timeout):
                 if proc.process.is_alive():
                     return None
-                return self._end(Failed(f"worker process {proc.process.pid} died (exit code {proc.process.exitcode})", lost=True))
+                return self._end(
+                    Failed(f"worker process {proc.process.pid} died (exit code {proc.process.exitcode})", lost=True)
+                )
             event = proc.conn.recv()
         except (EOFError, OSError):
             proc.process.join(timeout=1.0)
-            return self._end(Failed(f"worker process {proc.process.pid} died (exit code {proc.process.exitcode})", lost=True))
+            return self._end(
+                Failed(f"worker process {proc.process.pid} died (exit code {proc.process.exitcode})", lost=True)
+            )
         return event if isinstance(event, Episode) else self._end(event)
 
     def _end(self, event: Event) -> Event:
@@ -188,7 +193,9 @@ class LocalPoolExecutor(Executor):
     def workers(self) -> list[dict]:
         with self._lock:
             procs = list(self._all.values())
-        return [{"name": p.name, "pid": p.process.pid, "alive": p.process.is_alive(), "run_id": p.run_id} for p in procs]
+        return [
+            {"name": p.name, "pid": p.process.pid, "alive": p.process.is_alive(), "run_id": p.run_id} for p in procs
+        ]
 
     def shutdown(self) -> None:
         with self._lock:

@@ -1,6 +1,6 @@
 """``RayExecutor``: run each job as a Ray task on a Ray cluster (``--executor ray``).
 
-A job is one streaming-generator task (``sanex_job``) that calls ``workers.runner.run_job`` and
+A job is one streaming-generator task (``sanex_job``) that calls ``engine.runner.run_job`` and
 yields one ``EpisodeResult`` (pairs and control steps as Arrow tables, the checkpoint, timings)
 per episode; the task never opens the database. The service stays the only writer: it stores
 each episode as it arrives and answers whether to go on. Ray's generator backpressure keeps the
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import ray
 from ray import exceptions as rex
 
+from engine.runner import JobSpec, ResumeState, run_job
 from workers.executors import Episode, Event, Executor, Failed, Finished, JobHandle
-from workers.runner import JobSpec, ResumeState, run_job
 
 HELLO_SECONDS = 10.0  # how long submit waits for the task to start and name its process
 CANCEL_GRACE_SECONDS = 15.0  # after a stop, how long the task may take to end before it is killed
@@ -57,8 +57,10 @@ def _probe(address: str) -> None:
     """Fail fast on a GCS address nothing listens at (ray.init itself retries for minutes)."""
     host, sep, port = address.rpartition(":")
     if not sep or not port.isdigit():
-        raise RuntimeError(f"cannot reach the Ray cluster at {address}: expected HOST:PORT (the head's GCS port, "
-                           "6379 by default), or 'auto'")
+        raise RuntimeError(
+            f"cannot reach the Ray cluster at {address}: expected HOST:PORT (the head's GCS port, "
+            "6379 by default), or 'auto'"
+        )
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=PROBE_SECONDS).close()
     except OSError as exc:
@@ -66,7 +68,7 @@ def _probe(address: str) -> None:
 
 
 class _RayHandle(JobHandle):
-    def __init__(self, executor: "RayExecutor", spec: JobSpec, gen: "ray.ObjectRefGenerator") -> None:
+    def __init__(self, executor: RayExecutor, spec: JobSpec, gen: ray.ObjectRefGenerator) -> None:
         self._executor, self._gen = executor, gen
         self.run_id = spec.run_id
         try:
@@ -192,7 +194,8 @@ class RayExecutor(Executor):
             raise RuntimeError(
                 f"cannot reach the Ray cluster at {address}: Ray Client (ray://) cannot stream a job's episodes "
                 "(streaming generators are not supported over it); run the service on a node of the cluster "
-                "(`ray start --address=HEAD:6379`) and pass --ray-address HEAD:6379")
+                "(`ray start --address=HEAD:6379`) and pass --ray-address HEAD:6379"
+            )
         if address != "auto":
             _probe(address)
         try:
@@ -220,8 +223,14 @@ class RayExecutor(Executor):
             nodes = []
         for n in nodes:
             cpus = n.get("Resources", {}).get("CPU", 0)
-            rows.append({"name": f"ray-node:{n.get('NodeManagerAddress')} ({n.get('NodeManagerHostname')}, {cpus:g} CPU)",
-                         "pid": None, "alive": bool(n.get("Alive")), "run_id": None})
+            rows.append(
+                {
+                    "name": f"ray-node:{n.get('NodeManagerAddress')} ({n.get('NodeManagerHostname')}, {cpus:g} CPU)",
+                    "pid": None,
+                    "alive": bool(n.get("Alive")),
+                    "run_id": None,
+                }
+            )
         with self._lock:
             handles = list(self._active.values())
         rows += [{"name": h.worker, "pid": h.pid, "alive": not h.done, "run_id": h.run_id} for h in handles]

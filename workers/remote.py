@@ -19,8 +19,8 @@ import httpx
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from workers.config import ExperimentConfig
-from workers.runner import JobSpec, ResumeState, run_job
+from engine.config import ExperimentConfig
+from engine.runner import JobSpec, ResumeState, run_job
 
 log = logging.getLogger("sanex.worker")
 IDLE_SECONDS = 1.0
@@ -71,25 +71,37 @@ class RemoteWorker:
     def _resume(self, job: dict) -> ResumeState | None:
         if not job["next_episode"] or not job["checkpoint"]:
             return None
-        response = self.client.get(f"/runs/{job['run_id']}/pairs", params={"format": "parquet", "episode_to": job["next_episode"] - 1})
+        response = self.client.get(
+            f"/runs/{job['run_id']}/pairs", params={"format": "parquet", "episode_to": job["next_episode"] - 1}
+        )
         response.raise_for_status()
-        return ResumeState(job["next_episode"], pq.read_table(io.BytesIO(response.content)),
-                           base64.b64decode(job["checkpoint"]))
+        return ResumeState(
+            job["next_episode"], pq.read_table(io.BytesIO(response.content)), base64.b64decode(job["checkpoint"])
+        )
 
     def run_assignment(self, job: dict) -> None:
         run_id, attempt = job["run_id"], job["attempt"]
         spec = JobSpec(run_id, job["variant"], ExperimentConfig(**job["config"]))
         beating = threading.Event()
-        heart = threading.Thread(target=self._heartbeat, args=(run_id, attempt, job["lease_seconds"] / 4, beating), daemon=True)
+        heart = threading.Thread(
+            target=self._heartbeat, args=(run_id, attempt, job["lease_seconds"] / 4, beating), daemon=True
+        )
         heart.start()
         try:
             stopped = False
             for result in run_job(spec, self._resume(job), should_stop=self._stop.is_set):
-                response = self.client.post(f"/worker/runs/{run_id}/episodes", json={
-                    "attempt": attempt, "episode": result.episode, "pairs": arrow_to_b64(result.pairs),
-                    "control_steps": arrow_to_b64(result.control_steps),
-                    "checkpoint": base64.b64encode(result.checkpoint).decode(),
-                    "timings": result.timings, "train_losses": result.train_losses})
+                response = self.client.post(
+                    f"/worker/runs/{run_id}/episodes",
+                    json={
+                        "attempt": attempt,
+                        "episode": result.episode,
+                        "pairs": arrow_to_b64(result.pairs),
+                        "control_steps": arrow_to_b64(result.control_steps),
+                        "checkpoint": base64.b64encode(result.checkpoint).decode(),
+                        "timings": result.timings,
+                        "train_losses": result.train_losses,
+                    },
+                )
                 if response.status_code == 409:
                     log.warning("run %s: no longer ours (%s)", run_id, response.text)
                     return
@@ -99,11 +111,15 @@ class RemoteWorker:
                     break
             if self._stop.is_set() and not stopped:
                 return  # shutting down mid-run: the lease expires and the run is queued again
-            self.client.post(f"/worker/runs/{run_id}/finish",
-                             json={"attempt": attempt, "outcome": "cancelled" if stopped else "succeeded"})
+            self.client.post(
+                f"/worker/runs/{run_id}/finish",
+                json={"attempt": attempt, "outcome": "cancelled" if stopped else "succeeded"},
+            )
         except Exception:
-            self.client.post(f"/worker/runs/{run_id}/finish",
-                             json={"attempt": attempt, "outcome": "error", "error": traceback.format_exc(limit=20)})
+            self.client.post(
+                f"/worker/runs/{run_id}/finish",
+                json={"attempt": attempt, "outcome": "error", "error": traceback.format_exc(limit=20)},
+            )
         finally:
             beating.set()
             heart.join(timeout=5.0)

@@ -16,8 +16,10 @@ from service.models import INVALID, NOT_FOUND
 
 router = APIRouter(tags=["evaluation"])
 
-CHECKPOINTS_HELP = ("comma-separated episode counts c (metrics over episodes 1..c); "
-                    "default: a quarter, half, three quarters and all of the stored episodes")
+CHECKPOINTS_HELP = (
+    "comma-separated episode counts c (metrics over episodes 1..c); "
+    "default: a quarter, half, three quarters and all of the stored episodes"
+)
 
 
 class RunMetrics(BaseModel):
@@ -58,20 +60,36 @@ Checkpoints = Annotated[str | None, Query(description=CHECKPOINTS_HELP, max_leng
 
 
 @router.get("/runs/{run_id}/metrics", response_model=RunMetrics, responses={**NOT_FOUND, **INVALID, **CONFLICT})
-def get_run_metrics(run: RunDep, catalog: CatalogDep, checkpoints: Checkpoints = None,
-                    encoder: Literal["own", "pca", "autoencoder", "shared"] = "own") -> RunMetrics:
+def get_run_metrics(
+    run: RunDep,
+    catalog: CatalogDep,
+    checkpoints: Checkpoints = None,
+    encoder: Literal["own", "pca", "autoencoder", "shared"] = "own",
+) -> RunMetrics:
     """Eq. 5.1-5.3 on the compressed pairs and the encoder-independent coverage, per checkpoint.
     A run still going is evaluated on its stored episodes, marked ``partial``."""
     assert encoder in ENCODERS
     return RunMetrics(**_guard(run_metrics_cached, catalog, run, _parse(checkpoints), encoder))
 
 
-@router.get("/experiments/{experiment_id}/report", responses={
-    200: {"description": "Tables 5.2, 5.3, 5.6 and coverage, mean ± variance over seeds",
-          "content": {"application/json": {}, "text/markdown": {}, "text/html": {}}},
-    **NOT_FOUND, **INVALID, **CONFLICT})
-def get_report(experiment: ExperimentDep, catalog: CatalogDep, checkpoints: Checkpoints = None,
-               format: Literal["json", "markdown", "html"] = "json") -> Response:
+@router.get(
+    "/experiments/{experiment_id}/report",
+    responses={
+        200: {
+            "description": "Tables 5.2, 5.3, 5.6 and coverage, mean ± variance over seeds",
+            "content": {"application/json": {}, "text/markdown": {}, "text/html": {}},
+        },
+        **NOT_FOUND,
+        **INVALID,
+        **CONFLICT,
+    },
+)
+def get_report(
+    experiment: ExperimentDep,
+    catalog: CatalogDep,
+    checkpoints: Checkpoints = None,
+    format: Literal["json", "markdown", "html"] = "json",
+) -> Response:
     cps = _parse(checkpoints)
     report = _guard(report_cached, catalog, experiment.id, cps)
     if format == "markdown":
@@ -81,9 +99,15 @@ def get_report(experiment: ExperimentDep, catalog: CatalogDep, checkpoints: Chec
     return Response(content=json.dumps(report), media_type="application/json")
 
 
-@router.get("/experiments/{experiment_id}/figures/{name}.png", responses={
-    200: {"description": "A figure of the report as PNG", "content": {"image/png": {}}},
-    **NOT_FOUND, **INVALID, **CONFLICT})
+@router.get(
+    "/experiments/{experiment_id}/figures/{name}.png",
+    responses={
+        200: {"description": "A figure of the report as PNG", "content": {"image/png": {}}},
+        **NOT_FOUND,
+        **INVALID,
+        **CONFLICT,
+    },
+)
 def get_figure(experiment: ExperimentDep, name: str, catalog: CatalogDep, checkpoints: Checkpoints = None) -> Response:
     if name not in reports.FIGURE_NAMES:
         raise HTTPException(404, f"no figure {name!r}; figures: {', '.join(reports.FIGURE_NAMES)}")

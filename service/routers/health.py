@@ -2,9 +2,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
+from engine.provenance import code_version
 from service.deps import CatalogDep, SettingsDep
 from service.models import Health, Worker
-from workers.provenance import code_version
 
 router = APIRouter(tags=["health"])
 
@@ -15,5 +15,11 @@ def health(request: Request, catalog: CatalogDep, settings: SettingsDep) -> Heal
     for run in catalog.list_runs():
         counts[run.status] = counts.get(run.status, 0) + 1
     workers = [Worker(**w) for w in request.app.state.jobs.executor.workers()]
-    return Health(status="ok", version=code_version(), executor=settings.executor, workers=workers, runs=counts,
-                  duckdb_memory_limit=catalog.memory_limit())
+    return Health(
+        status="ok",
+        version=code_version(),
+        executor=settings.executor,
+        workers=workers,
+        runs=counts,
+        duckdb_memory_limit=catalog.memory_limit(),
+    )

@@ -16,9 +16,15 @@ from storage.catalog import TERMINAL
 router = APIRouter(tags=["recordings"])
 
 RRD = "application/vnd.rerun.rrd"
-NOTHING_STORED = {409: {"description": "No episode stored yet (or, for /live, the run has ended)",
-                        "content": {"application/json": {}}}}
-Stride = Annotated[int, Query(ge=1, le=1000, description="keep every n-th control step (the last of each decision step always)")]
+NOTHING_STORED = {
+    409: {
+        "description": "No episode stored yet (or, for /live, the run has ended)",
+        "content": {"application/json": {}},
+    }
+}
+Stride = Annotated[
+    int, Query(ge=1, le=1000, description="keep every n-th control step (the last of each decision step always)")
+]
 
 
 class LiveView(BaseModel):
@@ -31,19 +37,33 @@ def _rrd(body: bytes, name: str) -> Response:
     return Response(content=body, media_type=RRD, headers={"Content-Disposition": f'attachment; filename="{name}.rrd"'})
 
 
-@router.get("/runs/{run_id}/recording.rrd", responses={
-    200: {"description": "One valid .rrd file: open it with `rerun FILE`", "content": {RRD: {}}},
-    **NOT_FOUND, **INVALID, **NOTHING_STORED})
+@router.get(
+    "/runs/{run_id}/recording.rrd",
+    responses={
+        200: {"description": "One valid .rrd file: open it with `rerun FILE`", "content": {RRD: {}}},
+        **NOT_FOUND,
+        **INVALID,
+        **NOTHING_STORED,
+    },
+)
 def run_recording(run: RunDep, catalog: CatalogDep, control_stride: Stride = 1) -> Response:
     if run.episodes_done == 0:
         raise HTTPException(409, f"run {run.id} has no stored episode yet; watch it live at /runs/{run.id}/live")
     return _rrd(run_rrd(catalog, run, control_stride), run.id)
 
 
-@router.get("/experiments/{experiment_id}/recording.rrd", responses={
-    200: {"description": "All runs of the experiment, each under <variant>/seed_<seed>, side by side",
-          "content": {RRD: {}}},
-    **NOT_FOUND, **INVALID, **NOTHING_STORED})
+@router.get(
+    "/experiments/{experiment_id}/recording.rrd",
+    responses={
+        200: {
+            "description": "All runs of the experiment, each under <variant>/seed_<seed>, side by side",
+            "content": {RRD: {}},
+        },
+        **NOT_FOUND,
+        **INVALID,
+        **NOTHING_STORED,
+    },
+)
 def experiment_recording(experiment: ExperimentDep, catalog: CatalogDep, control_stride: Stride = 1) -> Response:
     runs = [r for r in catalog.list_runs(experiment.id) if r.episodes_done > 0]
     if not runs:

@@ -43,18 +43,34 @@ def cancel_run(run: RunDep, catalog: CatalogDep) -> Run:
     return run_view(after)
 
 
-@router.get("/{run_id}/pairs", responses={
-    200: {"description": "The stored pairs, one row per decision step, ordered by episode and step",
-          "content": {m: {} for m in MEDIA.values()}},
-    **NOT_FOUND, **INVALID})
-def get_pairs(run: RunDep, catalog: CatalogDep, format: Literal["parquet", "csv", "json"] = "parquet",
-              episode_from: Episode = None, episode_to: Episode = None) -> StreamingResponse:
+@router.get(
+    "/{run_id}/pairs",
+    responses={
+        200: {
+            "description": "The stored pairs, one row per decision step, ordered by episode and step",
+            "content": {m: {} for m in MEDIA.values()},
+        },
+        **NOT_FOUND,
+        **INVALID,
+    },
+)
+def get_pairs(
+    run: RunDep,
+    catalog: CatalogDep,
+    format: Literal["parquet", "csv", "json"] = "parquet",
+    episode_from: Episode = None,
+    episode_to: Episode = None,
+) -> StreamingResponse:
     if episode_from is not None and episode_to is not None and episode_from > episode_to:
-        raise HTTPException(422, [{"loc": ["query", "episode_to"], "msg": "episode_to is below episode_from",
-                                   "type": "value_error"}])
+        raise HTTPException(
+            422, [{"loc": ["query", "episode_to"], "msg": "episode_to is below episode_from", "type": "value_error"}]
+        )
     reader = catalog.pairs_reader(run.id, episode_from, episode_to)
-    return StreamingResponse(STREAMS[format](reader), media_type=MEDIA[format],
-                             headers={"Content-Disposition": f'attachment; filename="{run.id}.{format}"'})
+    return StreamingResponse(
+        STREAMS[format](reader),
+        media_type=MEDIA[format],
+        headers={"Content-Disposition": f'attachment; filename="{run.id}.{format}"'},
+    )
 
 
 @router.get("/{run_id}/events", response_class=EventSourceResponse, responses=NOT_FOUND)

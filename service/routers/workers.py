@@ -10,15 +10,24 @@ from __future__ import annotations
 import base64
 
 import pyarrow as pa
-
 from fastapi import APIRouter, HTTPException, Response, status
 
+from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA
 from service.deps import CatalogDep, JobsDep, RunDep, SettingsDep
-from service.models import INVALID, NOT_FOUND, Assignment, ClaimRequest, EpisodeUpload, Error, FinishRequest, GoOn, \
-    HeartbeatRequest, Run
+from service.models import (
+    INVALID,
+    NOT_FOUND,
+    Assignment,
+    ClaimRequest,
+    EpisodeUpload,
+    Error,
+    FinishRequest,
+    GoOn,
+    HeartbeatRequest,
+    Run,
+)
 from service.views import run_view
 from storage.catalog import RunRecord, StaleAttempt
-from workers.records import CONTROL_SCHEMA, PAIRS_SCHEMA
 from workers.remote import arrow_from_b64
 
 router = APIRouter(prefix="/worker", tags=["workers"])
@@ -31,15 +40,24 @@ def claim(body: ClaimRequest, catalog: CatalogDep, settings: SettingsDep) -> Ass
     if claimed is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     done, _, checkpoint = catalog.resume_point(claimed.run.id)
-    return Assignment(run_id=claimed.run.id, attempt=claimed.attempt, variant=claimed.run.variant,
-                      config=claimed.run.config, next_episode=done, lease_seconds=settings.lease_seconds,
-                      checkpoint=base64.b64encode(checkpoint).decode() if checkpoint and done else None)
+    return Assignment(
+        run_id=claimed.run.id,
+        attempt=claimed.attempt,
+        variant=claimed.run.variant,
+        config=claimed.run.config,
+        next_episode=done,
+        lease_seconds=settings.lease_seconds,
+        checkpoint=base64.b64encode(checkpoint).decode() if checkpoint and done else None,
+    )
 
 
 def _episode_tables(run: RunRecord, body: EpisodeUpload) -> tuple[pa.Table, pa.Table, bytes]:
     """Decode and check an uploaded episode: the engine's schemas, this run, one whole episode."""
     steps = run.config["steps_per_episode"]
-    expected = (("pairs", PAIRS_SCHEMA, steps), ("control_steps", CONTROL_SCHEMA, steps * run.config["control_steps_per_decision"]))
+    expected = (
+        ("pairs", PAIRS_SCHEMA, steps),
+        ("control_steps", CONTROL_SCHEMA, steps * run.config["control_steps_per_decision"]),
+    )
     tables = []
     for field, schema, rows in expected:
         try:
@@ -48,7 +66,9 @@ def _episode_tables(run: RunRecord, body: EpisodeUpload) -> tuple[pa.Table, pa.T
             raise _invalid(field, f"not a base64 Arrow IPC stream: {exc}") from None
         if not table.schema.equals(schema) or table.num_rows != rows:
             raise _invalid(field, f"expected {rows} rows of the engine's schema")
-        if set(table.column("run_id").to_pylist()) != {run.id} or set(table.column("episode").to_pylist()) != {body.episode}:
+        if set(table.column("run_id").to_pylist()) != {run.id} or set(table.column("episode").to_pylist()) != {
+            body.episode
+        }:
             raise _invalid(field, "rows of another run or episode")
         tables.append(table)
     try:
@@ -70,8 +90,9 @@ def _stale(exc: StaleAttempt) -> HTTPException:
 def store_episode(run: RunDep, body: EpisodeUpload, jobs: JobsDep) -> GoOn:
     pairs, control_steps, checkpoint = _episode_tables(run, body)
     try:
-        stop = jobs.store_episode(run.id, body.attempt, body.episode, pairs, control_steps, checkpoint,
-                                  body.timings, body.train_losses)
+        stop = jobs.store_episode(
+            run.id, body.attempt, body.episode, pairs, control_steps, checkpoint, body.timings, body.train_losses
+        )
     except StaleAttempt as exc:
         raise _stale(exc) from None
     return GoOn(go_on=not stop)

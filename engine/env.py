@@ -23,8 +23,8 @@ import numpy as np
 import pybullet
 import pybullet_data
 
-from workers.blending import blend_velocity, control_taus
-from workers.config import N_JOINTS, ExperimentConfig
+from engine.blending import blend_velocity, control_taus
+from engine.config import N_JOINTS, ExperimentConfig
 
 URDF_PATH = "kuka_iiwa/model.urdf"
 END_EFFECTOR_LINK = N_JOINTS - 1  # lbr_iiwa_link_7
@@ -70,10 +70,12 @@ class KukaEnv:
         c = self._call
         c(pybullet.resetSimulation)
         c(pybullet.setGravity, 0.0, 0.0, -9.81)
-        c(pybullet.setPhysicsEngineParameter,
-          fixedTimeStep=self.config.control_step_s,
-          numSubSteps=self.config.physics_substeps,
-          deterministicOverlappingPairs=1)
+        c(
+            pybullet.setPhysicsEngineParameter,
+            fixedTimeStep=self.config.control_step_s,
+            numSubSteps=self.config.physics_substeps,
+            deterministicOverlappingPairs=1,
+        )
         self._robot = c(pybullet.loadURDF, URDF_PATH, useFixedBase=True)
         for link in range(-1, c(pybullet.getNumJoints, self._robot)):  # -1: the base; nothing to collide with
             c(pybullet.setCollisionFilterGroupMask, self._robot, link, collisionFilterGroup=0, collisionFilterMask=0)
@@ -93,7 +95,7 @@ class KukaEnv:
 
     def _measure(self) -> tuple[float, ...]:
         """The 7 joint positions, then the 7 joint velocities, as PyBullet reports them."""
-        positions, velocities, _, _ = zip(*self._joint_states(self._robot, self._joints))
+        positions, velocities, _, _ = zip(*self._joint_states(self._robot, self._joints), strict=False)
         return positions + velocities
 
     def end_effector_position(self) -> np.ndarray:
@@ -106,8 +108,9 @@ class KukaEnv:
         commanded = blend_velocity(self._taus, v_current, action)
         measured = []
         for v in commanded.tolist():
-            self._set_velocities(self._robot, self._joints, pybullet.VELOCITY_CONTROL, targetVelocities=v,
-                                 forces=self._forces)
+            self._set_velocities(
+                self._robot, self._joints, pybullet.VELOCITY_CONTROL, targetVelocities=v, forces=self._forces
+            )
             self._step_simulation()
             measured.append(self._measure())
         trajectory = np.array(measured)  # (control steps, 14)

@@ -18,10 +18,10 @@ import pyarrow as pa
 import torch
 from threadpoolctl import threadpool_limits
 
-from workers.config import N_JOINTS, ExperimentConfig
-from workers.env import KukaEnv
-from workers.records import control_table, pairs_from_table, pairs_table
-from workers.strategies import History, make_strategy
+from engine.config import N_JOINTS, ExperimentConfig
+from engine.env import KukaEnv
+from engine.records import control_table, pairs_from_table, pairs_table
+from engine.strategies import History, make_strategy
 
 
 @dataclass(frozen=True)
@@ -62,8 +62,9 @@ def configure_determinism() -> None:
     threadpool_limits(1)
 
 
-def run_job(spec: JobSpec, resume: ResumeState | None = None,
-            should_stop: Callable[[], bool] = lambda: False) -> Iterator[EpisodeResult]:
+def run_job(
+    spec: JobSpec, resume: ResumeState | None = None, should_stop: Callable[[], bool] = lambda: False
+) -> Iterator[EpisodeResult]:
     configure_determinism()
     config = spec.config
     rng = np.random.default_rng(config.seed)
@@ -86,8 +87,9 @@ def run_job(spec: JobSpec, resume: ResumeState | None = None,
         env.close()
 
 
-def _run_episode(spec: JobSpec, episode: int, env: KukaEnv, strategy, history: History,
-                 decision_seconds: float) -> EpisodeResult:
+def _run_episode(
+    spec: JobSpec, episode: int, env: KukaEnv, strategy, history: History, decision_seconds: float
+) -> EpisodeResult:
     config = spec.config
     m, c = config.steps_per_episode, config.control_steps_per_decision
     states, actions, ee = np.empty((m, 2 * N_JOINTS)), np.empty((m, N_JOINTS)), np.empty((m, 3))
@@ -104,7 +106,11 @@ def _run_episode(spec: JobSpec, episode: int, env: KukaEnv, strategy, history: H
         log_density[step], iterations[step] = choice.log_density, choice.iterations
         stop_reasons.append(choice.stop_reason)
         result = env.step(choice.action)
-        positions[step], velocities[step], commanded[step] = result.joint_positions, result.joint_velocities, result.commanded_velocity
+        positions[step], velocities[step], commanded[step] = (
+            result.joint_positions,
+            result.joint_velocities,
+            result.commanded_velocity,
+        )
         state = result.next_state
         decide += t1 - t0
         physics += time.perf_counter() - t1
@@ -115,9 +121,16 @@ def _run_episode(spec: JobSpec, episode: int, env: KukaEnv, strategy, history: H
         run_id=spec.run_id,
         episode=episode,
         pairs=pairs_table(spec.run_id, episode, states, actions, ee, log_density, iterations, stop_reasons),
-        control_steps=control_table(spec.run_id, episode, t_episode, config.control_step_s, positions, velocities, commanded),
+        control_steps=control_table(
+            spec.run_id, episode, t_episode, config.control_step_s, positions, velocities, commanded
+        ),
         checkpoint=pickle.dumps(strategy.state_dict()),
         train_losses=update.train_losses,
-        timings={"physics": physics, "decide": decide, "fit": update.fit_seconds, "total": time.perf_counter() - start,
-                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024},  # Linux: KiB
+        timings={
+            "physics": physics,
+            "decide": decide,
+            "fit": update.fit_seconds,
+            "total": time.perf_counter() - start,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        },  # Linux: KiB
     )

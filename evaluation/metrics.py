@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.special import digamma, gammaln
 
-from workers.density import gaussian_kde_log_density
+from engine.density import gaussian_kde_log_density
 
 ENTROPY_BINS = 1000  # section 5.1: "the data was discretized ... 1000" -> max log2(1000) = 9.966
 KDE_BANDWIDTH = 0.5  # Table A.6: Gaussian kernel, bandwidth 0.5

@@ -17,15 +17,14 @@ import torch
 from sklearn.decomposition import PCA
 from torch import nn
 
-from workers.config import N_JOINTS, PAIR_DIM, STATE_DIM, ExperimentConfig
-from workers.kernels import autoencoder_candidates, autoencoder_candidates_torch, pca_candidates, train_autoencoder
-
+from engine.config import N_JOINTS, PAIR_DIM, STATE_DIM, ExperimentConfig
+from engine.kernels import autoencoder_candidates, autoencoder_candidates_torch, pca_candidates, train_autoencoder
 
 
 @dataclass(frozen=True)
 class CandidateEncoder:
     """Codes of (state, a) for the actions a (n, 7) of one search in one state -> (n, latent).
-    ``kernel_args``, where there are any, are the same map for workers.kernels'
+    ``kernel_args``, where there are any, are the same map for engine.kernels'
     ``encode_candidates``, so that a whole search can run compiled."""
 
     encode: Callable[[np.ndarray], np.ndarray]
@@ -37,11 +36,13 @@ class CandidateEncoder:
 
 def _calling(kernel: Callable, args: tuple, latent: int, compiled: bool = True) -> CandidateEncoder:
     """A CandidateEncoder that calls ``kernel(*args, actions, out)``; ``compiled``: ``kernel`` is
-    what workers.kernels' ``encode_candidates`` runs on ``args``."""
+    what engine.kernels' ``encode_candidates`` runs on ``args``."""
+
     def encode(actions: np.ndarray) -> np.ndarray:
         out = np.empty((len(actions), latent))
         kernel(*args, np.ascontiguousarray(actions, dtype=np.float64), out)
         return out
+
     return CandidateEncoder(encode, args if compiled else None)
 
 
@@ -142,10 +143,23 @@ class _FusedAdam:
         """One Adam step with ``grads``, in the order of the optimiser's parameters."""
         g = self.group
         self.step_count.add_(1)
-        torch._fused_adam_(self.params, grads, self.exp_avgs, self.exp_avg_sqs, [],
-                           [self.step_count] * len(self.params), amsgrad=False, lr=g["lr"],
-                           beta1=g["betas"][0], beta2=g["betas"][1], weight_decay=0.0, eps=g["eps"],
-                           maximize=False, grad_scale=None, found_inf=None)
+        torch._fused_adam_(
+            self.params,
+            grads,
+            self.exp_avgs,
+            self.exp_avg_sqs,
+            [],
+            [self.step_count] * len(self.params),
+            amsgrad=False,
+            lr=g["lr"],
+            beta1=g["betas"][0],
+            beta2=g["betas"][1],
+            weight_decay=0.0,
+            eps=g["eps"],
+            maximize=False,
+            grad_scale=None,
+            found_inf=None,
+        )
 
     def close(self) -> None:
         for step in self._steps:
@@ -175,7 +189,7 @@ class AutoencoderEncoder:
         """``ae_epochs`` epochs of minibatch Adam on MSE (Eq. 5.3); mean loss per epoch, seconds.
         ``torch_exact``: torch's kernels, autograd's weights bit for bit (``search: cma``, which
         must choose the naive reference's actions). Without (``search: lean``): the compiled
-        training (workers.kernels.train_autoencoder), the same minibatches and Adam steps, its
+        training (engine.kernels.train_autoencoder), the same minibatches and Adam steps, its
         weights torch's to float32 rounding, about 6x faster here."""
         start = time.perf_counter()
         self.standardizer.fit(pairs)
@@ -202,10 +216,10 @@ class AutoencoderEncoder:
         return losses
 
     def _train_compiled(self, x: torch.Tensor, orders: Iterator[torch.Tensor]) -> list[float]:
-        """workers.kernels.train_autoencoder on the net's parameters and the optimiser's state,
+        """engine.kernels.train_autoencoder on the net's parameters and the optimiser's state,
         in place (so ``state_dict`` checkpoints it as the torch training's)."""
         adam = _FusedAdam(self.optimizer)
-        if len(adam.params) != 10 or any(a is not p for a, p in zip(adam.params, self.net.parameters())):
+        if len(adam.params) != 10 or any(a is not p for a, p in zip(adam.params, self.net.parameters(), strict=False)):
             raise ValueError("the optimiser must hold the net's ten parameters, in their order")
 
         def arrays(tensors: list[torch.Tensor]) -> tuple[np.ndarray, ...]:
@@ -214,8 +228,17 @@ class AutoencoderEncoder:
         g = adam.group
         try:
             losses, steps = train_autoencoder(
-                x.numpy(), torch.stack(list(orders)).numpy(), self.config.ae_batch_size, arrays(adam.params),
-                arrays(adam.exp_avgs), arrays(adam.exp_avg_sqs), int(adam.step_count), g["lr"], *g["betas"], g["eps"])
+                x.numpy(),
+                torch.stack(list(orders)).numpy(),
+                self.config.ae_batch_size,
+                arrays(adam.params),
+                arrays(adam.exp_avgs),
+                arrays(adam.exp_avg_sqs),
+                int(adam.step_count),
+                g["lr"],
+                *g["betas"],
+                g["eps"],
+            )
             adam.step_count.fill_(steps)
         finally:
             adam.close()
@@ -237,11 +260,15 @@ class AutoencoderEncoder:
         if any(not (isinstance(m, nn.PReLU) or isinstance(m, nn.Linear) and m.bias is not None) for m in modules):
             raise TypeError("the hand-written backward covers nn.Linear with a bias and nn.PReLU")
         # (weight, its transpose, bias) of a Linear, (slope, None, None) of a PReLU
-        layers = [(m.weight, m.weight.t(), m.bias) if isinstance(m, nn.Linear) else (m.weight, None, None)
-                  for m in modules]
+        layers = [
+            (m.weight, m.weight.t(), m.bias) if isinstance(m, nn.Linear) else (m.weight, None, None) for m in modules
+        ]
         adam = _FusedAdam(self.optimizer)
-        mse, mse_backward, prelu_backward = torch._C._nn.mse_loss, torch.ops.aten.mse_loss_backward, \
-            torch.ops.aten._prelu_kernel_backward
+        mse, mse_backward, prelu_backward = (
+            torch._C._nn.mse_loss,
+            torch.ops.aten.mse_loss_backward,
+            torch.ops.aten._prelu_kernel_backward,
+        )
         d_loss = torch.ones((), dtype=layers[0][0].dtype)  # backward()'s seed, ones_like(loss)
 
         def step(xb: torch.Tensor) -> torch.Tensor:
@@ -252,7 +279,7 @@ class AutoencoderEncoder:
             loss = mse(h, xb, _MEAN)
             grad = mse_backward(d_loss, h, xb, _MEAN)
             grads = {}
-            for (weight, _, bias), h in zip(reversed(layers), reversed(inputs)):
+            for (weight, _, bias), h in zip(reversed(layers), reversed(inputs), strict=False):
                 if bias is None:
                     grad, slope = prelu_backward(grad, h, weight)
                     grads[weight] = slope.sum_to_size(weight.shape)
@@ -277,7 +304,7 @@ class AutoencoderEncoder:
 
     def candidate_encoder(self, state: np.ndarray, torch_codes: bool = True) -> CandidateEncoder:
         """Codes of (``state``, a) for the actions a of one search (it runs 50 times per decision
-        step): the float32 forward pass, compiled (workers.kernels.autoencoder_candidates).
+        step): the float32 forward pass, compiled (engine.kernels.autoencoder_candidates).
         ``torch_codes``: they must be ``encode``'s bit for bit (``search: cma``, which must choose
         the naive reference's actions); the compiled pass is that only where it is torch's
         arithmetic with these weights on this machine (``compiled_matches_torch``), elsewhere
@@ -292,13 +319,20 @@ class AutoencoderEncoder:
         return _calling(autoencoder_candidates_torch, args, latent, compiled=False)
 
     def _kernel_args(self, state_row: np.ndarray) -> tuple:
-        """The encoder's arrays as workers.kernels.autoencoder_candidates takes them (views of
+        """The encoder's arrays as engine.kernels.autoencoder_candidates takes them (views of
         the weights, so valid until the next training)."""
         linear_in, prelu, linear_out = self.net.encoder
         st, s_dim = self.standardizer, state_row.size
-        return (state_row, st.mean[s_dim:], st.scale[s_dim:], st.enabled,
-                *(t.detach().numpy() for t in (linear_in.weight, linear_in.bias, prelu.weight,
-                                                linear_out.weight, linear_out.bias)))
+        return (
+            state_row,
+            st.mean[s_dim:],
+            st.scale[s_dim:],
+            st.enabled,
+            *(
+                t.detach().numpy()
+                for t in (linear_in.weight, linear_in.bias, prelu.weight, linear_out.weight, linear_out.bias)
+            ),
+        )
 
     def compiled_matches_torch(self) -> bool:
         """Whether the compiled encoder gives torch's codes bit for bit with the current weights:
@@ -314,8 +348,10 @@ class AutoencoderEncoder:
             for rows in (1, 2, 5, self.config.cma_popsize):  # about as large as pairs (rad, rad/s)
                 args = self._kernel_args(rng.normal(0.0, 2.0, STATE_DIM).astype(np.float32))
                 actions = rng.normal(0.0, 0.2, (rows, N_JOINTS))
-                codes = [_calling(kernel, args, self.config.latent_dim)(actions)
-                         for kernel in (autoencoder_candidates, autoencoder_candidates_torch)]
+                codes = [
+                    _calling(kernel, args, self.config.latent_dim)(actions)
+                    for kernel in (autoencoder_candidates, autoencoder_candidates_torch)
+                ]
                 matches &= np.array_equal(*codes)
             self._compiled_checked = bool(matches)
         return self._compiled_checked

@@ -13,7 +13,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from workers.config import ExperimentConfig
+from engine.config import ExperimentConfig
 
 
 class History:

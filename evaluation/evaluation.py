@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from workers.config import JOINT_LIMITS_DEG, N_JOINTS, NOVELTY_VARIANTS, PAIR_DIM, VARIANTS, ExperimentConfig
-from workers.density import gaussian_kde_log_density
-from workers.encoders import AutoencoderEncoder, PCAEncoder
-from workers.metrics import (
+from engine.config import JOINT_LIMITS_DEG, N_JOINTS, NOVELTY_VARIANTS, PAIR_DIM, VARIANTS, ExperimentConfig
+from engine.density import gaussian_kde_log_density
+from engine.encoders import AutoencoderEncoder, PCAEncoder
+from evaluation.metrics import (
     acceleration_jumps,
     entropy_per_dimension,
     joint_grid_cells,
@@ -48,7 +48,7 @@ from workers.metrics import (
     workspace_voxels,
 )
 
-METRICS_VERSION = "1"  # bump on any change of a definition below or in workers.metrics
+METRICS_VERSION = "1"  # bump on any change of a definition below or in evaluation.metrics
 
 ENCODER_KINDS: tuple[str, ...] = ("autoencoder", "pca")
 ENCODER_CHOICES: tuple[str, ...] = ("own", "pca", "autoencoder", "shared")
@@ -59,7 +59,13 @@ EXPLORATION_MEASURES: tuple[str, ...] = ("joint_grid_cells", "ee_voxels", "knn_e
 COVERAGE_MEASURES: tuple[str, ...] = EXPLORATION_MEASURES + ("mean_abs_action_deg_s", "acceleration_jumps", "peak_jerk")
 TABLE_ORDER: tuple[str, ...] = ("autoencoder", "pca", "baseline", "uniform", "max_speed")
 ABBREVIATIONS = {"autoencoder": "AE", "pca": "PCA", "baseline": "BL", "uniform": "UNI", "max_speed": "MAX"}
-LABELS = {"autoencoder": "Autoencoder", "pca": "PCA", "baseline": "Baseline", "uniform": "Uniform", "max_speed": "Max speed"}
+LABELS = {
+    "autoencoder": "Autoencoder",
+    "pca": "PCA",
+    "baseline": "Baseline",
+    "uniform": "Uniform",
+    "max_speed": "Max speed",
+}
 
 CHOICES = {
     "checkpoint": "a checkpoint c is a count of episodes: the data of episodes 0..c-1",
@@ -146,13 +152,13 @@ def run_data_from_tables(
     checkpoints: dict[int, bytes] | None = None,
     train_losses: dict[int, list[float]] | None = None,
 ) -> RunData:
-    """A RunData from Arrow tables with the ``workers.records`` columns (any row order).
+    """A RunData from Arrow tables with the ``engine.records`` columns (any row order).
 
     ``checkpoints``: episode -> the pickled strategy checkpoint stored with it; for autoencoder
     runs its ``["encoder"]`` entry becomes ``autoencoder_states``. Pickles are only loaded from
     the project's own store.
     """
-    from workers.records import CMD, EE, PAIR_COLUMNS
+    from engine.records import CMD, EE, PAIR_COLUMNS
 
     def column(table: Any, name: str) -> np.ndarray:
         return np.asarray(table.column(name).to_numpy(zero_copy_only=False))
@@ -185,7 +191,7 @@ def run_data_from_tables(
 
 
 def run_data_from_results(run_id: str, variant: str, config: ExperimentConfig, results: Iterable[Any]) -> RunData:
-    """A RunData from the ``EpisodeResult``s of ``workers.runner.run_job``."""
+    """A RunData from the ``EpisodeResult``s of ``engine.runner.run_job``."""
     import pyarrow as pa
 
     results = list(results)
@@ -254,7 +260,9 @@ def fit_encoder(kind: str, pairs: np.ndarray, config: ExperimentConfig, seed: in
     once for ``config.ae_epochs`` epochs (initialisation and shuffling from ``seed``)."""
     pairs = np.asarray(pairs, dtype=np.float64)
     if len(pairs) <= config.latent_dim:
-        raise ValueError(f"fitting a {kind} encoder needs more than latent_dim={config.latent_dim} pairs, got {len(pairs)}")
+        raise ValueError(
+            f"fitting a {kind} encoder needs more than latent_dim={config.latent_dim} pairs, got {len(pairs)}"
+        )
     if kind == "pca":
         encoder: Encoder = PCAEncoder(config)
         encoder.fit(pairs)
@@ -318,7 +326,9 @@ def code_metrics(
     }
 
 
-def encoded_metrics(encoder: Encoder, pairs: np.ndarray, bandwidth: float, value_ranges: np.ndarray | None = None) -> dict[str, Any]:
+def encoded_metrics(
+    encoder: Encoder, pairs: np.ndarray, bandwidth: float, value_ranges: np.ndarray | None = None
+) -> dict[str, Any]:
     """code_metrics of ``pairs`` under ``encoder``, with its reconstruction MSE on them (Eq. 5.3)."""
     mse = reconstruction_mse(pairs, encoder.reconstruct(pairs))
     return code_metrics(encoder.encode(pairs), mse, bandwidth, value_ranges)
@@ -384,7 +394,8 @@ def _check_compatible(runs: Sequence[RunData]) -> None:
         for f in fields:
             if getattr(run.config, f) != getattr(first, f):
                 raise ValueError(
-                    f"runs {runs[0].run_id} and {run.run_id} differ in {f}: the runs of one experiment must agree on {fields}"
+                    f"runs {runs[0].run_id} and {run.run_id} differ in {f}: "
+                    f"the runs of one experiment must agree on {fields}"
                 )
 
 
@@ -526,7 +537,7 @@ def seed_stat(values: Sequence[Any], run_ids: Sequence[str] | None = None) -> di
     than two values ("not available", never 0).
     """
     run_ids = list(run_ids) if run_ids is not None else [None] * len(values)
-    kept = [(v, r) for v, r in zip(values, run_ids) if v is not None]
+    kept = [(v, r) for v, r in zip(values, run_ids, strict=False) if v is not None]
     out: dict[str, Any] = {"n": len(kept), "values": [v for v, _ in kept], "run_ids": [r for _, r in kept]}
     if not kept:
         return {"mean": None, "variance": None, **out}
@@ -567,7 +578,9 @@ def runs_by_variant(runs: Sequence[RunData]) -> dict[str, dict[int, RunData]]:
     for run in sorted(runs, key=_run_order):
         seeds = by.setdefault(run.variant, {})
         if run.seed in seeds:
-            raise ValueError(f"runs {seeds[run.seed].run_id} and {run.run_id}: two {run.variant} runs with seed {run.seed}")
+            raise ValueError(
+                f"runs {seeds[run.seed].run_id} and {run.run_id}: two {run.variant} runs with seed {run.seed}"
+            )
         seeds[run.seed] = run
     return {v: by[v] for v in VARIANTS if v in by}
 
@@ -583,8 +596,12 @@ def table_5_2_columns(variants: Iterable[str]) -> list[dict[str, str]]:
         if v in present and v not in NOVELTY_VARIANTS:
             for kind in ENCODER_KINDS:
                 columns.append(
-                    {"key": f"{v}_{ABBREVIATIONS[kind].lower()}", "label": f"{LABELS[v]} - {ABBREVIATIONS[kind]}",
-                     "data": v, "encoder": kind}
+                    {
+                        "key": f"{v}_{ABBREVIATIONS[kind].lower()}",
+                        "label": f"{LABELS[v]} - {ABBREVIATIONS[kind]}",
+                        "data": v,
+                        "encoder": kind,
+                    }
                 )
     return columns
 
@@ -602,8 +619,14 @@ def _cross_entry(cache: _Cache, by: dict[str, dict[int, RunData]], run: RunData,
 def _summary_source(entries: Sequence[dict]) -> str:
     sources = []
     for e in entries:
-        s = "own" if e["encoder"] == "own" else (
-            "fitted on the data itself" if e["encoder"] in ENCODER_KINDS else f"own encoder of the {e['encoder_kind']} run of the same seed"
+        s = (
+            "own"
+            if e["encoder"] == "own"
+            else (
+                "fitted on the data itself"
+                if e["encoder"] in ENCODER_KINDS
+                else f"own encoder of the {e['encoder_kind']} run of the same seed"
+            )
         )
         if s not in sources:
             sources.append(s)
@@ -623,8 +646,15 @@ def column_codes(runs: Sequence[RunData], c: int, seed: int | None = None) -> li
             continue
         _check_run_checkpoints(run, [c])
         enc = cache.own(run, c) if col["encoder"] == "own" else cache.fitted(run, col["encoder"], c)
-        out.append({**col, "run_id": run.run_id, "seed": run.seed, "codes": enc.encode(run.data(c)),
-                    "bandwidth": run.config.kde_bandwidth})
+        out.append(
+            {
+                **col,
+                "run_id": run.run_id,
+                "seed": run.seed,
+                "codes": enc.encode(run.data(c)),
+                "bandwidth": run.config.kde_bandwidth,
+            }
+        )
     return out
 
 
@@ -668,20 +698,28 @@ def experiment_report(
         for kind in ENCODER_KINDS:
             for v in table_variants:
                 entries = [_cross_entry(cache, by, r, kind, c) for r in runs_in[v]]
-                cells.append({
-                    "data": v, "encoder": kind, "label": f"{ABBREVIATIONS[v]} on {ABBREVIATIONS[kind]}",
-                    "encoder_source": _summary_source(entries),
-                    "encoder_runs": [e["encoder_run"] for e in entries],
-                    **stat(entries, "mean_density"),
-                })
+                cells.append(
+                    {
+                        "data": v,
+                        "encoder": kind,
+                        "label": f"{ABBREVIATIONS[v]} on {ABBREVIATIONS[kind]}",
+                        "encoder_source": _summary_source(entries),
+                        "encoder_runs": [e["encoder_run"] for e in entries],
+                        **stat(entries, "mean_density"),
+                    }
+                )
         rows_53.append({"checkpoint": c, "cells": cells})
 
     # Table 5.6: reconstruction MSE (Eq. 5.3) of each novelty variant's own encoder on its own data.
     columns_56 = [{"key": v, "label": LABELS[v]} for v in ("autoencoder", "pca") if v in by]
     rows_56 = [
-        {"checkpoint": c,
-         "cells": {col["key"]: stat([cache.entry(r, c, "own") for r in runs_in[col["key"]]], "reconstruction_mse")
-                   for col in columns_56}}
+        {
+            "checkpoint": c,
+            "cells": {
+                col["key"]: stat([cache.entry(r, c, "own") for r in runs_in[col["key"]]], "reconstruction_mse")
+                for col in columns_56
+            },
+        }
         for c in cps
     ]
 
@@ -691,7 +729,9 @@ def experiment_report(
         cells = {}
         for v in variants:
             entries = [cache.entry(r, c, "shared", shared=shared) for r in runs_in[v]]
-            cells[v] = {m: stat(entries, m) for m in ("entropy_shared_range", "entropy", "mean_density", "reconstruction_mse")}
+            cells[v] = {
+                m: stat(entries, m) for m in ("entropy_shared_range", "entropy", "mean_density", "reconstruction_mse")
+            }
         rows_shared.append({"checkpoint": c, "value_ranges": shared[c][1].tolist(), "cells": cells})
 
     # Coverage: encoder-independent measures, best variant, comparisons against spread.
@@ -701,8 +741,13 @@ def experiment_report(
         for v in variants:
             covs = [cache.coverage(r, c) for r in runs_in[v]]
             ids = [r.run_id for r in runs_in[v]]
-            flat = [{**{m: cv[m] for m in COVERAGE_MEASURES[:4]},
-                     **{m: (cv["smoothness"] or {}).get(m) for m in COVERAGE_MEASURES[4:]}} for cv in covs]
+            flat = [
+                {
+                    **{m: cv[m] for m in COVERAGE_MEASURES[:4]},
+                    **{m: (cv["smoothness"] or {}).get(m) for m in COVERAGE_MEASURES[4:]},
+                }
+                for cv in covs
+            ]
             per_variant[v] = {m: seed_stat([f[m] for f in flat], ids) for m in COVERAGE_MEASURES}
         best = {}
         for m in EXPLORATION_MEASURES:
@@ -713,18 +758,29 @@ def experiment_report(
         if "baseline" in by:
             for v in variants:
                 if v != "baseline":
-                    vs_baseline[v] = {m: compare(per_variant[v][m], per_variant["baseline"][m]) for m in COVERAGE_MEASURES}
+                    vs_baseline[v] = {
+                        m: compare(per_variant[v][m], per_variant["baseline"][m]) for m in COVERAGE_MEASURES
+                    }
         vs_controls: dict[str, dict] = {}
         for v in (x for x in NOVELTY_VARIANTS if x in by):
             for ctrl in (x for x in CONTROL_VARIANTS if x in by):
                 measures = {m: compare(per_variant[v][m], per_variant[ctrl][m]) for m in EXPLORATION_MEASURES}
                 vs_controls.setdefault(v, {})[ctrl] = {
                     "measures": measures,
-                    "mean_abs_action_deg_s": {"variant": per_variant[v]["mean_abs_action_deg_s"]["mean"],
-                                              "control": per_variant[ctrl]["mean_abs_action_deg_s"]["mean"]},
+                    "mean_abs_action_deg_s": {
+                        "variant": per_variant[v]["mean_abs_action_deg_s"]["mean"],
+                        "control": per_variant[ctrl]["mean_abs_action_deg_s"]["mean"],
+                    },
                 }
-        rows_cov.append({"checkpoint": c, "variants": per_variant, "best": best,
-                         "vs_baseline": vs_baseline, "vs_controls": vs_controls})
+        rows_cov.append(
+            {
+                "checkpoint": c,
+                "variants": per_variant,
+                "best": best,
+                "vs_baseline": vs_baseline,
+                "vs_controls": vs_controls,
+            }
+        )
 
     per_run: dict[str, list[dict]] = {r.run_id: [] for r in sorted(runs, key=_run_order)}
     for (run_id, *_), entry in sorted(cache._entries.items(), key=lambda kv: (kv[0][1], str(kv[0][2]), str(kv[0][3]))):
@@ -738,24 +794,40 @@ def experiment_report(
         "run_ids": {v: [r.run_id for r in runs_in[v]] for v in variants},
         "choices": dict(CHOICES),
         "table_5_2": {
-            "title": "Entropy per compressed dimension (bits)", "equation": "5.1", "metric": "entropy",
-            "higher_is_better": True, "columns": columns_52, "rows": rows_52,
+            "title": "Entropy per compressed dimension (bits)",
+            "equation": "5.1",
+            "metric": "entropy",
+            "higher_is_better": True,
+            "columns": columns_52,
+            "rows": rows_52,
         },
         "table_5_3": {
-            "title": "Mean density of the compressed representation", "equation": "5.2", "metric": "mean_density",
-            "higher_is_better": False, "encoder_kinds": list(ENCODER_KINDS), "data_variants": table_variants,
+            "title": "Mean density of the compressed representation",
+            "equation": "5.2",
+            "metric": "mean_density",
+            "higher_is_better": False,
+            "encoder_kinds": list(ENCODER_KINDS),
+            "data_variants": table_variants,
             "rows": rows_53,
         },
         "table_5_6": {
-            "title": "Reconstruction MSE of the own encoder", "equation": "5.3", "metric": "reconstruction_mse",
-            "higher_is_better": False, "columns": columns_56, "rows": rows_56,
+            "title": "Reconstruction MSE of the own encoder",
+            "equation": "5.3",
+            "metric": "reconstruction_mse",
+            "higher_is_better": False,
+            "columns": columns_56,
+            "rows": rows_56,
         },
         "shared_encoder": {
-            "title": "All runs on one shared PCA (fixed bins)", "encoder_kind": SHARED_ENCODER_KIND, "rows": rows_shared,
+            "title": "All runs on one shared PCA (fixed bins)",
+            "encoder_kind": SHARED_ENCODER_KIND,
+            "rows": rows_shared,
         },
         "coverage": {
-            "measures": list(COVERAGE_MEASURES), "exploration_measures": list(EXPLORATION_MEASURES),
-            "spread_factor": SPREAD_FACTOR, "rows": rows_cov,
+            "measures": list(COVERAGE_MEASURES),
+            "exploration_measures": list(EXPLORATION_MEASURES),
+            "spread_factor": SPREAD_FACTOR,
+            "rows": rows_cov,
         },
         "runs": per_run,
     }

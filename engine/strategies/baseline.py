@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from workers.config import N_JOINTS
-from workers.strategies.base import Choice, History, Strategy
+from engine.config import N_JOINTS
+from engine.strategies.base import Choice, History, Strategy
 
 
 def sample_baseline_action(rng: np.random.Generator, limit: float) -> np.ndarray:

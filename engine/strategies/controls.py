@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.config import N_JOINTS
-from workers.strategies.base import Choice, History, Strategy
+from engine.config import N_JOINTS
+from engine.strategies.base import Choice, History, Strategy
 
 
 class Uniform(Strategy):

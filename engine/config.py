@@ -84,7 +84,7 @@ class ExperimentConfig(BaseModel):
     cma_popsize: _count(10_000, minimum=2) = 16
     cma_maxiter: Count = 50
     constraint_penalty: NonNegative = 10.0  # B
-    # Not in the thesis: "cma" = pycma (A.3); "lean" = workers.search.lean_search, a compact
+    # Not in the thesis: "cma" = pycma (A.3); "lean" = engine.search.lean_search, a compact
     # CMA-ES compiled with numba (other random stream, so other but statistically equivalent actions).
     search: Literal["cma", "lean"] = "cma"
 

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import cma
 import numpy as np
 
-from workers.kernels import ask, tell
+from engine.kernels import ask, tell
 
 Objective = Callable[[np.ndarray], np.ndarray]  # (popsize, dim) -> (popsize,), lower is better
 
@@ -30,7 +31,9 @@ class SearchResult:
     stop_reason: str
 
 
-def cma_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: int, maxiter: int, seed: int) -> SearchResult:
+def cma_search(
+    objective: Objective, mean: np.ndarray, sigma0: float, popsize: int, maxiter: int, seed: int
+) -> SearchResult:
     """Minimise ``objective`` with CMA-ES from ``mean``; ``seed`` >= 1 (pycma reads 0 as "clock")."""
     if seed < 1:
         raise ValueError("pycma takes seed 0 as 'seed from the clock': pass a seed >= 1")
@@ -51,7 +54,9 @@ def cma_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: i
     return SearchResult(best, best_value, es.countiter, evaluations, ",".join(sorted(es.stop())))
 
 
-def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: int, maxiter: int, seed: int) -> SearchResult:
+def lean_search(
+    objective: Objective, mean: np.ndarray, sigma0: float, popsize: int, maxiter: int, seed: int
+) -> SearchResult:
     """Minimise ``objective`` with a compact (mu/mu_w, lambda) CMA-ES; same contract as ``cma_search``.
 
     The default algorithm of Hansen's tutorial (arXiv:1604.00772, Fig. 6 / Table 1, its
@@ -60,7 +65,7 @@ def lean_search(objective: Objective, mean: np.ndarray, sigma0: float, popsize: 
     n / ||C^-1/2 y||^2); cumulative step-size adaptation (c_sigma, d_sigma); rank-one (c_c,
     c_1, with the h_sigma stall) and rank-mu (c_mu) covariance updates; an eigendecomposition
     of C every iteration (cheap at dimension 7). The best candidate of all iterations is
-    returned, as by ``cma_search``. Sampling and the update are compiled (workers.kernels' ``ask``
+    returned, as by ``cma_search``. Sampling and the update are compiled (engine.kernels' ``ask``
     and ``tell``): at dimension 7 and popsize 16 numpy's per-call overhead was most of their
     cost. An objective with a ``lean_search(zs, mean, sigma0, weights, mu, constants) -> (best,
     best_value)`` runs this loop compiled with itself (the novelty objective does: 50
@@ -124,7 +129,7 @@ class _Constants(NamedTuple):
     weights_sum: float
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _tutorial_constants(n: int, lam: int) -> tuple[np.ndarray, int, _Constants]:
     """The tutorial's default constants for dimension n and population lam: weights (read-only:
     one array serves every search), mu, the rest."""
@@ -140,13 +145,28 @@ def _tutorial_constants(n: int, lam: int) -> tuple[np.ndarray, int, _Constants]:
     c_c = (4 + mu_eff / n) / (n + 4 + 2 * mu_eff / n)
     c_1 = 2 / ((n + 1.3) ** 2 + mu_eff)
     c_mu = min(1 - c_1, 2 * (mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff))
-    alpha_neg = min(1 + c_1 / c_mu, 1 + 2 * mu_eff_neg / (mu_eff + 2), (1 - c_1 - c_mu) / (n * c_mu)) if c_mu > 0 else 0.0
+    alpha_neg = (
+        min(1 + c_1 / c_mu, 1 + 2 * mu_eff_neg / (mu_eff + 2), (1 - c_1 - c_mu) / (n * c_mu)) if c_mu > 0 else 0.0
+    )
     weights = np.concatenate([w_pos / w_pos.sum(), alpha_neg * w_neg / -w_neg.sum() if w_neg.size else w_neg])
     weights.setflags(write=False)
     chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))  # E||N(0, I)||
-    return weights, mu, _Constants(
-        c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, math.sqrt(c_sigma * (2 - c_sigma) * mu_eff),
-        math.sqrt(c_c * (2 - c_c) * mu_eff), (1.4 + 2 / (n + 1)) * chi_n, float(weights.sum()))
+    return (
+        weights,
+        mu,
+        _Constants(
+            c_sigma,
+            d_sigma,
+            c_c,
+            c_1,
+            c_mu,
+            chi_n,
+            math.sqrt(c_sigma * (2 - c_sigma) * mu_eff),
+            math.sqrt(c_c * (2 - c_c) * mu_eff),
+            (1.4 + 2 / (n + 1)) * chi_n,
+            float(weights.sum()),
+        ),
+    )
 
 
 Search = Callable[[Objective, np.ndarray, float, int, int, int], SearchResult]

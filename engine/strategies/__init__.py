@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.config import ExperimentConfig
-from workers.strategies.base import Choice, EpisodeUpdate, History, Strategy
-from workers.strategies.baseline import Baseline
-from workers.strategies.controls import MaxSpeed, Uniform
-from workers.strategies.novelty import AutoencoderNovelty, PCANovelty
+from engine.config import ExperimentConfig
+from engine.strategies.base import Choice, EpisodeUpdate, History, Strategy
+from engine.strategies.baseline import Baseline
+from engine.strategies.controls import MaxSpeed, Uniform
+from engine.strategies.novelty import AutoencoderNovelty, PCANovelty
 
 STRATEGIES: dict[str, type[Strategy]] = {
     cls.name: cls for cls in (Baseline, PCANovelty, AutoencoderNovelty, Uniform, MaxSpeed)

@@ -7,8 +7,8 @@ call, where a Python loop spent about as much on its calls as on its arithmetic)
 module because numba's on-disk cache of a function holds the functions it calls, but is
 invalidated only by a change of its own file.
 
-The Python around them: ``workers.density`` (the KDE), ``workers.encoders`` (the encoders),
-``workers.search`` (the searches), ``workers.strategies.novelty`` (the objective).
+The Python around them: ``engine.density`` (the KDE), ``engine.encoders`` (the encoders),
+``engine.search`` (the searches), ``engine.strategies.novelty`` (the objective).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from numba import types
 from numba.core.extending import intrinsic, overload
 from torch.nn import functional as F
 
-LOG_KERNEL_FLOOR = -700.0  # see workers.density: exp of a subnormal result costs 100x
+LOG_KERNEL_FLOOR = -700.0  # see engine.density: exp of a subnormal result costs 100x
 TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it shifted
 
 
@@ -45,8 +45,10 @@ def constraint_penalty(actions: np.ndarray, limit: float, penalty: float) -> np.
 @intrinsic
 def _fma32(typingctx, a, b, c):
     """float32 a * b + c, rounded once (the instruction MKL's sgemm kernels use)."""
+
     def codegen(context, builder, signature, args):
         return builder.fma(*args)
+
     return types.float32(types.float32, types.float32, types.float32), codegen
 
 
@@ -62,16 +64,18 @@ def pca_candidates(offset, action_projection, actions, out):
 
 
 @numba.njit(cache=True)
-def autoencoder_candidates(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
-                           actions, out):
+def autoencoder_candidates(
+    state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out, actions, out
+):
     """The encoder's float32 forward pass on the rows [state_row, a] (Linear, PReLU, Linear), as
     torch's ``addmm`` computes it here for two rows or more: each output a chain of FMAs over the
     inputs in order from 0, then the bias. One row goes through torch. Equal to torch only where
     MKL sums in that order, which AutoencoderEncoder checks on its weights before it uses this."""
     if actions.shape[0] == 1:  # torch takes another kernel (gemv) for one row, which sums otherwise
         with numba.objmode():
-            autoencoder_candidates_torch(state_row, action_mean, action_scale, standardize, w_in, b_in, slope,
-                                         w_out, b_out, actions, out)
+            autoencoder_candidates_torch(
+                state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out, actions, out
+            )
         return
     s_dim, pair_dim, hidden, latent = state_row.size, w_in.shape[1], w_in.shape[0], w_out.shape[0]
     x, h = np.empty(pair_dim, np.float32), np.empty(hidden, np.float32)
@@ -94,8 +98,9 @@ def autoencoder_candidates(state_row, action_mean, action_scale, standardize, w_
             out[i, j] = np.float64(acc + b_out[j])
 
 
-def autoencoder_candidates_torch(state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out,
-                                 actions, out):
+def autoencoder_candidates_torch(
+    state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out, actions, out
+):
     """``autoencoder_candidates`` through torch's kernels, on the same arrays: ``nn.Linear`` on a
     2-D input is ``addmm(bias, x, weight.t())`` (ATen's ``linear``), ``nn.PReLU`` is ``prelu``;
     the rows are standardised in float64, then float32, as in ``encode``. The weights are plain
@@ -104,8 +109,9 @@ def autoencoder_candidates_torch(state_row, action_mean, action_scale, standardi
     a = (actions - action_mean) / action_scale if standardize else actions
     x = np.empty((len(actions), w_in.shape[1]), dtype=np.float32)
     x[:, : state_row.size], x[:, state_row.size :] = state_row, a
-    hidden = F.prelu(torch.addmm(torch.from_numpy(b_in), torch.from_numpy(x), torch.from_numpy(w_in).t()),
-                     torch.from_numpy(slope))
+    hidden = F.prelu(
+        torch.addmm(torch.from_numpy(b_in), torch.from_numpy(x), torch.from_numpy(w_in).t()), torch.from_numpy(slope)
+    )
     out[:] = torch.addmm(torch.from_numpy(b_out), hidden, torch.from_numpy(w_out).t()).numpy()
 
 
@@ -228,14 +234,38 @@ def train_autoencoder(x, permutations, batch, params, exp_avgs, exp_avg_sqs, ste
     def buffer(features):
         return np.zeros((features, batch), f32)
 
-    xb, h1, a1, z, h3, a3, y = buffer(d), buffer(hidden), buffer(hidden), buffer(latent), buffer(hidden), \
-        buffer(hidden), buffer(d)
-    g_y, g_a3, g_h3, g_z, g_a1, g_h1, work = buffer(d), buffer(hidden), buffer(hidden), buffer(latent), \
-        buffer(hidden), buffer(hidden), buffer(hidden)
-    gw1, gb1, gs1, gw2, gb2 = np.empty_like(w1), np.empty_like(b1), np.empty_like(s1), np.empty_like(w2), \
-        np.empty_like(b2)
-    gw3, gb3, gs3, gw4, gb4 = np.empty_like(w3), np.empty_like(b3), np.empty_like(s3), np.empty_like(w4), \
-        np.empty_like(b4)
+    xb, h1, a1, z, h3, a3, y = (
+        buffer(d),
+        buffer(hidden),
+        buffer(hidden),
+        buffer(latent),
+        buffer(hidden),
+        buffer(hidden),
+        buffer(d),
+    )
+    g_y, g_a3, g_h3, g_z, g_a1, g_h1, work = (
+        buffer(d),
+        buffer(hidden),
+        buffer(hidden),
+        buffer(latent),
+        buffer(hidden),
+        buffer(hidden),
+        buffer(hidden),
+    )
+    gw1, gb1, gs1, gw2, gb2 = (
+        np.empty_like(w1),
+        np.empty_like(b1),
+        np.empty_like(s1),
+        np.empty_like(w2),
+        np.empty_like(b2),
+    )
+    gw3, gb3, gs3, gw4, gb4 = (
+        np.empty_like(w3),
+        np.empty_like(b3),
+        np.empty_like(s3),
+        np.empty_like(w4),
+        np.empty_like(b4),
+    )
     beta1_32, beta2_32, eps_32 = f32(beta1), f32(beta2), f32(eps)
     losses = np.zeros(permutations.shape[0])
     for epoch in range(permutations.shape[0]):
@@ -271,8 +301,8 @@ def train_autoencoder(x, permutations, batch, params, exp_avgs, exp_avg_sqs, ste
             _linear_backward(g_h1, xb, w1, gw1, gb1, g_h1, rows, False)  # the input needs no gradient
             # Adam, its bias corrections in float64 as torch's fused kernel computes them
             step += 1
-            step_size = f32(lr / (1.0 - beta1 ** step))
-            bias_correction2_sqrt = f32(math.sqrt(1.0 - beta2 ** step))
+            step_size = f32(lr / (1.0 - beta1**step))
+            bias_correction2_sqrt = f32(math.sqrt(1.0 - beta2**step))
             adam = (beta1_32, beta2_32, step_size, bias_correction2_sqrt, eps_32)
             _adam(w1, gw1, exp_avgs[0], exp_avg_sqs[0], *adam)
             _adam(b1, gb1, exp_avgs[1], exp_avg_sqs[1], *adam)
@@ -502,7 +532,7 @@ def tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
 
 @numba.njit(cache=True)
 def lean_novelty_search(zs, mean, sigma0, weights, mu, constants, limit, penalty, encoder_args, kde_args):
-    """workers.search.lean_search's loop, compiled with the novelty objective (``novelty_values``):
+    """engine.search.lean_search's loop, compiled with the novelty objective (``novelty_values``):
     the same asks, values and tells, so the same result bit for bit (tests/test_engine.py).
     Returns (best, best value, queries scored, kernels evaluated)."""
     maxiter, lam, n = zs.shape

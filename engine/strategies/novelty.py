@@ -22,13 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from workers.config import N_JOINTS, ExperimentConfig
-from workers.density import GaussianKDE
-from workers.encoders import AutoencoderEncoder, CandidateEncoder, PCAEncoder
-from workers.kernels import constraint_penalty, lean_novelty_search, novelty_values
-from workers.search import SEARCHES
-from workers.strategies.base import Choice, EpisodeUpdate, History, Strategy
-from workers.strategies.baseline import sample_baseline_action
+from engine.config import N_JOINTS, ExperimentConfig
+from engine.density import GaussianKDE
+from engine.encoders import AutoencoderEncoder, CandidateEncoder, PCAEncoder
+from engine.kernels import constraint_penalty, lean_novelty_search, novelty_values
+from engine.search import SEARCHES
+from engine.strategies.base import Choice, EpisodeUpdate, History, Strategy
+from engine.strategies.baseline import sample_baseline_action
 
 SEED_BOUND = 2**31 - 1  # seeds drawn for pycma and torch lie in [1, SEED_BOUND)
 
@@ -36,14 +36,14 @@ SEED_BOUND = 2**31 - 1  # seeds drawn for pycma and torch lie in [1, SEED_BOUND)
 class NoveltyObjective:
     """Eq. A.1 in one state, for whole populations: the penalty if infeasible, else the log
     density of the code under the KDE window. Where the encoder has a compiled form, a
-    population is one compiled call (workers.kernels.novelty_values) and the lean search runs
+    population is one compiled call (engine.kernels.novelty_values) and the lean search runs
     its whole loop compiled (``lean_search``); otherwise the same steps one after another."""
 
     def __init__(self, config: ExperimentConfig, encode_actions: CandidateEncoder, kde: GaussianKDE) -> None:
         self.limit, self.penalty = config.velocity_limit, config.constraint_penalty
         self.encode_actions, self.kde = encode_actions, kde
         self.compiled = encode_actions.kernel_args is not None
-        # read by workers.search.lean_search: None runs its loop in Python, calling this objective
+        # read by engine.search.lean_search: None runs its loop in Python, calling this objective
         self.lean_search = self._compiled_lean_search if self.compiled else None
         if self.compiled:
             self._args = (self.limit, self.penalty, encode_actions.kernel_args, kde.kernel_args)
@@ -53,8 +53,9 @@ class NoveltyObjective:
         if self.compiled:
             if len(actions) > len(self._codes):
                 self._codes = np.empty((len(actions), self._codes.shape[1]))
-            values, queries, kernels = novelty_values(np.ascontiguousarray(actions, dtype=np.float64), *self._args,
-                                                      self._codes)
+            values, queries, kernels = novelty_values(
+                np.ascontiguousarray(actions, dtype=np.float64), *self._args, self._codes
+            )
             self._count(queries, kernels)
             return values
         values = constraint_penalty(actions, self.limit, self.penalty)
@@ -64,7 +65,7 @@ class NoveltyObjective:
         return values
 
     def _compiled_lean_search(self, zs, mean, sigma0, weights, mu, constants):
-        """workers.search.lean_search's loop, compiled with this objective: (best, best value)."""
+        """engine.search.lean_search's loop, compiled with this objective: (best, best value)."""
         best, best_value, queries, kernels = lean_novelty_search(zs, mean, sigma0, weights, mu, constants, *self._args)
         self._count(queries, kernels)
         return best, best_value
@@ -105,7 +106,7 @@ class NoveltyStrategy(Strategy):
         # The candidates' codes lie close together, about the code of the search's mean: the
         # KDE sums over the window points near it that can matter (GaussianKDE.near). Any
         # reference is correct; two rows keep the autoencoder's compiled encoder off torch's
-        # one-row path (workers.kernels.autoencoder_candidates).
+        # one-row path (engine.kernels.autoencoder_candidates).
         kde = self.kde.near(encode_actions(np.repeat(state[None, N_JOINTS:], 2, axis=0))[0])
         return NoveltyObjective(self.config, encode_actions, kde)
 
@@ -121,7 +122,9 @@ class NoveltyStrategy(Strategy):
         cfg = self.config
         if self.window_codes is None:
             return Choice(sample_baseline_action(self.rng, cfg.velocity_limit))
-        result = SEARCHES[cfg.search](  # pycma or the lean CMA-ES (config.search)
+        result = SEARCHES[
+            cfg.search
+        ](  # pycma or the lean CMA-ES (config.search)
             self.search_objective(state),
             mean=state[N_JOINTS:],  # Table A.2: the mean is the current joint velocity
             sigma0=cfg.cma_sigma0,
@@ -185,8 +188,9 @@ class AutoencoderNovelty(NoveltyStrategy):
         return self.encoder.encode(pairs)
 
     def _update_encoder(self, history: History) -> EpisodeUpdate:
-        losses, _ = self.encoder.train(history.all(), seed=int(self.rng.integers(1, SEED_BOUND)),
-                                       torch_exact=self.torch_exact)
+        losses, _ = self.encoder.train(
+            history.all(), seed=int(self.rng.integers(1, SEED_BOUND)), torch_exact=self.torch_exact
+        )
         return EpisodeUpdate(train_losses=losses)
 
     def refit(self, history: History) -> bool:

@@ -13,7 +13,7 @@ The log kernels -|x - y|^2 / 2h^2 come out of one matrix product of augmented ve
 expansion does not cancel badly (absolute error about 1e-16 (|x - c|^2 + |y - c|^2)); a query
 whose kernels all underflow (farther than about 38 h from every point) is redone with the
 log-sum-exp shift. That runs in blocks through BLAS and numpy's exp for the whole window (the
-metrics), and compiled, one query at a time, for a ``near`` copy (workers.kernels), where a
+metrics), and compiled, one query at a time, for a ``near`` copy (engine.kernels), where a
 search's 50 calls of about 8 queries cost more in numpy's per-call overhead than in arithmetic.
 
 One search's candidates lie close together (they share the state: in a variant's own run at
@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from workers.kernels import LOG_KERNEL_FLOOR, TINY, augment_queries, distances, near_log_density
+from engine.kernels import LOG_KERNEL_FLOOR, TINY, augment_queries, distances, near_log_density
 
 RTOL = 1e-12  # the largest relative change of a density that leaving out far points may cause
 # Log kernels are raised to at least LOG_KERNEL_FLOOR (-700) before exp: exp of -708..-745
@@ -58,7 +58,8 @@ class GaussianKDE:
         self._s = s = 0.5 / (bandwidth * bandwidth)
         # [q, |q|^2, 1] . [2s p, -s, -s |p|^2] = -s |q - p|^2
         self._augmented_t = np.ascontiguousarray(
-            np.hstack([2 * s * p, np.full((n, 1), -s), -s * np.einsum("nd,nd->n", p, p)[:, None]]).T)
+            np.hstack([2 * s * p, np.full((n, 1), -s), -s * np.einsum("nd,nd->n", p, p)[:, None]]).T
+        )
         self._log_norm = np.log(n) + 0.5 * d * np.log(2.0 * np.pi * bandwidth * bandwidth)
         # A row's log kernels are >= -s (|q - c| + max |p - c|)^2, so none can fall below the floor
         # while |q - c|^2 <= _floor_norm2 (-1: some always may).
@@ -107,19 +108,26 @@ class GaussianKDE:
 
     @property
     def kernel_args(self) -> tuple:
-        """A ``near`` copy's arrays as workers.kernels.near_log_density takes them, its scratch last."""
+        """A ``near`` copy's arrays as engine.kernels.near_log_density takes them, its scratch last."""
         if self._distance is None:
             raise ValueError("only a copy made by near() sums over a prefix")
         if self._generation != self._near_generation[0]:
             raise RuntimeError("this near() copy was superseded by a later near() of its KDE")
-        return (self.centre, self._reference, self._augmented_t, self._distance, self._margin2, self._log_norm,
-                self._work)
+        return (
+            self.centre,
+            self._reference,
+            self._augmented_t,
+            self._distance,
+            self._margin2,
+            self._log_norm,
+            self._work,
+        )
 
     def log_density(self, queries: np.ndarray) -> np.ndarray:
         """log f_h(x) for each row x of ``queries``.
 
         A copy made by ``near`` sums each query over the points that can matter, in one compiled
-        call (workers.kernels.near_log_density). Otherwise the kernel matrix goes in blocks
+        call (engine.kernels.near_log_density). Otherwise the kernel matrix goes in blocks
         through BLAS and numpy's exp (the metrics' whole-run densities), written into storage
         kept between calls. So one instance serves one thread.
         """

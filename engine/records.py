@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from workers.config import N_JOINTS
+from engine.config import N_JOINTS
 
 Q = [f"q{i}" for i in range(1, N_JOINTS + 1)]
 DQ = [f"dq{i}" for i in range(1, N_JOINTS + 1)]
@@ -25,13 +25,27 @@ PAIRS_SCHEMA = pa.schema(
     + [("log_density", pa.float64()), ("search_iterations", pa.int32()), ("stop_reason", pa.string())]
 )
 CONTROL_SCHEMA = pa.schema(
-    [("run_id", pa.string()), ("episode", pa.int32()), ("step", pa.int32()), ("control_step", pa.int32()), ("t", pa.float64())]
+    [
+        ("run_id", pa.string()),
+        ("episode", pa.int32()),
+        ("step", pa.int32()),
+        ("control_step", pa.int32()),
+        ("t", pa.float64()),
+    ]
     + [(c, pa.float64()) for c in Q + DQ + CMD]
 )
 
 
-def pairs_table(run_id: str, episode: int, states: np.ndarray, actions: np.ndarray, ee: np.ndarray,
-                log_density: np.ndarray, iterations: np.ndarray, stop_reasons: list[str]) -> pa.Table:
+def pairs_table(
+    run_id: str,
+    episode: int,
+    states: np.ndarray,
+    actions: np.ndarray,
+    ee: np.ndarray,
+    log_density: np.ndarray,
+    iterations: np.ndarray,
+    stop_reasons: list[str],
+) -> pa.Table:
     n = len(states)
     columns = {
         "run_id": pa.array([run_id] * n, pa.string()),
@@ -47,8 +61,15 @@ def pairs_table(run_id: str, episode: int, states: np.ndarray, actions: np.ndarr
     return pa.table(columns, schema=PAIRS_SCHEMA)
 
 
-def control_table(run_id: str, episode: int, t0: float, dt: float, positions: np.ndarray,
-                  velocities: np.ndarray, commanded: np.ndarray) -> pa.Table:
+def control_table(
+    run_id: str,
+    episode: int,
+    t0: float,
+    dt: float,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    commanded: np.ndarray,
+) -> pa.Table:
     """positions/velocities/commanded: (steps, control steps, 7)."""
     steps, per = positions.shape[:2]
     n = steps * per
@@ -68,4 +89,8 @@ def control_table(run_id: str, episode: int, t0: float, dt: float, positions: np
 
 def pairs_from_table(table: pa.Table) -> np.ndarray:
     """The (n, 21) pair matrix of a pairs table, in (episode, step) order as stored."""
-    return np.column_stack([table.column(c).to_numpy() for c in PAIR_COLUMNS]) if table.num_rows else np.empty((0, len(PAIR_COLUMNS)))
+    return (
+        np.column_stack([table.column(c).to_numpy() for c in PAIR_COLUMNS])
+        if table.num_rows
+        else np.empty((0, len(PAIR_COLUMNS)))
+    )

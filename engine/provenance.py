@@ -7,8 +7,21 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
-PACKAGES = ("sanex", "numpy", "scipy", "numba", "torch", "pybullet", "cma", "scikit-learn", "pyarrow", "duckdb", "fastapi",
-            "pydantic", "rerun-sdk")
+PACKAGES = (
+    "sanex",
+    "numpy",
+    "scipy",
+    "numba",
+    "torch",
+    "pybullet",
+    "cma",
+    "scikit-learn",
+    "pyarrow",
+    "duckdb",
+    "fastapi",
+    "pydantic",
+    "rerun-sdk",
+)
 
 
 @functools.cache
@@ -20,7 +33,11 @@ def code_version() -> str:
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True, timeout=5
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True, timeout=5
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=5,
         ).stdout.strip()
         return commit + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
