@@ -77,7 +77,7 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from benchmarks.naive import AutogradAutoencoder, make_naive_strategy  # noqa: E402
-from engine.config import NOVELTY_VARIANTS, ExperimentConfig  # noqa: E402
+from engine.config import ExperimentConfig  # noqa: E402
 from engine.density import GaussianKDE  # noqa: E402
 from engine.encoders import AutoencoderEncoder, CandidateEncoder  # noqa: E402
 from engine.env import KukaEnv  # noqa: E402
@@ -87,6 +87,7 @@ from engine.strategies import (  # noqa: E402
     make_strategy,
     novelty,  # noqa: E402
 )
+from engine.variants import NOVELTY_VARIANTS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 PAIR_COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]

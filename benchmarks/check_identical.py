@@ -57,8 +57,9 @@ def child(tree: str, episodes: int, steps: int, seed: int) -> None:
     """Digests of every (variant, search) job of ``tree``'s engine, printed as one JSON line."""
     sys.path.insert(0, tree)
     try:
-        from engine.config import VARIANTS, ExperimentConfig
+        from engine.config import ExperimentConfig
         from engine.runner import JobSpec, ResumeState, run_job
+        from engine.variants import VARIANTS
     except ImportError:  # before the renovation
         from workers.config import VARIANTS, ExperimentConfig
         from workers.runner import JobSpec, ResumeState, run_job

@@ -19,10 +19,6 @@ N_JOINTS = 7
 STATE_DIM = 2 * N_JOINTS  # joint positions + joint velocities (A.2)
 PAIR_DIM = STATE_DIM + N_JOINTS  # (state, action) = 21 dimensions
 
-Variant = Literal["baseline", "pca", "autoencoder", "uniform", "max_speed"]
-VARIANTS: tuple[str, ...] = ("baseline", "pca", "autoencoder", "uniform", "max_speed")
-NOVELTY_VARIANTS: tuple[str, ...] = ("pca", "autoencoder")
-
 
 def _reject_bool(value: object) -> object:
     # Pydantic's lax mode turns true into 1; a boolean is never a number here.

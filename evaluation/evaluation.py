@@ -34,9 +34,19 @@ from typing import Any
 
 import numpy as np
 
-from engine.config import JOINT_LIMITS_DEG, N_JOINTS, NOVELTY_VARIANTS, PAIR_DIM, VARIANTS, ExperimentConfig
+from engine.config import JOINT_LIMITS_DEG, N_JOINTS, PAIR_DIM, ExperimentConfig
 from engine.density import gaussian_kde_log_density
 from engine.encoders import AutoencoderEncoder, PCAEncoder
+from engine.variants import (
+    ABBREVIATIONS,
+    CONTROL_VARIANTS,
+    ENCODER_CHOICES,
+    ENCODER_KINDS,
+    LABELS,
+    NOVELTY_VARIANTS,
+    TABLE_ORDER,
+    VARIANTS,
+)
 from evaluation.metrics import (
     acceleration_jumps,
     entropy_per_dimension,
@@ -50,22 +60,10 @@ from evaluation.metrics import (
 
 METRICS_VERSION = "1"  # bump on any change of a definition below or in evaluation.metrics
 
-ENCODER_KINDS: tuple[str, ...] = ("autoencoder", "pca")
-ENCODER_CHOICES: tuple[str, ...] = ("own", "pca", "autoencoder", "shared")
 SHARED_ENCODER_KIND = "pca"
 SPREAD_FACTOR = 2.0  # |mean diff| > SPREAD_FACTOR x pooled sd counts as beyond seed-to-seed spread
-CONTROL_VARIANTS: tuple[str, ...] = ("uniform", "max_speed")
 EXPLORATION_MEASURES: tuple[str, ...] = ("joint_grid_cells", "ee_voxels", "knn_entropy")  # higher = more
 COVERAGE_MEASURES: tuple[str, ...] = EXPLORATION_MEASURES + ("mean_abs_action_deg_s", "acceleration_jumps", "peak_jerk")
-TABLE_ORDER: tuple[str, ...] = ("autoencoder", "pca", "baseline", "uniform", "max_speed")
-ABBREVIATIONS = {"autoencoder": "AE", "pca": "PCA", "baseline": "BL", "uniform": "UNI", "max_speed": "MAX"}
-LABELS = {
-    "autoencoder": "Autoencoder",
-    "pca": "PCA",
-    "baseline": "Baseline",
-    "uniform": "Uniform",
-    "max_speed": "Max speed",
-}
 
 CHOICES = {
     "checkpoint": "a checkpoint c is a count of episodes: the data of episodes 0..c-1",

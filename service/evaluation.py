@@ -11,6 +11,7 @@ from typing import Any
 import pyarrow as pa
 
 from engine.config import ExperimentConfig
+from engine.variants import ENCODER_CHOICES
 from evaluation.evaluation import (
     METRICS_VERSION,
     RunData,
@@ -23,7 +24,6 @@ from evaluation.evaluation import (
 from service import reports
 from storage.catalog import Catalog, RunRecord
 
-ENCODERS = ("own", "pca", "autoencoder", "shared")
 CHECKPOINT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # the thesis reports after 50, 100, 150, 200 of 200 episodes
 
 
@@ -71,8 +71,8 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
     """Metrics of one run at each checkpoint (episodes 0..c-1), from the cache where fresh."""
     if run.episodes_done == 0:
         raise EvaluationError("run", "no episode is stored yet")
-    if encoder not in ENCODERS:
-        raise EvaluationError("encoder", f"unknown encoder {encoder!r}; one of {', '.join(ENCODERS)}")
+    if encoder not in ENCODER_CHOICES:
+        raise EvaluationError("encoder", f"unknown encoder {encoder!r}; one of {', '.join(ENCODER_CHOICES)}")
     if encoder == "own" and run.variant not in ("pca", "autoencoder"):
         raise EvaluationError(
             "encoder", f"a {run.variant} run has no encoder of its own: ask for pca, autoencoder or shared"

@@ -8,7 +8,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic.json_schema import SkipJsonSchema
 
-from engine.config import ExperimentConfig, Seed, Variant
+from engine.config import ExperimentConfig, Seed
+from engine.variants import Variant
 
 Status = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 

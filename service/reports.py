@@ -21,7 +21,8 @@ from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the "3d" proje
 
 from engine.config import JOINT_LIMITS_DEG, N_JOINTS
 from engine.density import gaussian_kde_log_density
-from evaluation.evaluation import LABELS, RunData, check_checkpoints, column_codes, runs_by_variant
+from engine.variants import LABELS
+from evaluation.evaluation import RunData, check_checkpoints, column_codes, runs_by_variant
 
 FIGURE_NAMES: tuple[str, ...] = ("end_effector", "latent_density", "joint_positions", "autoencoder_loss")
 FIGURE_CAPTIONS = {

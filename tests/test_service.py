@@ -18,7 +18,8 @@ import pytest
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
-from engine.strategies import DEAREST_FIRST, STRATEGIES
+from engine.strategies import STRATEGIES
+from engine.variants import DEAREST_FIRST
 from tests.server import Server, free_port, wait_for
 
 SMALL = {"episodes": 3, "steps_per_episode": 4}

@@ -14,12 +14,6 @@ STRATEGIES: dict[str, type[Strategy]] = {
     cls.name: cls for cls in (Baseline, PCANovelty, AutoencoderNovelty, Uniform, MaxSpeed)
 }
 
-# The variants by their measured cost per decision step, dearest first (novelty search and, for
-# the autoencoder, training at every episode end; benchmarks/bench_decision_step.py). The runs
-# of one experiment are queued in this order: with the long ones started first, two workers
-# finish a protocol of unequal runs close to together (longest-processing-time-first).
-DEAREST_FIRST: tuple[str, ...] = ("autoencoder", "pca", "baseline", "uniform", "max_speed")
-
 
 def make_strategy(variant: str, config: ExperimentConfig, rng: np.random.Generator) -> Strategy:
     try:
@@ -28,4 +22,4 @@ def make_strategy(variant: str, config: ExperimentConfig, rng: np.random.Generat
         raise ValueError(f"unknown variant {variant!r}; known: {', '.join(STRATEGIES)}") from None
 
 
-__all__ = ["DEAREST_FIRST", "STRATEGIES", "Choice", "EpisodeUpdate", "History", "Strategy", "make_strategy"]
+__all__ = ["STRATEGIES", "Choice", "EpisodeUpdate", "History", "Strategy", "make_strategy"]

@@ -9,9 +9,10 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import HTMLResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field
 
+from engine.variants import ENCODER_CHOICES
 from service import reports
 from service.deps import CatalogDep, ExperimentDep, RunDep
-from service.evaluation import ENCODERS, EvaluationError, figures_cached, report_cached, run_metrics_cached
+from service.evaluation import EvaluationError, figures_cached, report_cached, run_metrics_cached
 from service.models import INVALID, NOT_FOUND
 
 router = APIRouter(tags=["evaluation"])
@@ -68,7 +69,7 @@ def get_run_metrics(
 ) -> RunMetrics:
     """Eq. 5.1-5.3 on the compressed pairs and the encoder-independent coverage, per checkpoint.
     A run still going is evaluated on its stored episodes, marked ``partial``."""
-    assert encoder in ENCODERS
+    assert encoder in ENCODER_CHOICES
     return RunMetrics(**_guard(run_metrics_cached, catalog, run, _parse(checkpoints), encoder))
 
 

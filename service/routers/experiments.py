@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 
 from engine.provenance import code_version, package_versions
-from engine.strategies import DEAREST_FIRST
+from engine.variants import DEAREST_FIRST
 from service.deps import CatalogDep, ExperimentDep, SettingsDep
 from service.models import INVALID, NOT_FOUND, CancelResult, Experiment, ExperimentCreate
 from service.views import experiment_view

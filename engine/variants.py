@@ -1,0 +1,43 @@
+"""The variants: their names (a contract with clients), labels and orders, each listed once.
+
+Every other module takes these from here: the config's ``Variant`` type, the strategies'
+registry, the queue's order, the report's columns and labels.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+Variant = Literal["baseline", "pca", "autoencoder", "uniform", "max_speed"]
+VARIANTS: tuple[str, ...] = get_args(Variant)
+NOVELTY_VARIANTS: tuple[str, ...] = ("pca", "autoencoder")  # Variant II, Variant I (section 4.2)
+CONTROL_VARIANTS: tuple[str, ...] = ("uniform", "max_speed")  # "smarter" or only "faster" than the baseline?
+
+LABELS: dict[str, str] = {
+    "autoencoder": "Autoencoder",
+    "pca": "PCA",
+    "baseline": "Baseline",
+    "uniform": "Uniform",
+    "max_speed": "Max speed",
+}
+ABBREVIATIONS: dict[str, str] = {
+    "autoencoder": "AE",
+    "pca": "PCA",
+    "baseline": "BL",
+    "uniform": "UNI",
+    "max_speed": "MAX",
+}
+
+# The thesis' column order in its tables (AE, PCA, BL), the controls after them.
+TABLE_ORDER: tuple[str, ...] = ("autoencoder", "pca", "baseline", "uniform", "max_speed")
+
+# The variants by their cost per decision step, dearest first (novelty search and, for the
+# autoencoder, training at every episode end; benchmarks/bench_decision_step.py). The runs of one
+# experiment are queued in this order: with the long ones started first, two workers finish a
+# protocol of unequal runs close together (longest-processing-time-first).
+DEAREST_FIRST: tuple[str, ...] = ("autoencoder", "pca", "baseline", "uniform", "max_speed")
+
+# Encoders: the kinds the novelty variants train, and what an evaluation may encode a run with
+# ("own": the run's own encoder; a kind: one fitted on the run's data; "shared": one PCA on all runs).
+ENCODER_KINDS: tuple[str, ...] = ("autoencoder", "pca")
+ENCODER_CHOICES: tuple[str, ...] = ("own", "pca", "autoencoder", "shared")
