@@ -3,7 +3,8 @@
 The caller owns the loop, as in pycma's own examples: each iteration asks for a whole
 population, evaluates it in one call, tells, and the loop records why it stopped. Both
 searches share one signature, ``(objective, mean, sigma0, popsize, maxiter, seed) ->
-SearchResult``; ``SEARCHES`` maps the config's ``search`` field to them.
+SearchResult``; the lean one also takes its loop compiled with the objective, where the
+caller has one (``CompiledLoop``). The config's ``search`` field says which the strategy runs.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import cma
 import numpy as np
@@ -20,6 +21,17 @@ import numpy as np
 from engine.kernels import ask, tell
 
 Objective = Callable[[np.ndarray], np.ndarray]  # (popsize, dim) -> (popsize,), lower is better
+
+
+class CompiledLoop(Protocol):
+    """``lean_search``'s whole loop compiled together with one objective (for the novelty
+    objective: engine.kernels.lean_novelty_search). Given the search's standard normals ``zs``
+    (maxiter, popsize, dim), its start and constants, it returns (best, best value): exactly
+    what the Python loop of ``lean_search`` returns for the same objective."""
+
+    def __call__(
+        self, zs: np.ndarray, mean: np.ndarray, sigma0: float, weights: np.ndarray, mu: int, constants: _Constants
+    ) -> tuple[np.ndarray, float]: ...
 
 
 @dataclass(frozen=True)
@@ -55,7 +67,13 @@ def cma_search(
 
 
 def lean_search(
-    objective: Objective, mean: np.ndarray, sigma0: float, popsize: int, maxiter: int, seed: int
+    objective: Objective,
+    mean: np.ndarray,
+    sigma0: float,
+    popsize: int,
+    maxiter: int,
+    seed: int,
+    compiled: CompiledLoop | None = None,
 ) -> SearchResult:
     """Minimise ``objective`` with a compact (mu/mu_w, lambda) CMA-ES; same contract as ``cma_search``.
 
@@ -67,9 +85,9 @@ def lean_search(
     of C every iteration (cheap at dimension 7). The best candidate of all iterations is
     returned, as by ``cma_search``. Sampling and the update are compiled (engine.kernels' ``ask``
     and ``tell``): at dimension 7 and popsize 16 numpy's per-call overhead was most of their
-    cost. An objective with a ``lean_search(zs, mean, sigma0, weights, mu, constants) -> (best,
-    best_value)`` runs this loop compiled with itself (the novelty objective does: 50
-    iterations in one call); it must return what this loop returns.
+    cost. ``compiled``, where given, runs this loop compiled together with ``objective``
+    (the novelty objective offers one: all iterations in one call); it must return what this
+    loop returns.
 
     How it differs from pycma (``cma_search``):
 
@@ -95,8 +113,7 @@ def lean_search(
     n, lam = m.size, int(popsize)
     weights, mu, constants = _tutorial_constants(n, lam)
     zs = rng.standard_normal((maxiter, lam, n))  # the same stream as one (lam, n) draw per iteration
-    compiled = getattr(objective, "lean_search", None)
-    if compiled is not None:  # an objective that runs this loop compiled with itself
+    if compiled is not None:
         best, best_value = compiled(zs, m, float(sigma0), weights, mu, constants)
         return SearchResult(best, float(best_value), maxiter, maxiter * lam, "maxiter")
 
@@ -167,7 +184,3 @@ def _tutorial_constants(n: int, lam: int) -> tuple[np.ndarray, int, _Constants]:
             float(weights.sum()),
         ),
     )
-
-
-Search = Callable[[Objective, np.ndarray, float, int, int, int], SearchResult]
-SEARCHES: dict[str, Search] = {"cma": cma_search, "lean": lean_search}

@@ -39,7 +39,7 @@ def fitted(variant, history, standardize=False, search="lean"):
 
 
 def search(objective, state, seed):
-    return lean_search(objective, state[N_JOINTS:], 0.25, 16, 50, seed)
+    return lean_search(objective, state[N_JOINTS:], 0.25, 16, 50, seed, compiled=objective.compiled_loop)
 
 
 def same(a, b):
@@ -55,13 +55,13 @@ def test_the_compiled_search_is_the_python_loop_bit_for_bit(baseline_history, va
         results, counts = [], set()
         for how in ("compiled", "per population", "composed"):
             objective = strategy.search_objective(state)  # valid until the next one (GaussianKDE.near)
-            assert objective.compiled and objective.lean_search is not None  # the path a run takes
+            assert objective.compiled and objective.compiled_loop is not None  # the path a run takes
             if how == "per population":  # the Python loop, calling the compiled objective
                 objective = NoveltyObjective(config, objective.encode_actions, objective.kde)
-                objective.lean_search = None
+                objective.compiled_loop = None
             elif how == "composed":  # the Python loop, the objective composed of its parts
                 objective = NoveltyObjective(config, CandidateEncoder(objective.encode_actions.encode), objective.kde)
-                assert objective.lean_search is None
+                assert objective.compiled_loop is None
             results.append(search(objective, state, 11 + i))
             # the compiled calls count their work as the KDE's own calls do
             counts.add((objective.kde.queries, objective.kde.kernel_evaluations))

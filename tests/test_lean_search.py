@@ -32,7 +32,7 @@ from engine.encoders import PCAEncoder
 from engine.env import KukaEnv
 from engine.kernels import ask, tell
 from engine.runner import JobSpec, run_job
-from engine.search import SEARCHES, _tutorial_constants, cma_search, lean_search
+from engine.search import _tutorial_constants, lean_search
 from evaluation import metrics
 
 DIM = 7
@@ -76,7 +76,6 @@ def test_lean_search_keeps_the_contract_of_cma_search():
     assert np.array_equal(result.best, again.best) and not np.array_equal(result.best, other.best)
     with pytest.raises(ValueError):
         lean_search(sphere, np.zeros(DIM), 0.25, 16, 50, 0)
-    assert SEARCHES == {"cma": cma_search, "lean": lean_search}
 
 
 def reference_update(z, values, g, m, sigma, C, B, p_sigma, p_c, n, lam):

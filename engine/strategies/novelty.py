@@ -26,7 +26,7 @@ from engine.config import N_JOINTS, ExperimentConfig
 from engine.density import GaussianKDE
 from engine.encoders import AutoencoderEncoder, CandidateEncoder, PCAEncoder
 from engine.kernels import constraint_penalty, lean_novelty_search, novelty_values
-from engine.search import SEARCHES
+from engine.search import CompiledLoop, SearchResult, cma_search, lean_search
 from engine.strategies.base import Choice, EpisodeUpdate, History, Strategy
 from engine.strategies.baseline import sample_baseline_action
 
@@ -36,15 +36,15 @@ SEED_BOUND = 2**31 - 1  # seeds drawn for pycma and torch lie in [1, SEED_BOUND)
 class NoveltyObjective:
     """Eq. A.1 in one state, for whole populations: the penalty if infeasible, else the log
     density of the code under the KDE window. Where the encoder has a compiled form, a
-    population is one compiled call (engine.kernels.novelty_values) and the lean search runs
-    its whole loop compiled (``lean_search``); otherwise the same steps one after another."""
+    population is one compiled call (engine.kernels.novelty_values), and ``compiled_loop`` is
+    the lean search's whole loop compiled with this objective; otherwise the same steps one
+    after another, and ``compiled_loop`` is None."""
 
     def __init__(self, config: ExperimentConfig, encode_actions: CandidateEncoder, kde: GaussianKDE) -> None:
         self.limit, self.penalty = config.velocity_limit, config.constraint_penalty
         self.encode_actions, self.kde = encode_actions, kde
         self.compiled = encode_actions.kernel_args is not None
-        # read by engine.search.lean_search: None runs its loop in Python, calling this objective
-        self.lean_search = self._compiled_lean_search if self.compiled else None
+        self.compiled_loop: CompiledLoop | None = self._compiled_loop if self.compiled else None
         if self.compiled:
             self._args = (self.limit, self.penalty, encode_actions.kernel_args, kde.kernel_args)
             self._codes = np.empty((config.cma_popsize, config.latent_dim))
@@ -64,7 +64,7 @@ class NoveltyObjective:
             values[feasible] = self.kde.log_density(self.encode_actions(actions[feasible]))
         return values
 
-    def _compiled_lean_search(self, zs, mean, sigma0, weights, mu, constants):
+    def _compiled_loop(self, zs, mean, sigma0, weights, mu, constants):
         """engine.search.lean_search's loop, compiled with this objective: (best, best value)."""
         best, best_value, queries, kernels = lean_novelty_search(zs, mean, sigma0, weights, mu, constants, *self._args)
         self._count(queries, kernels)
@@ -122,19 +122,23 @@ class NoveltyStrategy(Strategy):
         cfg = self.config
         if self.window_codes is None:
             return Choice(sample_baseline_action(self.rng, cfg.velocity_limit))
-        result = SEARCHES[
-            cfg.search
-        ](  # pycma or the lean CMA-ES (config.search)
-            self.search_objective(state),
-            mean=state[N_JOINTS:],  # Table A.2: the mean is the current joint velocity
-            sigma0=cfg.cma_sigma0,
-            popsize=cfg.cma_popsize,
-            maxiter=cfg.cma_maxiter,
-            seed=int(self.rng.integers(1, SEED_BOUND)),
-        )
+        # Algorithms 3/4, line 8: the action of least density, by CMA-ES (A.3).
+        result = self.search(self.search_objective(state), state, seed=int(self.rng.integers(1, SEED_BOUND)))
         # A best candidate is feasible unless no candidate ever was; clipping keeps |a_i| <= a_c.
         action = np.clip(result.best, -cfg.velocity_limit, cfg.velocity_limit)
         return Choice(action, result.best_value, result.iterations, result.evaluations, result.stop_reason)
+
+    def search(self, objective: NoveltyObjective, state: np.ndarray, seed: int) -> SearchResult:
+        """Minimise ``objective`` from the current joint velocity (Table A.2: the search's mean)
+        with pycma (config ``search: cma``) or the lean CMA-ES, whose loop runs compiled with the
+        objective where the objective has a compiled form (``search: lean``)."""
+        cfg = self.config
+        mean = state[N_JOINTS:]
+        if cfg.search == "cma":
+            return cma_search(objective, mean, cfg.cma_sigma0, cfg.cma_popsize, cfg.cma_maxiter, seed)
+        return lean_search(
+            objective, mean, cfg.cma_sigma0, cfg.cma_popsize, cfg.cma_maxiter, seed, compiled=objective.compiled_loop
+        )
 
     def end_episode(self, history: History) -> EpisodeUpdate:
         start = time.perf_counter()
