@@ -15,13 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
-import torch
 from threadpoolctl import threadpool_limits
 
 from engine.config import N_JOINTS, ExperimentConfig
 from engine.env import KukaEnv
 from engine.records import control_table, pairs_from_table, pairs_table
-from engine.strategies import History, make_strategy
+from engine.strategies import History, strategy_class
 
 
 @dataclass(frozen=True)
@@ -53,22 +52,28 @@ class EpisodeResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def configure_determinism() -> None:
-    """One intra-op thread: torch's reductions then add in one order, process after process.
-    BLAS (numpy's OpenBLAS) gets one thread too: a worker is one process per core, and BLAS
-    threads of two workers on two cores only wait on each other."""
-    torch.set_num_threads(1)
-    torch.use_deterministic_algorithms(True)
+def configure_determinism(uses_torch: bool = True) -> None:
+    """One BLAS thread (numpy's OpenBLAS): a worker is one process per core, and BLAS threads of
+    two workers on two cores only wait on each other. For a strategy that uses torch, one
+    intra-op thread too (torch's reductions then add in one order, process after process) and
+    torch's deterministic algorithms. torch, and what its deterministic mode pulls in, is
+    imported only then: a run that never uses it does not pay for its import."""
     threadpool_limits(1)
+    if uses_torch:
+        import torch
+
+        torch.set_num_threads(1)
+        torch.use_deterministic_algorithms(True)
 
 
 def run_job(
     spec: JobSpec, resume: ResumeState | None = None, should_stop: Callable[[], bool] = lambda: False
 ) -> Iterator[EpisodeResult]:
-    configure_determinism()
+    cls = strategy_class(spec.variant)
+    configure_determinism(cls.uses_torch)
     config = spec.config
     rng = np.random.default_rng(config.seed)
-    strategy = make_strategy(spec.variant, config, rng)
+    strategy = cls(config, rng)
     history = History()
     first = 0
     if resume is not None and resume.next_episode > 0:

@@ -15,7 +15,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
-import cma
 import numpy as np
 
 from engine.kernels import ask, tell
@@ -49,6 +48,8 @@ def cma_search(
     """Minimise ``objective`` with CMA-ES from ``mean``; ``seed`` >= 1 (pycma reads 0 as "clock")."""
     if seed < 1:
         raise ValueError("pycma takes seed 0 as 'seed from the clock': pass a seed >= 1")
+    import cma  # only a run with search "cma" pays for pycma's import
+
     es = cma.CMAEvolutionStrategy(
         np.asarray(mean, dtype=np.float64),
         sigma0,

@@ -63,11 +63,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from engine.config import ExperimentConfig
     from engine.provenance import code_version, package_versions
     from engine.runner import JobSpec, run_job
-    from engine.strategies import STRATEGIES
+    from engine.variants import VARIANTS
     from storage.catalog import Catalog, new_id
 
-    if args.variant not in STRATEGIES:
-        _fail(f"variant: unknown variant {args.variant!r}; known: {', '.join(STRATEGIES)}")
+    if args.variant not in VARIANTS:
+        _fail(f"variant: unknown variant {args.variant!r}; known: {', '.join(VARIANTS)}")
     overrides = load_config_file(args.config)
     for field, value in (
         ("episodes", args.episodes),
@@ -153,11 +153,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
     import logging
     import signal
 
-    from engine.runner import configure_determinism
     from workers.remote import RemoteWorker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    configure_determinism()
     worker = RemoteWorker(args.url, args.name)
     signal.signal(signal.SIGTERM, lambda *_: worker.stop())
     print(f"sanex worker {worker.name}: taking jobs from {args.url}", flush=True)

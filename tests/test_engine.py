@@ -1,9 +1,11 @@
 """The exploration engine: environment, strategies, determinism, resume."""
 
+import ast
 import copy
 import hashlib
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -15,10 +17,12 @@ from engine.config import ExperimentConfig
 from engine.encoders import AutoencoderEncoder, PCAEncoder
 from engine.env import KukaEnv
 from engine.runner import JobSpec, ResumeState, run_job
-from engine.strategies import History, make_strategy
+from engine.strategies import STRATEGY_CLASSES, History, make_strategy, strategy_class
 from engine.strategies.baseline import sample_baseline_action
 from engine.strategies.novelty import SEED_BOUND, constraint_penalty
+from engine.variants import VARIANTS
 
+ROOT = Path(__file__).resolve().parent.parent
 LIMIT = np.radians(10.0)
 
 
@@ -251,3 +255,33 @@ def test_autoencoder_trains_at_every_episode_end_and_its_loss_falls():
     assert all(len(epoch_losses) == config.ae_epochs for epoch_losses in losses)
     # each training lowers the loss on its data
     assert all(epoch_losses[-1] < epoch_losses[0] for epoch_losses in losses)
+
+
+def test_every_variant_has_its_strategy():
+    assert tuple(STRATEGY_CLASSES) == VARIANTS
+    for variant in VARIANTS:
+        assert strategy_class(variant).name == variant
+    with pytest.raises(ValueError, match="unknown variant 'nope'"):
+        strategy_class("nope")
+
+
+@pytest.mark.parametrize(
+    "variant,search,unused",
+    [
+        ("baseline", "cma", {"torch", "cma", "sklearn", "numba"}),
+        ("pca", "lean", {"cma"}),
+        ("max_speed", "lean", {"torch"}),
+    ],
+)
+def test_a_run_imports_only_what_its_strategy_uses(variant, search, unused):
+    """A process starts its first episode quickly: what a run never uses is never imported."""
+    code = (
+        "import sys; from engine.config import ExperimentConfig; from engine.runner import JobSpec, run_job; "
+        f"config = ExperimentConfig(episodes=2, steps_per_episode=3, search={search!r}); "
+        f"results = list(run_job(JobSpec('r', {variant!r}, config))); "
+        "print(len(results), sorted(m for m in sys.modules if '.' not in m))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    count, modules = out.strip().splitlines()[-1].split(" ", 1)
+    assert count == "2"
+    assert not unused & set(ast.literal_eval(modules))

@@ -18,7 +18,7 @@ import pytest
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
-from engine.strategies import STRATEGIES
+from engine.strategies import STRATEGY_CLASSES
 from engine.variants import DEAREST_FIRST
 from tests.server import Server, free_port, wait_for
 
@@ -70,7 +70,7 @@ def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_fo
     assert [(r["variant"], r["seed"]) for r in exp["runs"]] == [
         (v, s) for v in ("autoencoder", "pca", "baseline") for s in (0, 1)
     ]
-    assert sorted(DEAREST_FIRST) == sorted(STRATEGIES)
+    assert sorted(DEAREST_FIRST) == sorted(STRATEGY_CLASSES)
 
     # Progress moves: follow one run's server-sent events to its end.
     first = exp["runs"][0]["id"]

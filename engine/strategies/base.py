@@ -60,6 +60,7 @@ class EpisodeUpdate:
 
 class Strategy(ABC):
     name: ClassVar[str]
+    uses_torch: ClassVar[bool] = False  # the runner configures torch's determinism for it
 
     def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
         self.config = config

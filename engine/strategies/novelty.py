@@ -182,6 +182,7 @@ class AutoencoderNovelty(NoveltyStrategy):
     collected so far (Algorithm 3, line 12)."""
 
     name = "autoencoder"
+    uses_torch = True
     encoder_class = AutoencoderEncoder
 
     def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
