@@ -4,8 +4,8 @@ Not a test: prints a table and writes JSON (default benchmarks/results/bench_aga
 
     .venv/bin/python benchmarks/bench_against_commit.py REV [--variants pca autoencoder] [--steps 60] [--rounds 3]
 
-This VM's speed drifts by 20-30 % from one hour to the next, so two figures measured at
-different times cannot tell whether a change made the engine faster. This checks ``REV`` out
+A VM's speed drifts from one hour to the next (docs/performance.md), so two figures measured
+at different times cannot tell whether a change made the engine faster. This checks ``REV`` out
 into a temporary git worktree and runs both trees alternately, round after round, each in a
 fresh child process: the strategy of ``bench_decision_step.setup`` (engine, ``search: lean``,
 K = 20, L = 50, on the variant's own cached history), 3 unmeasured steps, then ``--steps`` measured

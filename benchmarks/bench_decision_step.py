@@ -9,10 +9,10 @@ Not a test: prints tables and writes JSON (default benchmarks/results/bench_deci
 Setting: the thesis' config (K = 20, L = 50, M = 200, popsize 16, 50 iterations, sigma0 0.25,
 bandwidth 0.5) at steady state, i.e. with full windows: the history is 50 episodes x 200
 decision steps of the variant's own run in the engine (novelty variants with ``search: lean``),
-recorded once per variant in PyBullet (1-3 min each) and cached under benchmarks/results/, so
+recorded once per variant in PyBullet and cached under benchmarks/results/, so
 that the windows hold what they hold in a real run at episode 50. (``--history-from baseline``
-fills every variant's windows with the baseline's run instead, the setting of the figures
-before 2026-12-14: it flatters pca's KDE, whose bound then leaves out more of the window, and
+fills every variant's windows with the baseline's run instead, the setting of the earliest
+figures: it flatters pca's KDE, whose bound then leaves out more of the window, and
 burdens its physics, the search driving the arm into limits the baseline never reached.)
 Each configuration then runs in a fresh process
 (its peak RSS is its own): it hears one episode end on that history (the engine fits PCA /
@@ -23,9 +23,9 @@ unmeasured and ``--steps`` measured decision steps in
 PyBullet from the initial configuration: by default a whole episode (M = 200), since the
 physics of a step grows as the arm drives joints into their limits later in an episode. The
 main table runs ``--rounds`` times (default 3), round r measuring the episode of seed + r, and
-shows each configuration's mean, with the total ratio of every round: this VM's speed drifts by
-20-30 % within minutes, and physics depends on the trajectory, so one episode per
-configuration is a noisy sample.
+shows each configuration's mean, with the total ratio of every round: a VM's speed drifts
+within minutes, and physics depends on the trajectory, so one episode per configuration is a
+noisy sample.
 
 Split of a decision step (ms):
   physics  env.step: 20 control steps x 12 substeps
@@ -41,7 +41,7 @@ Split of a decision step (ms):
 The ratio naive/fast is given on "decide" and on "total"; "equal physics" is the total ratio
 had the fast engine's trajectory the naive one's physics, naive total / (naive physics + fast
 fit + fast decide): physics depends on the trajectory, not the implementation, and where the
-actions differ (``search: lean``) one episode's trajectories can differ in physics by half;
+actions differ (``search: lean``) one episode's trajectories can differ widely in physics;
 "ceiling" is the total ratio a decision of zero cost would reach: naive total / (fast physics
 + fast fit). "queries" = candidates scored by the
 KDE per decision step (the feasible ones); "kernels" = query x point kernels computed per
@@ -278,7 +278,7 @@ def setup(
     config = ExperimentConfig(seed=seed, kde_window_episodes=kde_window)
     recorded = np.load(history_path)
     # Warm-up on another instance: a process's first episode end pays once what a run pays
-    # once (imports, numba's cache, torch's first calls: up to 0.3 s), not at every episode end.
+    # once (imports, numba's cache, torch's first calls), not at every episode end.
     make(variant, impl, config, kde_refit).end_episode(History(tiled(recorded, 2)))
     strategy = make(variant, impl, config, kde_refit)
     history = History(tiled(recorded, episodes))
@@ -371,7 +371,7 @@ def task_training_sizes(history_path: str, seed: int, sizes: list[int]) -> list[
         ("train_s", AutoencoderEncoder, True),
         ("lean_train_s", AutoencoderEncoder, False),
     )
-    for _, cls, torch_exact in implementations:  # warm-up: torch's first calls cost about 0.3 s, numba's load 1 s
+    for _, cls, torch_exact in implementations:  # warm-up: torch's first calls and numba's cache load, once
         cls(config, seed=seed).train(pairs[: config.ae_batch_size], seed=seed, torch_exact=torch_exact)
     rows = []
     for n in sizes:

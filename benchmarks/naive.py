@@ -1,6 +1,7 @@
 """A naive reference of the novelty variants, computed as the thesis' own tools would.
 
-Thesis lines cited as ``thesis.txt:N`` (../shared/seed/thesis.txt):
+Thesis lines cited as ``thesis.txt:N``: lines of the thesis' plain text (Overlöper 2020, see
+docs/fidelity.md):
 
 - Algorithm 3, line 6 / Algorithm 4, line 6 (thesis.txt:426, 451): "Perform density
   estimation on all K previous data points" at *every* decision step; done here with a fresh

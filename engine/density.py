@@ -16,15 +16,14 @@ log-sum-exp shift. That runs in blocks through BLAS and numpy's exp for the whol
 metrics), and compiled, one query at a time, for a ``near`` copy (engine.kernels), where a
 search's 50 calls of about 8 queries cost more in numpy's per-call overhead than in arithmetic.
 
-One search's candidates lie close together (they share the state: in a variant's own run at
-steady state a population's farthest code lies a median 0.04-0.34 from the code of the
-search's mean, while the window spans about 10), so ``GaussianKDE.near`` orders the points by
+One search's candidates lie close together (they share the state, so their codes spread over
+a small part of the window's extent), so ``GaussianKDE.near`` orders the points by
 their distance from a reference code once per decision step, and each call then sums only
 over the nearest points that can matter: a point left out has a kernel below ``RTOL / n`` of
 the query's largest (the bound is in ``near``), so a density changes by less than ``RTOL``
-relative. How much that leaves out depends on where the state's code lies: in its own windows
-about a fifth of the window for pca, whose state lies inside its recent history, and nine
-tenths for the autoencoder (benchmarks/bench_decision_step.py).
+relative. How much that leaves out depends on where the state's code lies: little for pca,
+whose state lies inside its recent history, most of the window for the autoencoder, whose
+candidates' codes lie far from most of it (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -38,7 +37,7 @@ from engine.kernels import LOG_KERNEL_FLOOR, TINY, augment_queries, distances, n
 
 RTOL = 1e-12  # the largest relative change of a density that leaving out far points may cause
 # Log kernels are raised to at least LOG_KERNEL_FLOOR (-700) before exp: exp of -708..-745
-# (subnormal results) costs about 100x a normal one on x86, and novelty candidates sit far from
+# (subnormal results) takes a slow microcode path on x86, and novelty candidates sit far from
 # most points. A raised term adds at most n e^-700 ~ 4e-301 to a sum that is >= TINY (1e-280;
 # a smaller sum has lost digits to underflow and is redone shifted): a relative change below 1e-20.
 _BLOCK_ELEMENTS = 4_000_000  # queries x points of one block of the kernel matrix (32 MB)
@@ -76,7 +75,7 @@ class GaussianKDE:
         self.kernel_evaluations = 0  # query x point kernels computed so far (the cost of the calls)
         self.queries = 0  # queries scored so far
         # The storage of the copies made by ``near`` (the ordered columns, the kernels' scratch),
-        # shared by them and reused: fresh arrays each decision step cost 0.1 ms in page faults.
+        # shared by them and reused: fresh arrays each decision step would cost page faults.
         # A copy is valid until the next near(): the generation counts them.
         self._near_storage: tuple[np.ndarray, np.ndarray] | None = None
         self._near_generation, self._generation = [0], 0
@@ -89,8 +88,8 @@ class GaussianKDE:
         and a point farther than rho + sqrt((d_0 + rho)^2 + log(n / RTOL) / s) from the
         reference has a kernel below RTOL / n times that: all of them together change the
         query's sum by less than RTOL of it. Any reference is correct; a close one leaves more
-        out. Costs one sort of the window, about 0.1 ms at 4,000 points (a search's KDE calls
-        cost 2-3 ms without it). The copy is valid until the next ``near`` of this instance
+        out. Costs one sort of the window per search, far less than the kernels it saves. The
+        copy is valid until the next ``near`` of this instance
         (their storage is reused); it raises after that."""
         if self._near_storage is None:
             self._near_storage = (np.empty_like(self._augmented_t), np.empty((2, self.n)))

@@ -180,7 +180,7 @@ class AutoencoderEncoder:
             lr=config.ae_learning_rate,
             betas=(config.ae_beta1, config.ae_beta2),
             eps=config.ae_eps,
-            fused=True,  # one kernel per parameter update instead of a dozen small ops: 2x faster here
+            fused=True,  # one kernel per parameter update instead of a dozen small ops
         )
         self.trained = False
         self._compiled_checked: bool | None = None  # compiled_matches_torch for the current weights
@@ -190,7 +190,7 @@ class AutoencoderEncoder:
         ``torch_exact``: torch's kernels, autograd's weights bit for bit (``search: cma``, which
         must choose the naive reference's actions). Without (``search: lean``): the compiled
         training (engine.kernels.train_autoencoder), the same minibatches and Adam steps, its
-        weights torch's to float32 rounding, about 6x faster here."""
+        weights torch's to float32 rounding, without torch's per-kernel calls."""
         start = time.perf_counter()
         self.standardizer.fit(pairs)
         x = torch.from_numpy(self.standardizer(pairs).astype(np.float32))
@@ -307,7 +307,7 @@ class AutoencoderEncoder:
         step): the float32 forward pass, compiled (engine.kernels.autoencoder_candidates).
         ``torch_codes``: they must be ``encode``'s bit for bit (``search: cma``, which must choose
         the naive reference's actions); the compiled pass is that only where it is torch's
-        arithmetic with these weights on this machine (``compiled_matches_torch``), elsewhere
+        arithmetic with these weights on the machine it runs on (``compiled_matches_torch``), elsewhere
         they go through torch's kernels. Without (``search: lean``) the compiled pass serves on
         any machine: its codes are then torch's to float32 rounding (as PCA's candidate codes
         are ``encode``'s to float64 rounding)."""
@@ -336,10 +336,10 @@ class AutoencoderEncoder:
 
     def compiled_matches_torch(self) -> bool:
         """Whether the compiled encoder gives torch's codes bit for bit with the current weights:
-        it does where MKL's sgemm sums each output as one FMA chain in order, as on the AVX-512
-        machines this was built on. On AMD's Zen 3 (AVX2) it does not: MKL sums the
-        16 -> 5 layer in lanes of separate multiplies and adds, and the 21 -> 16 layer of 2-3
-        rows in yet another order.
+        it does where MKL's sgemm sums each output as one FMA chain in order. Its kernels for
+        other instruction sets may not: some sum the 16 -> 5 layer in lanes of separate
+        multiplies and adds, and the 21 -> 16 layer of 2-3 rows in yet another order
+        (benchmarks/results/history.md names the machines).
         Checked on random rows (any other summation order differs on most of them) once per
         training."""
         if self._compiled_checked is None:

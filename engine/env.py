@@ -9,9 +9,9 @@ the URDF's joint limits (Table A.7).
 The arm is alone in the world and PyBullet tests a multibody's links against each other only
 when asked (``URDF_USE_SELF_COLLISION``), so collision detection can never find a contact:
 it is switched off, which leaves every trajectory bit-identical (tests/test_engine.py) and
-takes about a third off the physics. The three calls of a control step are bound to the
-client once: through ``BulletClient`` and numpy rows they cost about 25 us per control step,
-a tenth of a free arm's physics.
+saves the collision pass of every substep. The three calls of a control step are bound to the
+client once, without ``BulletClient``'s per-call lookup and a numpy row per control step
+(docs/performance.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Eq. A.1's penalty, the candidates' codes under either encoder, the autoencoder's training for
 the lean search, the KDE's sum over the window points that can matter, the lean CMA-ES's ask
 and tell, and the whole lean search over them (``lean_novelty_search``: 50 iterations in one
-call, where a Python loop spent about as much on its calls as on its arithmetic). They share a
+call, without the Python calls a loop would make in every iteration). They share a
 module because numba's on-disk cache of a function holds the functions it calls, but is
 invalidated only by a change of its own file.
 
@@ -22,7 +22,7 @@ from numba import types
 from numba.core.extending import intrinsic, overload
 from torch.nn import functional as F
 
-LOG_KERNEL_FLOOR = -700.0  # see engine.density: exp of a subnormal result costs 100x
+LOG_KERNEL_FLOOR = -700.0  # see engine.density: exp of a subnormal result takes a slow path
 TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it shifted
 
 
@@ -68,7 +68,7 @@ def autoencoder_candidates(
     state_row, action_mean, action_scale, standardize, w_in, b_in, slope, w_out, b_out, actions, out
 ):
     """The encoder's float32 forward pass on the rows [state_row, a] (Linear, PReLU, Linear), as
-    torch's ``addmm`` computes it here for two rows or more: each output a chain of FMAs over the
+    torch's ``addmm`` may compute it for two rows or more: each output a chain of FMAs over the
     inputs in order from 0, then the bias. One row goes through torch. Equal to torch only where
     MKL sums in that order, which AutoencoderEncoder checks on its weights before it uses this."""
     if actions.shape[0] == 1:  # torch takes another kernel (gemv) for one row, which sums otherwise
@@ -132,7 +132,7 @@ def _encode_candidates(encoder_args, actions, out):
 # Minibatch Adam on MSE (Eq. 5.3) for AutoencoderNet (Linear, PReLU, Linear, Linear, PReLU,
 # Linear), in float32 as torch trains it. Activations are stored feature-major (feature, row),
 # so every loop runs over the minibatch's rows. The sums over rows (the weights' gradients) are
-# reassociated by LLVM into vector lanes, which makes the float32 rounding this machine's, as
+# reassociated by LLVM into vector lanes, which makes the float32 rounding the machine's, as
 # MKL's is torch's: the same bits on one machine, torch's weights to float32 rounding.
 @numba.njit(cache=True, fastmath={"reassoc"})
 def _row_sum(a, b, rows):
@@ -366,7 +366,7 @@ def _sum_of_kernels(augmented_row, columns, k, work):
 
     exp as 2^n p(r), x = n ln 2 + r, |r| <= ln 2 / 2, p the degree-13 Taylor polynomial
     (relative error 2.2e-16 over [-700, 0]), written so that the loops vectorise: numpy's exp
-    cannot be called from here, and libm's, one element at a time, was 4x slower."""
+    cannot be called from here, and libm's takes one element at a time."""
     log_kernel, scale = work[0], work[1]
     a0 = augmented_row[0]
     for j in range(k):

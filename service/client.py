@@ -7,21 +7,21 @@ from typing import Any
 
 import httpx
 
-# Presets of `sanex submit --preset`: the thesis' protocol, and small ones that finish here.
+# Presets of `sanex submit --preset`: the thesis' protocol, and small ones for a first look.
 PRESETS: dict[str, dict[str, Any]] = {
-    "thesis": {  # Chapter 5 and A.8: 3 variants x 5 seeds x 200 episodes x 200 decision steps
+    "thesis": {  # Chapter 5 and A.8: 3 variants x 200 episodes x 200 steps; 5 seeds (docs/fidelity.md)
         "name": "thesis",
         "variants": ["baseline", "pca", "autoencoder"],
         "seeds": [0, 1, 2, 3, 4],
         "config": {},
     },
-    "quick": {  # all five strategies, 2 seeds; a few minutes on 2 cores
+    "quick": {  # all five strategies, 2 seeds, 20 episodes x 50 steps (docs/results.md)
         "name": "quick",
         "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
         "seeds": [0, 1],
         "config": {"episodes": 20, "steps_per_episode": 50},
     },
-    "demo": {  # the README's first command: well under a minute
+    "demo": {  # the README's first command: the smallest look at all five strategies
         "name": "demo",
         "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
         "seeds": [0],

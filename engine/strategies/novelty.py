@@ -4,11 +4,12 @@ and Variant II (PCA, Algorithm 4).
 At every decision step CMA-ES searches for the action whose compressed (state, action) pair
 has the lowest Gaussian kernel density under the compressed pairs of the last K episodes.
 
-Choices where the thesis is ambiguous (see README, "Fidelity"):
+Choices where the thesis is ambiguous (see docs/fidelity.md):
 - Windows hold *completed* episodes: the KDE (K) and PCA (L) windows, and the autoencoder,
   change only at episode ends, so they are fitted once per episode, not per decision step.
-- Before an encoder can be fitted (episode 0, or fewer pairs than latent_dim + 1) there is
-  nothing to be novel against: the variant draws the baseline's action.
+- Before the first encoder is fitted there is nothing to be novel against: the variant draws
+  the baseline's action. The autoencoder is first trained at the end of episode 0; PCA is first
+  fitted at the first episode end whose L-window holds more than latent_dim pairs.
 - Eq. A.1's penalty when some joints exceed the limit: B + sum_i max(|a_i| - a_c, 0).
 - The search minimises the log density: the same order as the density wherever the density
   is representable, without ties where it underflows to 0. The best candidate of all
