@@ -2,6 +2,8 @@
 FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./
+COPY engine engine
+COPY evaluation evaluation
 COPY service service
 COPY storage storage
 COPY workers workers

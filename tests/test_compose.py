@@ -53,3 +53,21 @@ def test_the_ray_profile_runs_the_api_on_a_node_of_its_ray_cluster():
     assert (args.executor, args.ray_address) == ("ray", "ray-head:6379")
     assert "ray start --address=ray-head:6379" in " ".join(api["entrypoint"])  # the driver must be a node
     assert not any(v.endswith(":/data") and v.startswith("data:") for v in api["volumes"])  # one writer per file
+
+
+def test_every_image_copies_every_package_the_project_installs():
+    """An image that misses a package builds, then fails at its first import."""
+    import tomllib
+
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    top_level = {p.split(".")[0] for p in packages}
+    services = yaml.safe_load((ROOT / "compose.yaml").read_text())["services"]
+    dockerfiles = {"Dockerfile": (ROOT / "Dockerfile").read_text()} | {
+        name: s["build"]["dockerfile_inline"]
+        for name, s in services.items()
+        if "dockerfile_inline" in s.get("build", {})
+    }
+    assert len(dockerfiles) >= 2
+    for name, text in dockerfiles.items():
+        copied = {line.split()[1] for line in text.splitlines() if line.strip().startswith("COPY ")}
+        assert top_level <= copied, (name, top_level - copied)
