@@ -1,30 +1,30 @@
-"""Evaluation over what is stored: load runs from the catalog, compute metrics and reports
-with ``evaluation.evaluation``, and keep the values in DuckDB with the metric's version, so they
-are recomputed only when missing or stale (another version, or more stored episodes)."""
+"""Evaluation over what is stored, one way: a request loads its runs' data from the catalog once,
+hands it to ``evaluation`` which computes everything, and keeps the results in DuckDB through
+``cached``, keyed by the metrics' version and the stored data they come from, so they are
+recomputed only when missing or stale (another version, or more stored episodes)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import TypeVar
 
 import pyarrow as pa
+from pydantic import BaseModel, Field
 
 from engine.config import ExperimentConfig
-from engine.variants import ENCODER_CHOICES
-from evaluation.evaluation import (
-    METRICS_VERSION,
-    RunData,
-    check_checkpoints,
-    experiment_report,
-    fit_shared_encoders,
-    run_data_from_tables,
-    run_metrics,
-)
+from engine.variants import ENCODER_CHOICES, NOVELTY_VARIANTS
+from evaluation.data import RunData, check_checkpoints, run_data_from_tables
+from evaluation.encoders import fit_shared_encoders
+from evaluation.models import MetricEntry, Report
+from evaluation.report import METRICS_VERSION, evaluate_experiment, run_metrics
 from service import reports
 from storage.catalog import Catalog, RunRecord
 
 CHECKPOINT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # the thesis reports after 50, 100, 150, 200 of 200 episodes
+REPORT = "report"  # the name of the report among the figures' names of one experiment's results
 
 
 class EvaluationError(ValueError):
@@ -33,6 +33,91 @@ class EvaluationError(ValueError):
     def __init__(self, field: str, message: str) -> None:
         super().__init__(message)
         self.field = field
+
+
+class RunMetrics(BaseModel):
+    run_id: str
+    variant: str
+    seed: int
+    encoder: str
+    metrics_version: str
+    episodes_available: int
+    partial: bool = Field(description="the run has not succeeded (yet): metrics cover its stored episodes only")
+    checkpoints: list[MetricEntry]
+
+
+class ExperimentReport(Report):
+    experiment_id: str
+    partial: bool = Field(description="a run has not succeeded (yet): the report covers its stored episodes only")
+
+
+# ----------------------------------------------------------------------------- the cache
+
+
+@dataclass(frozen=True)
+class MetricsKey:
+    """The metrics of one run at one checkpoint under one encoder."""
+
+    run_id: str
+    checkpoint: int
+    encoder: str
+    data_key: str
+
+
+@dataclass(frozen=True)
+class ReportKey:
+    """One result of an experiment: its report's JSON or a figure's PNG."""
+
+    experiment_id: str
+    key: str
+    data_key: str
+
+
+Key = TypeVar("Key", MetricsKey, ReportKey)
+Value = TypeVar("Value", MetricEntry, bytes)
+
+
+def _get(catalog: Catalog, key: MetricsKey | ReportKey) -> MetricEntry | bytes | None:
+    if isinstance(key, MetricsKey):
+        values = catalog.get_metrics(key.run_id, key.checkpoint, key.encoder, METRICS_VERSION, key.data_key)
+        return None if values is None else MetricEntry.model_validate(values)
+    return catalog.get_report(key.experiment_id, key.key, METRICS_VERSION, key.data_key)
+
+
+def _put(catalog: Catalog, key: MetricsKey | ReportKey, value: MetricEntry | bytes) -> None:
+    if isinstance(key, MetricsKey):
+        assert isinstance(value, MetricEntry)
+        values = value.model_dump(mode="json")
+        catalog.put_metrics(key.run_id, key.checkpoint, key.encoder, METRICS_VERSION, key.data_key, values)
+    else:
+        assert isinstance(value, bytes)
+        catalog.put_report(key.experiment_id, key.key, METRICS_VERSION, key.data_key, value)
+
+
+def cached(
+    catalog: Catalog, keys: Sequence[Key], compute: Callable[[list[Key]], Mapping[Key, Value]]
+) -> dict[Key, Value]:
+    """The values of ``keys``: the stored ones where fresh (this METRICS_VERSION, the same data key),
+    the others from ONE call of ``compute(missing keys)``. Every value compute returns is stored
+    (it may return more than it was asked for: what it computed on the way)."""
+    found: dict[Key, Value] = {}
+    for key in keys:
+        value = _get(catalog, key)
+        if value is not None:
+            found[key] = value  # type: ignore[assignment]
+    missing = [k for k in keys if k not in found]
+    if missing:
+        for key, value in compute(missing).items():
+            _put(catalog, key, value)
+            found[key] = value
+    return {k: found[k] for k in keys}
+
+
+def _data_key(runs: list[RunRecord]) -> str:
+    return hashlib.sha256(json.dumps(sorted((r.id, r.episodes_done) for r in runs)).encode()).hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------- loading and checks
 
 
 def default_checkpoints(episodes: int) -> list[int]:
@@ -63,17 +148,16 @@ def _checkpoints(requested: list[int] | None, available: int) -> list[int]:
         raise EvaluationError("checkpoints", str(exc)) from None
 
 
-def _data_key(runs: list[RunRecord]) -> str:
-    return hashlib.sha256(json.dumps(sorted((r.id, r.episodes_done) for r in runs)).encode()).hexdigest()[:16]
+# ----------------------------------------------------------------------------- per-run metrics
 
 
-def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] | None, encoder: str) -> dict[str, Any]:
+def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] | None, encoder: str) -> RunMetrics:
     """Metrics of one run at each checkpoint (episodes 0..c-1), from the cache where fresh."""
     if run.episodes_done == 0:
         raise EvaluationError("run", "no episode is stored yet")
     if encoder not in ENCODER_CHOICES:
         raise EvaluationError("encoder", f"unknown encoder {encoder!r}; one of {', '.join(ENCODER_CHOICES)}")
-    if encoder == "own" and run.variant not in ("pca", "autoencoder"):
+    if encoder == "own" and run.variant not in NOVELTY_VARIANTS:
         raise EvaluationError(
             "encoder", f"a {run.variant} run has no encoder of its own: ask for pca, autoencoder or shared"
         )
@@ -82,71 +166,73 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
     # A checkpoint's data (episodes 0..c-1) never changes once stored; a shared encoder also
     # depends on the other runs' stored episodes.
     shared_key = _data_key(peers) if encoder == "shared" else None
-    values: dict[int, dict] = {}
-    for c in cps:
-        cached = catalog.get_metrics(run.id, c, encoder, METRICS_VERSION, shared_key or f"c{c}")
-        if cached is not None:
-            values[c] = cached
-    missing = [c for c in cps if c not in values]
-    if missing:
+
+    def key(c: int) -> MetricsKey:
+        return MetricsKey(run.id, c, encoder, shared_key or f"c{c}")
+
+    def compute(missing: list[MetricsKey]) -> dict[MetricsKey, MetricEntry]:
+        missing_cps = [k.checkpoint for k in missing]
         data = load_run(catalog, run)
         shared = None
         if encoder == "shared":
             peer_data = [
-                data if p.id == run.id else load_run(catalog, p) for p in peers if p.episodes_done >= max(missing)
+                data if p.id == run.id else load_run(catalog, p) for p in peers if p.episodes_done >= max(missing_cps)
             ]
-            shared = fit_shared_encoders(peer_data, missing)
-        for entry in run_metrics(data, missing, encoder, shared):
-            values[entry["checkpoint"]] = entry
-            catalog.put_metrics(
-                run.id, entry["checkpoint"], encoder, METRICS_VERSION, shared_key or f"c{entry['checkpoint']}", entry
-            )
-    return {
-        "run_id": run.id,
-        "variant": run.variant,
-        "seed": run.seed,
-        "encoder": encoder,
-        "metrics_version": METRICS_VERSION,
-        "episodes_available": run.episodes_done,
-        "partial": run.status != "succeeded",
-        "checkpoints": [values[c] for c in cps],
-    }
+            shared = fit_shared_encoders(peer_data, missing_cps)
+        return {key(e.checkpoint): e for e in run_metrics(data, missing_cps, encoder, shared)}
+
+    values = cached(catalog, [key(c) for c in cps], compute)
+    return RunMetrics(
+        run_id=run.id,
+        variant=run.variant,
+        seed=run.seed,
+        encoder=encoder,
+        metrics_version=METRICS_VERSION,
+        episodes_available=run.episodes_done,
+        partial=run.status != "succeeded",
+        checkpoints=list(values.values()),
+    )
 
 
-def _experiment_runs(catalog: Catalog, experiment_id: str) -> list[RunRecord]:
+# ----------------------------------------------------------------------------- the experiment report
+
+
+def _experiment_results(
+    catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, names: Sequence[str]
+) -> tuple[list[RunRecord], dict[str, bytes]]:
+    """The experiment's runs, and its results by name: REPORT (the report's JSON) or a figure's
+    name (its PNG). On a miss the runs' data is loaded once and the report and, if a figure is
+    missing, every figure computed from it."""
     runs = [r for r in catalog.list_runs(experiment_id) if r.episodes_done > 0]
     if not runs:
         raise EvaluationError("experiment", "no run of this experiment has a stored episode yet")
-    return runs
+    cps = _checkpoints(checkpoints, min(r.episodes_done for r in runs))
+    data_key, suffix = _data_key(runs), ",".join(map(str, cps))
+
+    def key(name: str) -> ReportKey:
+        return ReportKey(experiment_id, f"{REPORT}:{suffix}" if name == REPORT else f"figure:{name}:{suffix}", data_key)
+
+    def compute(missing: list[ReportKey]) -> dict[ReportKey, bytes]:
+        evaluation = evaluate_experiment([load_run(catalog, r) for r in runs], cps)
+        out = {key(REPORT): json.dumps(evaluation.report.model_dump(mode="json"), allow_nan=False).encode()}
+        if any(k != key(REPORT) for k in missing):
+            out.update({key(name): png for name, png in reports.figures(evaluation.figures).items()})
+        return out
+
+    values = cached(catalog, [key(n) for n in names], compute)
+    return runs, {name: values[key(name)] for name in names}
 
 
-def _report_checkpoints(runs: list[RunRecord], checkpoints: list[int] | None) -> list[int]:
-    return _checkpoints(checkpoints, min(r.episodes_done for r in runs))
+def report_cached(
+    catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, figures: Sequence[str] = ()
+) -> tuple[ExperimentReport, dict[str, bytes]]:
+    """The experiment's report, and the PNGs of the named figures (from the same data)."""
+    runs, values = _experiment_results(catalog, experiment_id, checkpoints, [REPORT, *figures])
+    report = Report.model_validate_json(values.pop(REPORT))
+    partial = any(r.status != "succeeded" for r in runs)
+    return ExperimentReport(**dict(report), experiment_id=experiment_id, partial=partial), values
 
 
-def report_cached(catalog: Catalog, experiment_id: str, checkpoints: list[int] | None) -> dict[str, Any]:
-    runs = _experiment_runs(catalog, experiment_id)
-    cps = _report_checkpoints(runs, checkpoints)
-    key, data_key = "report:" + ",".join(map(str, cps)), _data_key(runs)
-    cached = catalog.get_report(experiment_id, key, METRICS_VERSION, data_key)
-    if cached is not None:
-        return json.loads(cached)
-    report = experiment_report([load_run(catalog, r) for r in runs], cps)
-    report["experiment_id"] = experiment_id
-    report["partial"] = any(r.status != "succeeded" for r in runs)
-    catalog.put_report(experiment_id, key, METRICS_VERSION, data_key, json.dumps(report, allow_nan=False).encode())
-    return report
-
-
-def figures_cached(catalog: Catalog, experiment_id: str, checkpoints: list[int] | None) -> dict[str, bytes]:
-    runs = _experiment_runs(catalog, experiment_id)
-    cps = _report_checkpoints(runs, checkpoints)
-    data_key = _data_key(runs)
-    keys = {name: f"figure:{name}:" + ",".join(map(str, cps)) for name in reports.FIGURE_NAMES}
-    found = {name: catalog.get_report(experiment_id, k, METRICS_VERSION, data_key) for name, k in keys.items()}
-    if all(v is not None for v in found.values()):
-        return found  # type: ignore[return-value]
-    pngs = reports.figures([load_run(catalog, r) for r in runs], report_cached(catalog, experiment_id, cps), cps)
-    for name, png in pngs.items():
-        catalog.put_report(experiment_id, keys[name], METRICS_VERSION, data_key, png)
-    return pngs
+def figure_cached(catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, name: str) -> bytes:
+    """A figure of the experiment's report as PNG."""
+    return _experiment_results(catalog, experiment_id, checkpoints, [name])[1][name]

@@ -1,4 +1,4 @@
-"""Rendering of an experiment report (``evaluation.evaluation.experiment_report``): GitHub Markdown,
+"""Rendering of an experiment report (``evaluation.report.evaluate_experiment``): GitHub Markdown,
 self-contained HTML, and the thesis' figures as PNGs (matplotlib, Agg canvas, no pyplot state).
 
 Figures: "end_effector" (Fig. 5.4), "latent_density" (Fig. 5.5), "joint_positions"
@@ -10,7 +10,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,7 +21,8 @@ from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the "3d" proje
 from engine.config import JOINT_LIMITS_DEG, N_JOINTS
 from engine.density import gaussian_kde_log_density
 from engine.variants import LABELS
-from evaluation.evaluation import RunData, check_checkpoints, column_codes, runs_by_variant
+from evaluation.models import Comparison, Report
+from evaluation.report import FigureInputs
 
 FIGURE_NAMES: tuple[str, ...] = ("end_effector", "latent_density", "joint_positions", "autoencoder_loss")
 FIGURE_CAPTIONS = {
@@ -95,26 +95,26 @@ def _bold_best(cells: list[_Cell], means: list[Any], highest: bool) -> list[_Cel
     return cells
 
 
-def _tables(report: dict[str, Any]) -> list[_Table]:
+def _tables(report: Report) -> list[_Table]:
     tables: list[_Table] = []
 
-    t = report["table_5_2"]
+    t52 = report.table_5_2
     rows = []
-    for row in t["rows"]:
-        dims = max((len(cell["mean"]) for cell in row["cells"].values() if cell["mean"] is not None), default=0)
+    for row in t52.rows:
+        dims = max((len(cell.mean) for cell in row.cells.values() if cell.mean is not None), default=0)
         for d in range(dims):
             cells, means = [], []
-            for col in t["columns"]:
-                cell = row["cells"][col["key"]]
-                mean = None if cell["mean"] is None else cell["mean"][d]
-                var = None if cell["variance"] is None else cell["variance"][d]
+            for col in t52.columns:
+                cell = row.cells[col.key]
+                mean = None if cell.mean is None else cell.mean[d]
+                var = None if cell.variance is None else cell.variance[d]
                 cells.append(_Cell(format_stat(mean, var)))
                 means.append(mean)
-            rows.append([_Cell(str(row["checkpoint"])), _Cell(str(d + 1))] + _bold_best(cells, means, highest=True))
+            rows.append([_Cell(str(row.checkpoint)), _Cell(str(d + 1))] + _bold_best(cells, means, highest=True))
     tables.append(
         _Table(
-            f"Table 5.2 — {t['title']} (Eq. {t['equation']})",
-            ["Episodes", "Dimension"] + [c["label"] for c in t["columns"]],
+            f"Table 5.2 — {t52.title} (Eq. {t52.equation})",
+            ["Episodes", "Dimension"] + [c.label for c in t52.columns],
             rows,
             "Mean ± variance over seeds of the entropy (1000 bins over each dimension's own range). "
             "Novelty data on its own encoder; other data on an encoder of that kind fitted on it. "
@@ -122,22 +122,22 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
         )
     )
 
-    t = report["table_5_3"]
-    for kind in t["encoder_kinds"]:
+    t53 = report.table_5_3
+    for kind in t53.encoder_kinds:
         labels: list[str] = []
         sources: dict[str, str] = {}
         rows = []
-        for row in t["rows"]:
-            cells = [c for c in row["cells"] if c["encoder"] == kind]
-            labels = [c["label"] for c in cells]
-            for c in cells:
-                sources.setdefault(c["label"], c["encoder_source"])
-            body = [_Cell(format_stat(c["mean"], c["variance"])) for c in cells]
-            rows.append([_Cell(str(row["checkpoint"]))] + _bold_best(body, [c["mean"] for c in cells], highest=False))
+        for row in t53.rows:
+            cross = [c for c in row.cells if c.encoder == kind]
+            labels = [c.label for c in cross]
+            for c in cross:
+                sources.setdefault(c.label, c.encoder_source)
+            body = [_Cell(format_stat(c.mean, c.variance)) for c in cross]
+            rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, [c.mean for c in cross], highest=False))
         name = "autoencoder" if kind == "autoencoder" else "PCA"
         tables.append(
             _Table(
-                f"Table 5.3 ({name}) — {t['title']} under the {name} (Eq. {t['equation']})",
+                f"Table 5.3 ({name}) — {t53.title} under the {name} (Eq. {t53.equation})",
                 ["Episodes"] + labels,
                 rows,
                 "Mean ± variance over seeds of the mean KDE density (bandwidth 0.5) of the codes. "
@@ -146,46 +146,42 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
             )
         )
 
-    t = report["table_5_6"]
+    t56 = report.table_5_6
     rows = []
-    for row in t["rows"]:
-        cells = [row["cells"][c["key"]] for c in t["columns"]]
-        body = [_Cell(format_stat(c["mean"], c["variance"])) for c in cells]
-        rows.append([_Cell(str(row["checkpoint"]))] + _bold_best(body, [c["mean"] for c in cells], highest=False))
+    for row in t56.rows:
+        stats = [row.cells[c.key] for c in t56.columns]
+        body = [_Cell(format_stat(c.mean, c.variance)) for c in stats]
+        rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, [c.mean for c in stats], highest=False))
     tables.append(
         _Table(
-            f"Table 5.6 — {t['title']} (Eq. {t['equation']})",
-            ["Episodes"] + [c["label"] for c in t["columns"]],
+            f"Table 5.6 — {t56.title} (Eq. {t56.equation})",
+            ["Episodes"] + [c.label for c in t56.columns],
             rows,
             "Mean ± variance over seeds of the reconstruction MSE of each novelty variant's own encoder on its data. "
-            "Best (lowest) in bold." + ("" if t["columns"] else " No novelty variant in this experiment."),
+            "Best (lowest) in bold." + ("" if t56.columns else " No novelty variant in this experiment."),
         )
     )
 
-    t = report["shared_encoder"]
+    shared = report.shared_encoder
     rows = []
     dims = 0
-    for row in t["rows"]:
-        for variant, cell in row["cells"].items():
-            h = cell["entropy_shared_range"]
-            dims = max(dims, len(h["mean"]) if h["mean"] is not None else 0)
+    for row in shared.rows:
+        for variant, cell in row.cells.items():
+            h = cell.entropy_shared_range
+            dims = max(dims, len(h.mean) if h.mean is not None else 0)
             body = [
-                _Cell(
-                    format_stat(
-                        None if h["mean"] is None else h["mean"][d], None if h["variance"] is None else h["variance"][d]
-                    )
-                )
-                for d in range(len(h["mean"] or []))
+                _Cell(format_stat(None if h.mean is None else h.mean[d], None if h.variance is None else h.variance[d]))
+                for d in range(len(h.mean or []))
             ]
-            density = cell["mean_density"]
+            density = cell.mean_density
             rows.append(
-                [_Cell(str(row["checkpoint"])), _Cell(LABELS.get(variant, variant))]
+                [_Cell(str(row.checkpoint)), _Cell(LABELS.get(variant, variant))]
                 + body
-                + [_Cell(format_stat(density["mean"], density["variance"]))]
+                + [_Cell(format_stat(density.mean, density.variance))]
             )
     tables.append(
         _Table(
-            f"Shared encoder — {t['title']}",
+            f"Shared encoder — {shared.title}",
             ["Episodes", "Variant"] + [f"H dim {d + 1}" for d in range(dims)] + ["Mean density"],
             rows,
             "Every run encoded by one PCA fitted on all runs' data up to the checkpoint; entropy on fixed bins over "
@@ -193,16 +189,16 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
         )
     )
 
-    cov = report["coverage"]
-    measures = cov["measures"]
-    for row in cov["rows"]:
-        c = row["checkpoint"]
+    cov = report.coverage
+    measures = cov.measures
+    for row in cov.rows:
+        c = row.checkpoint
         body = []
-        for variant, stats in row["variants"].items():
-            cells = [_Cell(format_stat(stats[m]["mean"], stats[m]["variance"])) for m in measures]
+        for variant, per_measure in row.variants.items():
+            cells = [_Cell(format_stat(s.mean, s.variance)) for s in (getattr(per_measure, m) for m in measures)]
             body.append([_Cell(LABELS.get(variant, variant))] + cells)
         best = "; ".join(
-            f"{MEASURE_LABELS[m]}: {', '.join(LABELS.get(v, v) for v in vs) or 'n/a'}" for m, vs in row["best"].items()
+            f"{MEASURE_LABELS[m]}: {', '.join(LABELS.get(v, v) for v in vs) or 'n/a'}" for m, vs in row.best
         )
         tables.append(
             _Table(
@@ -213,32 +209,32 @@ def _tables(report: dict[str, Any]) -> list[_Table]:
                 [f"Explores most — {best}"],
             )
         )
-        if row["vs_baseline"]:
+        if row.vs_baseline:
             body = []
-            for variant, comps in row["vs_baseline"].items():
+            for variant, comps in row.vs_baseline.items():
                 body.append(
                     [_Cell(f"{LABELS.get(variant, variant)} − Baseline")]
-                    + [_Cell(_format_comparison(comps[m])) for m in measures]
+                    + [_Cell(_format_comparison(getattr(comps, m))) for m in measures]
                 )
             tables.append(
                 _Table(
                     f"Coverage after {_episodes(c)}: each variant against the baseline",
                     ["Comparison"] + [MEASURE_LABELS[m] for m in measures],
                     body,
-                    f"Difference of means (verdict: beyond {cov['spread_factor']:g} × pooled standard deviation of the "
+                    f"Difference of means (verdict: beyond {cov.spread_factor:g} × pooled standard deviation of the "
                     "seeds, or within that spread; n/a with one seed).",
                 )
             )
-        if row["vs_controls"]:
-            explore = cov["exploration_measures"]
+        if row.vs_controls:
+            explore = cov.exploration_measures
             body = []
-            for variant, controls in row["vs_controls"].items():
+            for variant, controls in row.vs_controls.items():
                 for ctrl, comp in controls.items():
-                    speed = comp["mean_abs_action_deg_s"]
+                    speed = comp.mean_abs_action_deg_s
                     body.append(
                         [_Cell(f"{LABELS.get(variant, variant)} − {LABELS.get(ctrl, ctrl)}")]
-                        + [_Cell(_format_comparison(comp["measures"][m])) for m in explore]
-                        + [_Cell(f"{format_number(speed['variant'])} vs {format_number(speed['control'])}")]
+                        + [_Cell(_format_comparison(getattr(comp.measures, m))) for m in explore]
+                        + [_Cell(f"{format_number(speed.variant)} vs {format_number(speed.control)}")]
                     )
             tables.append(
                 _Table(
@@ -255,21 +251,21 @@ def _episodes(c: int) -> str:
     return f"{c} episode" if c == 1 else f"{c} episodes"
 
 
-def _format_comparison(comp: dict[str, Any]) -> str:
-    if comp["difference"] is None:
+def _format_comparison(comp: Comparison) -> str:
+    if comp.difference is None:
         return "n/a"
-    return f"{comp['difference']:+.4g} ({comp['verdict'] or 'spread n/a'})"
+    return f"{comp.difference:+.4g} ({comp.verdict or 'spread n/a'})"
 
 
-def _preamble(report: dict[str, Any]) -> tuple[str, list[str]]:
+def _preamble(report: Report) -> tuple[str, list[str]]:
     seeds = ", ".join(
-        f"{LABELS.get(v, v)} ({len(s)} seed{'s' if len(s) != 1 else ''})" for v, s in report["seeds"].items()
+        f"{LABELS.get(v, v)} ({len(s)} seed{'s' if len(s) != 1 else ''})" for v, s in report.seeds.items()
     )
     lines = [
-        f"Metrics version {report['metrics_version']}; checkpoints (episodes): "
-        f"{', '.join(str(c) for c in report['checkpoints'])}; variants: {seeds}.",
+        f"Metrics version {report.metrics_version}; checkpoints (episodes): "
+        f"{', '.join(str(c) for c in report.checkpoints)}; variants: {seeds}.",
     ]
-    choices = [f"{k}: {v}" for k, v in report.get("choices", {}).items()]
+    choices = [f"{k}: {v}" for k, v in report.choices.items()]
     return " ".join(lines), choices
 
 
@@ -280,7 +276,7 @@ def _md_escape(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def render_markdown(report: dict[str, Any]) -> str:
+def render_markdown(report: Report) -> str:
     """The report's tables in GitHub Markdown: mean ± variance, "n/a" where not available."""
     intro, choices = _preamble(report)
     out = ["# Experiment report", "", intro, "", "Choices:", ""] + [f"- {c}" for c in choices] + [""]
@@ -312,7 +308,7 @@ figcaption, .caption { color: #555; font-size: 0.9em; }
 """
 
 
-def render_html(report: dict[str, Any], figures: dict[str, bytes]) -> str:
+def render_html(report: Report, figures: dict[str, bytes]) -> str:
     """A self-contained HTML page: the tables of render_markdown and every figure inline (base64 PNG)."""
     e = html.escape
     intro, choices = _preamble(report)
@@ -379,17 +375,12 @@ def _placeholder(title: str, message: str) -> bytes:
     return _png(fig)
 
 
-def _first_runs(runs: Sequence[RunData]) -> dict[str, RunData]:
-    """One run per variant: the lowest seed."""
-    return {v: seeds[min(seeds)] for v, seeds in runs_by_variant(runs).items()}
-
-
 def _subsample(n: int, limit: int) -> np.ndarray:
     return np.arange(n) if n <= limit else np.unique(np.linspace(0, n - 1, limit).astype(np.int64))
 
 
-def _end_effector_figure(runs: Sequence[RunData], checkpoints: list[int]) -> bytes:
-    shown = _first_runs(runs)
+def _end_effector_figure(inputs: FigureInputs) -> bytes:
+    shown, checkpoints = inputs.first_runs, inputs.checkpoints
     rows, cols = len(shown), len(checkpoints)
     height = 2.8 * rows + 0.6
     fig = Figure(figsize=(3.2 * cols, height))
@@ -419,26 +410,24 @@ def _end_effector_figure(runs: Sequence[RunData], checkpoints: list[int]) -> byt
     return _png(fig)
 
 
-def _latent_density_figure(runs: Sequence[RunData], checkpoints: list[int]) -> bytes:
-    c = max(checkpoints)
-    columns = column_codes(runs, c)
-    if not columns:
-        return _placeholder("Latent density (Fig. 5.5)", "no runs")
+def _latent_density_figure(inputs: FigureInputs) -> bytes:
+    c = max(inputs.checkpoints)
+    columns = inputs.latent
     n = len(columns)
     ncols = min(4, n)
     nrows = -(-n // ncols)
     fig = Figure(figsize=(3.6 * ncols, 2.8 * nrows))
     for i, col in enumerate(columns):
         ax = fig.add_subplot(nrows, ncols, i + 1)
-        codes = col["codes"]
+        codes = col.codes
         dim = min(LATENT_DIMENSION, codes.shape[1] - 1)
         x = codes[:, dim]
-        h = col["bandwidth"]
+        h = col.bandwidth
         grid = np.linspace(x.min() - 3 * h, x.max() + 3 * h, 400)
         density = np.exp(gaussian_kde_log_density(grid[:, None], x[:, None], h))
         ax.plot(grid, density, color="tab:blue")
         ax.plot(x, np.full_like(x, -0.04 * density.max()), "|", color="k", markersize=6, alpha=0.5)
-        ax.set_title(f"{col['label']} (seed {col['seed']})", fontsize=9)
+        ax.set_title(f"{col.column.label} (seed {col.seed})", fontsize=9)
         ax.set_xlabel(f"compressed dimension {dim + 1}", fontsize=8)
         ax.set_ylabel("density", fontsize=8)
         ax.tick_params(labelsize=7)
@@ -447,9 +436,9 @@ def _latent_density_figure(runs: Sequence[RunData], checkpoints: list[int]) -> b
     return _png(fig)
 
 
-def _joint_positions_figure(runs: Sequence[RunData], checkpoints: list[int]) -> bytes:
-    shown = _first_runs(runs)
-    c = max(checkpoints)
+def _joint_positions_figure(inputs: FigureInputs) -> bytes:
+    shown = inputs.first_runs
+    c = max(inputs.checkpoints)
     rows, cols = len(JOINTS_SHOWN), len(shown)
     fig = Figure(figsize=(3.6 * cols, 1.8 * rows))
     for j, (variant, run) in enumerate(shown.items()):
@@ -481,13 +470,13 @@ def _loss_episodes(checkpoints: list[int]) -> list[int]:
     return out
 
 
-def _autoencoder_loss_figure(runs: Sequence[RunData], checkpoints: list[int]) -> bytes:
-    ae_runs = [r for r in runs if r.variant == "autoencoder" and r.train_losses]
+def _autoencoder_loss_figure(inputs: FigureInputs) -> bytes:
+    ae_runs = inputs.autoencoder_runs
     if not ae_runs:
         return _placeholder(
             "Autoencoder loss (Fig. 5.7)", "no autoencoder runs with training losses in this experiment"
         )
-    episodes = _loss_episodes(checkpoints)
+    episodes = _loss_episodes(inputs.checkpoints)
     fig = Figure(figsize=(3.6 * len(episodes), 3.0))
     for i, e in enumerate(episodes):
         ax = fig.add_subplot(1, len(episodes), i + 1)
@@ -513,21 +502,12 @@ def _autoencoder_loss_figure(runs: Sequence[RunData], checkpoints: list[int]) ->
     return _png(fig)
 
 
-def figures(runs: Sequence[RunData], report: dict[str, Any], checkpoints: Iterable[int]) -> dict[str, bytes]:
+def figures(inputs: FigureInputs) -> dict[str, bytes]:
     """The four figures as PNG bytes, keyed by FIGURE_NAMES (a placeholder image where the
     experiment lacks what a figure needs, e.g. no autoencoder run for Fig. 5.7)."""
-    runs = list(runs)
-    if not runs:
-        return {name: _placeholder(name, "no runs") for name in FIGURE_NAMES}
-    cps = list(checkpoints) or list(report.get("checkpoints", []))
-    for run in runs:
-        try:
-            cps = check_checkpoints(cps, run.episodes_available)
-        except ValueError as exc:
-            raise ValueError(f"run {run.run_id}: {exc}") from None
     return {
-        "end_effector": _end_effector_figure(runs, cps),
-        "latent_density": _latent_density_figure(runs, cps),
-        "joint_positions": _joint_positions_figure(runs, cps),
-        "autoencoder_loss": _autoencoder_loss_figure(runs, cps),
+        "end_effector": _end_effector_figure(inputs),
+        "latent_density": _latent_density_figure(inputs),
+        "joint_positions": _joint_positions_figure(inputs),
+        "autoencoder_loss": _autoencoder_loss_figure(inputs),
     }

@@ -12,7 +12,8 @@ import pyarrow as pa
 
 from engine.config import ExperimentConfig
 from engine.density import gaussian_kde_log_density
-from evaluation.evaluation import RunData, default_joint_limits, fit_encoder, own_encoder
+from evaluation.data import RunData, default_joint_limits
+from evaluation.encoders import fit_encoder, own_encoder
 from evaluation.metrics import entropy_per_dimension, joint_grid_cells, workspace_voxels
 from service.evaluation import load_run
 from service.recording import LiveRecording, RunInfo, experiment_recording, run_recording

@@ -10,7 +10,8 @@ import pytest
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
-from evaluation.evaluation import experiment_report, run_data_from_results
+from evaluation.data import run_data_from_results
+from evaluation.report import evaluate_experiment, experiment_report
 from service.reports import FIGURE_NAMES, figures, render_html, render_markdown
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -38,13 +39,18 @@ def runs():
 
 
 @pytest.fixture(scope="module")
-def report(runs):
-    return experiment_report(runs, CHECKPOINTS)
+def evaluation(runs):
+    return evaluate_experiment(runs, CHECKPOINTS)
 
 
 @pytest.fixture(scope="module")
-def figs(runs, report):
-    return figures(runs, report, CHECKPOINTS)
+def report(evaluation):
+    return evaluation.report
+
+
+@pytest.fixture(scope="module")
+def figs(evaluation):
+    return figures(evaluation.figures)
 
 
 class Images(HTMLParser):
@@ -81,14 +87,14 @@ def test_markdown_has_the_tables_and_the_report_numbers(report):
         "BL on PCA",
     ):
         assert f" {label} |" in md
-    cell = report["table_5_6"]["rows"][1]["cells"]["pca"]
-    assert f"{cell['mean']:.4g} ± {cell['variance']:.3g}" in md
-    cell = report["table_5_2"]["rows"][0]["cells"]["baseline_ae"]
-    assert f"{cell['mean'][2]:.4g} ± {cell['variance'][2]:.3g}" in md
-    cell = next(c for c in report["table_5_3"]["rows"][1]["cells"] if c["label"] == "BL on PCA")
-    assert f"{cell['mean']:.4g} ± {cell['variance']:.3g}" in md
-    voxels = report["coverage"]["rows"][1]["variants"]["max_speed"]["ee_voxels"]
-    assert f"{voxels['mean']:.4g} ± {voxels['variance']:.3g}" in md
+    cell = report.table_5_6.rows[1].cells["pca"]
+    assert f"{cell.mean:.4g} ± {cell.variance:.3g}" in md
+    cell = report.table_5_2.rows[0].cells["baseline_ae"]
+    assert f"{cell.mean[2]:.4g} ± {cell.variance[2]:.3g}" in md
+    cell = next(c for c in report.table_5_3.rows[1].cells if c.label == "BL on PCA")
+    assert f"{cell.mean:.4g} ± {cell.variance:.3g}" in md
+    voxels = report.coverage.rows[1].variants["max_speed"].ee_voxels
+    assert f"{voxels.mean:.4g} ± {voxels.variance:.3g}" in md
     # every table row has as many cells as its header
     for block in re.findall(r"(\|.*\|\n\|(?:---\|)+\n(?:\|.*\|\n)+)", md):
         lines = block.strip().split("\n")
@@ -121,6 +127,5 @@ def test_html_inlines_every_figure_as_a_valid_png(report, figs):
 
 def test_figures_work_without_autoencoder_runs(runs):
     some = [r for r in runs if r.variant in ("baseline", "pca")]
-    rep = experiment_report(some, [2])
-    figs = figures(some, rep, [2])
+    figs = figures(evaluate_experiment(some, [2]).figures)
     assert tuple(figs) == FIGURE_NAMES and all(f.startswith(PNG_MAGIC) for f in figs.values())

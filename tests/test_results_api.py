@@ -17,7 +17,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from engine.config import ExperimentConfig
-from evaluation.evaluation import run_data_from_tables, run_metrics
+from evaluation.data import run_data_from_tables
+from evaluation.report import run_metrics
 from service.reports import FIGURE_NAMES
 from tests.server import SANEX, Server, wait_for
 from tests.test_recording import (
@@ -91,7 +92,7 @@ def test_metrics_through_the_api_equal_the_pure_functions(client, experiment, va
     run = run_of(experiment, variant)
     body = client.get(f"/runs/{run['id']}/metrics", params={"checkpoints": "2,4", "encoder": encoder}).json()
     assert body["partial"] is False and body["episodes_available"] == 4
-    expected = run_metrics(stored(client, run), [2, 4], encoder)
+    expected = [m.model_dump() for m in run_metrics(stored(client, run), [2, 4], encoder)]
     assert_close(body["checkpoints"][0]["entropy"], expected[0]["entropy"])
     for got, want in zip(body["checkpoints"], expected, strict=False):
         for key in (

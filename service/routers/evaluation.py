@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import HTMLResponse, PlainTextResponse, Response
-from pydantic import BaseModel, Field
 
 from engine.variants import ENCODER_CHOICES
 from service import reports
 from service.deps import CatalogDep, ExperimentDep, RunDep
-from service.evaluation import EvaluationError, figures_cached, report_cached, run_metrics_cached
+from service.evaluation import EvaluationError, RunMetrics, figure_cached, report_cached, run_metrics_cached
 from service.models import INVALID, NOT_FOUND
 
 router = APIRouter(tags=["evaluation"])
@@ -21,17 +20,6 @@ CHECKPOINTS_HELP = (
     "comma-separated episode counts c (metrics over episodes 1..c); "
     "default: a quarter, half, three quarters and all of the stored episodes"
 )
-
-
-class RunMetrics(BaseModel):
-    run_id: str
-    variant: str
-    seed: int
-    encoder: str
-    metrics_version: str
-    episodes_available: int
-    partial: bool = Field(description="the run has not succeeded (yet): metrics cover its stored episodes only")
-    checkpoints: list[dict[str, Any]]
 
 
 def _parse(checkpoints: str | None) -> list[int] | None:
@@ -70,7 +58,7 @@ def get_run_metrics(
     """Eq. 5.1-5.3 on the compressed pairs and the encoder-independent coverage, per checkpoint.
     A run still going is evaluated on its stored episodes, marked ``partial``."""
     assert encoder in ENCODER_CHOICES
-    return RunMetrics(**_guard(run_metrics_cached, catalog, run, _parse(checkpoints), encoder))
+    return _guard(run_metrics_cached, catalog, run, _parse(checkpoints), encoder)
 
 
 @router.get(
@@ -91,13 +79,13 @@ def get_report(
     checkpoints: Checkpoints = None,
     format: Literal["json", "markdown", "html"] = "json",
 ) -> Response:
-    cps = _parse(checkpoints)
-    report = _guard(report_cached, catalog, experiment.id, cps)
+    figures = reports.FIGURE_NAMES if format == "html" else ()
+    report, pngs = _guard(report_cached, catalog, experiment.id, _parse(checkpoints), figures)
     if format == "markdown":
         return PlainTextResponse(reports.render_markdown(report), media_type="text/markdown")
     if format == "html":
-        return HTMLResponse(reports.render_html(report, _guard(figures_cached, catalog, experiment.id, cps)))
-    return Response(content=json.dumps(report), media_type="application/json")
+        return HTMLResponse(reports.render_html(report, pngs))
+    return Response(content=json.dumps(report.model_dump(mode="json")), media_type="application/json")
 
 
 @router.get(
@@ -112,5 +100,5 @@ def get_report(
 def get_figure(experiment: ExperimentDep, name: str, catalog: CatalogDep, checkpoints: Checkpoints = None) -> Response:
     if name not in reports.FIGURE_NAMES:
         raise HTTPException(404, f"no figure {name!r}; figures: {', '.join(reports.FIGURE_NAMES)}")
-    pngs = _guard(figures_cached, catalog, experiment.id, _parse(checkpoints))
-    return Response(content=pngs[name], media_type="image/png")
+    png = _guard(figure_cached, catalog, experiment.id, _parse(checkpoints), name)
+    return Response(content=png, media_type="image/png")

@@ -1,0 +1,255 @@
+"""The evaluation's results as pydantic models: the metrics of one run at one checkpoint, and the
+experiment report (Tables 5.2, 5.3, 5.6, the shared encoder, coverage).
+
+``model_dump(mode="json")`` is the JSON the API serves, so the field order is that JSON's key
+order. Where a model's JSON puts a header before fields it shares with another model, the model
+lists the header's class last among its bases: pydantic puts the fields of the last base first.
+"""
+
+from __future__ import annotations
+
+from typing import Generic, Literal, TypeVar
+
+from pydantic import BaseModel
+
+T = TypeVar("T")
+
+Stat = float | list[float]  # a scalar metric, or one value per compressed dimension
+Value = int | float | list[float]  # int first: a count stays an int in the JSON
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+class SeedStat(BaseModel):
+    """Mean and sample variance (ddof=1) over seeds of the values of the runs in ``run_ids``;
+    variance None with fewer than two values, both None with none."""
+
+    mean: Stat | None
+    variance: Stat | None
+    n: int
+    values: list[Value]
+    run_ids: list[str | None]
+
+
+class Comparison(BaseModel):
+    """a - b of two scalar seed stats against the spread of the seeds (statistics.compare)."""
+
+    difference: float | None
+    spread: float | None
+    exceeds_spread: bool | None
+    verdict: Literal["higher", "lower", "within spread"] | None
+
+
+# ----------------------------------------------------------------------------- one run at one checkpoint
+
+
+class EntryHeader(BaseModel):
+    """Which run, checkpoint and encoder the metrics are of."""
+
+    run_id: str
+    variant: str
+    seed: int
+    checkpoint: int
+    episodes: int
+    encoder: str  # "own", "pca" / "autoencoder" (fitted on the data), "cross" (another run's own), "shared"
+    encoder_kind: str
+    encoder_run: str | None  # the run whose own encoder it is
+    encoder_source: str
+
+
+class CodeMetrics(BaseModel):
+    """Eq. 5.1 per compressed dimension (own min..max bins, and the shared encoder's fixed bins),
+    Eq. 5.2 and Eq. 5.3 of data[:c] under one encoder."""
+
+    entropy: list[float]
+    entropy_shared_range: list[float] | None
+    mean_density: float
+    reconstruction_mse: float | None
+
+
+class Smoothness(BaseModel):
+    """Of the commanded velocity, the maximum over the episodes."""
+
+    acceleration_jumps: float
+    peak_jerk: float
+
+
+class CoverageMetrics(BaseModel):
+    """Encoder-independent coverage of data[:c]."""
+
+    n_pairs: int
+    joint_grid_cells: int
+    ee_voxels: int
+    knn_entropy: float | None  # None with too few distinct pairs
+    mean_abs_action_deg_s: float
+    smoothness: Smoothness | None  # None without the commanded velocity
+
+
+class MetricEntry(CoverageMetrics, CodeMetrics, EntryHeader):
+    """The metrics of one run at one checkpoint under one encoder."""
+
+
+# ----------------------------------------------------------------------------- the report's tables
+
+
+class ThesisTable(BaseModel):
+    title: str
+    equation: str
+    metric: str
+    higher_is_better: bool
+
+
+class Column(BaseModel):
+    key: str
+    label: str
+
+
+class EntropyColumn(Column):
+    """A Table 5.2 column: the runs of variant ``data`` under ``encoder`` ("own" or a fitted kind)."""
+
+    data: str
+    encoder: str
+
+
+class StatRow(BaseModel):
+    checkpoint: int
+    cells: dict[str, SeedStat]  # column key -> stat
+
+
+class Table52(ThesisTable):
+    title: str = "Entropy per compressed dimension (bits)"
+    equation: str = "5.1"
+    metric: str = "entropy"
+    higher_is_better: bool = True
+    columns: list[EntropyColumn]
+    rows: list[StatRow]
+
+
+class CrossCellHeader(BaseModel):
+    """Which data under which encoder kind, and whose encoders they were (None: fitted on the data)."""
+
+    data: str
+    encoder: str
+    label: str
+    encoder_source: str
+    encoder_runs: list[str | None]
+
+
+class CrossCell(SeedStat, CrossCellHeader):
+    """A Table 5.3 cell: its header, then the stat of the mean densities."""
+
+
+class CrossRow(BaseModel):
+    checkpoint: int
+    cells: list[CrossCell]
+
+
+class Table53(ThesisTable):
+    title: str = "Mean density of the compressed representation"
+    equation: str = "5.2"
+    metric: str = "mean_density"
+    higher_is_better: bool = False
+    encoder_kinds: list[str]
+    data_variants: list[str]
+    rows: list[CrossRow]
+
+
+class Table56(ThesisTable):
+    title: str = "Reconstruction MSE of the own encoder"
+    equation: str = "5.3"
+    metric: str = "reconstruction_mse"
+    higher_is_better: bool = False
+    columns: list[Column]
+    rows: list[StatRow]
+
+
+class SharedCell(BaseModel):
+    """One variant's runs on the shared encoder."""
+
+    entropy_shared_range: SeedStat
+    entropy: SeedStat
+    mean_density: SeedStat
+    reconstruction_mse: SeedStat
+
+
+class SharedRow(BaseModel):
+    checkpoint: int
+    value_ranges: list[list[float]]  # (d, 2): the fixed bins' min..max per dimension
+    cells: dict[str, SharedCell]  # variant -> cell
+
+
+class SharedEncoderTable(BaseModel):
+    title: str = "All runs on one shared PCA (fixed bins)"
+    encoder_kind: str
+    rows: list[SharedRow]
+
+
+# ----------------------------------------------------------------------------- coverage
+
+
+class ExplorationMeasures(BaseModel, Generic[T]):
+    """One T per exploration measure (higher = explores more)."""
+
+    joint_grid_cells: T
+    ee_voxels: T
+    knn_entropy: T
+
+
+class CoverageMeasures(ExplorationMeasures[T], Generic[T]):
+    """One T per coverage measure: the exploration measures, speed and smoothness."""
+
+    mean_abs_action_deg_s: T
+    acceleration_jumps: T
+    peak_jerk: T
+
+
+EXPLORATION_MEASURES: tuple[str, ...] = tuple(ExplorationMeasures.model_fields)
+COVERAGE_MEASURES: tuple[str, ...] = tuple(CoverageMeasures.model_fields)
+
+
+class Speeds(BaseModel):
+    """Mean |a| (deg/s) of a novelty variant and of a control."""
+
+    variant: float | None
+    control: float | None
+
+
+class ControlComparison(BaseModel):
+    measures: ExplorationMeasures[Comparison]
+    mean_abs_action_deg_s: Speeds
+
+
+class CoverageRow(BaseModel):
+    checkpoint: int
+    variants: dict[str, CoverageMeasures[SeedStat]]
+    best: ExplorationMeasures[list[str]]  # the variants of the highest mean
+    vs_baseline: dict[str, CoverageMeasures[Comparison]]  # variant - baseline
+    vs_controls: dict[str, dict[str, ControlComparison]]  # novelty variant -> control -> variant - control
+
+
+class CoverageTable(BaseModel):
+    measures: list[str]
+    exploration_measures: list[str]
+    spread_factor: float
+    rows: list[CoverageRow]
+
+
+# ----------------------------------------------------------------------------- the report
+
+
+class Report(BaseModel):
+    """The report of one experiment: all runs, all variants present, any seeds."""
+
+    metrics_version: str
+    checkpoints: list[int]
+    variants: list[str]
+    seeds: dict[str, list[int]]
+    run_ids: dict[str, list[str]]
+    choices: dict[str, str]
+    table_5_2: Table52
+    table_5_3: Table53
+    table_5_6: Table56
+    shared_encoder: SharedEncoderTable
+    coverage: CoverageTable
+    runs: dict[str, list[MetricEntry]]  # run id -> every entry the tables used

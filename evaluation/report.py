@@ -1,0 +1,567 @@
+"""Evaluation of an experiment (thesis chapter 5): the metrics of a run at each checkpoint, and the
+report of all runs (Tables 5.2, 5.3, 5.6, a shared-encoder table, coverage) with the inputs of
+its figures, computed from the runs' data in one pass.
+
+Choices where the thesis is silent (also in ``CHOICES``, which every report carries):
+
+* Own encoder after c episodes (what the run itself had): pca runs -> a PCA fitted on the last
+  L = ``pca_window_episodes`` episodes of data[:c] (Algorithm 4, line 7, as the strategy does);
+  autoencoder runs -> the weights stored with episode c-1's checkpoint. Other variants have none.
+* Fitted encoder (for data without an own encoder of that kind, e.g. "Baseline - AE"): a PCA
+  fitted on data[:c], or a *fresh* ``AutoencoderEncoder(config, seed=run seed)`` trained once
+  for ``config.ae_epochs`` epochs on data[:c]. It has fewer gradient steps than a variant's own
+  autoencoder, which was trained for ``ae_epochs`` epochs at every one of its c episode ends.
+* Shared encoder: ONE PCA (deterministic, no training budget to argue about) fitted on the
+  union of data[:c] of all runs; its value ranges are min..max of all runs' codes in that space,
+  so "entropy_shared_range" counts every run on the same fixed 1000 bins.
+* Spread criterion: a difference of means is called real when |mean_a - mean_b| > 2 x the
+  pooled sample standard deviation of the two groups of seeds; None with fewer than 2 seeds.
+* Variance over seeds is the sample variance (ddof=1); with one seed it is None, never 0.
+* Smoothness is computed per episode (each episode restarts the arm at rest, so an episode
+  boundary is no blending artefact) and the maximum over the episodes is reported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from engine.config import N_JOINTS
+from engine.density import gaussian_kde_log_density
+from engine.variants import (
+    ABBREVIATIONS,
+    CONTROL_VARIANTS,
+    ENCODER_CHOICES,
+    ENCODER_KINDS,
+    LABELS,
+    NOVELTY_VARIANTS,
+    TABLE_ORDER,
+    VARIANTS,
+)
+from evaluation.data import (
+    RunData,
+    check_compatible,
+    check_run_checkpoints,
+    check_runs_checkpoints,
+    default_joint_limits,
+    first_runs,
+    run_order,
+    runs_by_variant,
+)
+from evaluation.encoders import (
+    SHARED_ENCODER_KIND,
+    Encoder,
+    SharedEncoders,
+    fit_encoder,
+    fit_shared_encoders,
+    own_encoder,
+)
+from evaluation.metrics import (
+    acceleration_jumps,
+    entropy_per_dimension,
+    joint_grid_cells,
+    knn_entropy,
+    mean_kde_density,
+    peak_jerk,
+    reconstruction_mse,
+    workspace_voxels,
+)
+from evaluation.models import (
+    COVERAGE_MEASURES,
+    EXPLORATION_MEASURES,
+    CodeMetrics,
+    Column,
+    Comparison,
+    ControlComparison,
+    CoverageMeasures,
+    CoverageMetrics,
+    CoverageRow,
+    CoverageTable,
+    CrossCell,
+    CrossRow,
+    EntropyColumn,
+    ExplorationMeasures,
+    MetricEntry,
+    Report,
+    SeedStat,
+    SharedCell,
+    SharedEncoderTable,
+    SharedRow,
+    Smoothness,
+    Speeds,
+    StatRow,
+    Table52,
+    Table53,
+    Table56,
+)
+from evaluation.statistics import SPREAD_FACTOR, compare, seed_stat
+
+METRICS_VERSION = "1"  # bump on any change of a definition in the evaluation package
+
+CHOICES = {
+    "checkpoint": "a checkpoint c is a count of episodes: the data of episodes 0..c-1",
+    "own_encoder": "pca runs: PCA on the last L = pca_window_episodes episodes of data[:c]; "
+    "autoencoder runs: the weights stored with episode c-1; other variants have none",
+    "fitted_encoder": "PCA fitted on data[:c], or a fresh autoencoder (seed = run seed) trained once for "
+    "config.ae_epochs epochs on data[:c]",
+    "shared_encoder": "one PCA fitted on the union of data[:c] of all runs; value ranges = min..max of all "
+    "runs' codes in that space (degenerate ranges widened by +-0.5)",
+    "variance": "sample variance over seeds (ddof=1); None (not available) with one seed",
+    "spread": f"|mean difference| > {SPREAD_FACTOR:g} x pooled sample standard deviation; None with one seed",
+    "smoothness": "acceleration_jumps / peak_jerk of the commanded velocity per episode, max over episodes",
+    "table_5_3": "encoder columns are the own encoders of the autoencoder / pca runs of the same seed; "
+    "without such a run, an encoder of that kind fitted on the data itself (see encoder_source)",
+}
+
+_DENSITY_BLOCK = 4_000_000  # queries x points per KDE call: bounds the (queries, points) matrix
+
+
+# ----------------------------------------------------------------------------- metrics of one run
+
+
+def _mean_density(codes: np.ndarray, bandwidth: float) -> float:
+    """mean_kde_density(codes, bandwidth), the queries taken a block at a time (bounded memory)."""
+    codes = np.asarray(codes, dtype=np.float64)
+    n = codes.shape[0]
+    if n * n <= _DENSITY_BLOCK:
+        return mean_kde_density(codes, bandwidth)
+    block = max(1, _DENSITY_BLOCK // n)
+    log_density = np.concatenate(
+        [gaussian_kde_log_density(codes[i : i + block], codes, bandwidth) for i in range(0, n, block)]
+    )
+    return float(np.mean(np.exp(log_density)))
+
+
+def code_metrics(
+    codes: np.ndarray,
+    reconstruction_mse_value: float | None,
+    bandwidth: float,
+    value_ranges: np.ndarray | None = None,
+) -> CodeMetrics:
+    """Entropy per dimension (Eq. 5.1; own min..max bins, and fixed ``value_ranges`` bins if given),
+    mean KDE density of the codes under themselves (Eq. 5.2), and the given MSE (Eq. 5.3)."""
+    codes = np.asarray(codes, dtype=np.float64)
+    return CodeMetrics(
+        entropy=entropy_per_dimension(codes).tolist(),
+        entropy_shared_range=None
+        if value_ranges is None
+        else entropy_per_dimension(codes, value_ranges=value_ranges).tolist(),
+        mean_density=_mean_density(codes, bandwidth),
+        reconstruction_mse=None if reconstruction_mse_value is None else float(reconstruction_mse_value),
+    )
+
+
+def encoded_metrics(
+    encoder: Encoder, pairs: np.ndarray, bandwidth: float, value_ranges: np.ndarray | None = None
+) -> CodeMetrics:
+    """code_metrics of ``pairs`` under ``encoder``, with its reconstruction MSE on them (Eq. 5.3)."""
+    mse = reconstruction_mse(pairs, encoder.reconstruct(pairs))
+    return code_metrics(encoder.encode(pairs), mse, bandwidth, value_ranges)
+
+
+def _smoothness(run: RunData, c: int) -> Smoothness | None:
+    if run.commanded_velocity is None:
+        return None
+    per = run.config.control_steps_per_decision
+    dt = run.config.control_step_s
+    counts = np.bincount(run.episode[: run.rows(c)], minlength=c)
+    jumps, jerks, start = [], [], 0
+    for count in counts:  # per episode: every episode restarts the arm at rest (env.reset)
+        v = run.commanded_velocity[start : start + count * per]
+        start += count * per
+        if len(v):
+            jumps.append(acceleration_jumps(v, dt=dt, steps_per_decision=per))
+            jerks.append(peak_jerk(v, dt=dt))
+    if not jumps:
+        return None
+    return Smoothness(acceleration_jumps=float(max(jumps)), peak_jerk=float(max(jerks)))
+
+
+def coverage_metrics(
+    run: RunData, c: int, joint_lower: np.ndarray | None = None, joint_upper: np.ndarray | None = None
+) -> CoverageMetrics:
+    """Encoder-independent coverage of data[:c]: occupied 4-per-joint grid cells of the joint-limit
+    box, occupied 5 cm end-effector voxels, k-NN entropy (nats) of the standardised 21-D pairs
+    (None with too few distinct pairs), mean |a| in deg/s, and smoothness (None without the
+    commanded velocity)."""
+    check_run_checkpoints(run, [c])
+    if joint_lower is None or joint_upper is None:
+        joint_lower, joint_upper = default_joint_limits()
+    k = run.rows(c)
+    pairs = run.pairs[:k]
+    try:
+        knn = knn_entropy(pairs)
+    except ValueError:
+        knn = None
+    return CoverageMetrics(
+        n_pairs=int(k),
+        joint_grid_cells=joint_grid_cells(pairs[:, :N_JOINTS], joint_lower, joint_upper),
+        ee_voxels=workspace_voxels(run.ee[:k]),
+        knn_entropy=knn,
+        mean_abs_action_deg_s=float(np.degrees(np.mean(np.abs(pairs[:, 2 * N_JOINTS :])))),
+        smoothness=_smoothness(run, c),
+    )
+
+
+class _Memo:
+    """Encoders and metrics of one evaluation, each computed once."""
+
+    def __init__(self, joint_lower: np.ndarray | None, joint_upper: np.ndarray | None) -> None:
+        if joint_lower is None or joint_upper is None:
+            joint_lower, joint_upper = default_joint_limits()
+        self.lower, self.upper = np.asarray(joint_lower, float), np.asarray(joint_upper, float)
+        self._encoders: dict[tuple, Encoder | None] = {}
+        self._coverage: dict[tuple, CoverageMetrics] = {}
+        self._entries: dict[tuple, MetricEntry] = {}
+
+    def own(self, run: RunData, c: int) -> Encoder | None:
+        key = ("own", run.run_id, c)
+        if key not in self._encoders:
+            self._encoders[key] = own_encoder(run, c)
+        return self._encoders[key]
+
+    def fitted(self, run: RunData, kind: str, c: int) -> Encoder:
+        key = (kind, run.run_id, c)
+        if key not in self._encoders:
+            self._encoders[key] = fit_encoder(kind, run.data(c), run.config, seed=run.seed)
+        return self._encoders[key]  # type: ignore[return-value]
+
+    def coverage(self, run: RunData, c: int) -> CoverageMetrics:
+        key = (run.run_id, c)
+        if key not in self._coverage:
+            self._coverage[key] = coverage_metrics(run, c, self.lower, self.upper)
+        return self._coverage[key]
+
+    def entry(
+        self,
+        run: RunData,
+        c: int,
+        encoder: str,
+        encoder_run: RunData | None = None,
+        shared: SharedEncoders | None = None,
+    ) -> MetricEntry:
+        """The metrics of ``run`` at checkpoint c under an encoder: "own" (the run's own),
+        "pca"/"autoencoder" (fitted on the run's data[:c]), "cross" (the own encoder of
+        ``encoder_run``), "shared" (``shared[c]``)."""
+        key = (run.run_id, c, encoder, encoder_run.run_id if encoder_run is not None else None)
+        if key in self._entries:
+            return self._entries[key]
+        value_ranges = None
+        if encoder == "own":
+            enc = self.own(run, c)
+            if enc is None:
+                raise ValueError(
+                    f"run {run.run_id}: variant {run.variant!r} has no own encoder "
+                    f"(only {', '.join(NOVELTY_VARIANTS)} do); use 'pca', 'autoencoder' or 'shared'"
+                )
+            kind, owner, source = run.variant, run.run_id, "own encoder of the run"
+        elif encoder in ENCODER_KINDS:
+            enc, kind, owner = self.fitted(run, encoder, c), encoder, None
+            source = f"{encoder} fitted on the run's own data[:{c}]"
+        elif encoder == "cross":
+            assert encoder_run is not None
+            enc, kind, owner = self.own(encoder_run, c), encoder_run.variant, encoder_run.run_id
+            source = f"own encoder of {encoder_run.variant} run {encoder_run.run_id} (seed {encoder_run.seed})"
+        elif encoder == "shared":
+            if shared is None or c not in shared:
+                raise ValueError(f"encoder 'shared' needs the shared fit of checkpoint {c} (fit_shared_encoders)")
+            enc, value_ranges = shared[c]
+            kind, owner, source = SHARED_ENCODER_KIND, None, "one PCA fitted on all runs of the experiment"
+        else:
+            raise ValueError(f"unknown encoder {encoder!r}; known: {', '.join(ENCODER_CHOICES)}")
+        entry = MetricEntry(
+            run_id=run.run_id,
+            variant=run.variant,
+            seed=run.seed,
+            checkpoint=c,
+            episodes=c,
+            encoder=encoder,
+            encoder_kind=kind,
+            encoder_run=owner,
+            encoder_source=source,
+            **dict(encoded_metrics(enc, run.data(c), run.config.kde_bandwidth, value_ranges)),
+            **dict(self.coverage(run, c)),
+        )
+        self._entries[key] = entry
+        return entry
+
+    def entries(self, runs: Sequence[RunData]) -> dict[str, list[MetricEntry]]:
+        """Every entry computed, per run (in run order), by checkpoint, encoder and encoder run."""
+        out: dict[str, list[MetricEntry]] = {r.run_id: [] for r in sorted(runs, key=run_order)}
+        for (run_id, *_), entry in sorted(
+            self._entries.items(), key=lambda kv: (kv[0][1], str(kv[0][2]), str(kv[0][3]))
+        ):
+            out[run_id].append(entry)
+        return out
+
+
+def run_metrics(
+    run: RunData,
+    checkpoints: Iterable[int],
+    encoder: str = "own",
+    shared: SharedEncoders | None = None,
+    joint_lower: np.ndarray | None = None,
+    joint_upper: np.ndarray | None = None,
+) -> list[MetricEntry]:
+    """The metrics at each checkpoint: code metrics of data[:c] under the chosen encoder
+    ("own" -- ValueError for variants without one; "pca"/"autoencoder" fitted on data[:c];
+    "shared" -- ``shared[c]`` from fit_shared_encoders), and the coverage metrics."""
+    if encoder not in ENCODER_CHOICES:
+        raise ValueError(f"unknown encoder {encoder!r}; known: {', '.join(ENCODER_CHOICES)}")
+    memo = _Memo(joint_lower, joint_upper)
+    return [memo.entry(run, c, encoder, shared=shared) for c in check_run_checkpoints(run, checkpoints)]
+
+
+# ----------------------------------------------------------------------------- the experiment report
+
+
+def table_5_2_columns(variants: Iterable[str]) -> list[EntropyColumn]:
+    """Table 5.2's columns for the variants present: novelty data on its own encoder, every other
+    variant's data on a fitted autoencoder ("<X> - AE") and a fitted PCA ("<X> - PCA")."""
+    present = set(variants)
+    columns = [
+        EntropyColumn(key=v, label=LABELS[v], data=v, encoder="own") for v in ("autoencoder", "pca") if v in present
+    ]
+    for v in VARIANTS:
+        if v in present and v not in NOVELTY_VARIANTS:
+            for kind in ENCODER_KINDS:
+                columns.append(
+                    EntropyColumn(
+                        key=f"{v}_{ABBREVIATIONS[kind].lower()}",
+                        label=f"{LABELS[v]} - {ABBREVIATIONS[kind]}",
+                        data=v,
+                        encoder=kind,
+                    )
+                )
+    return columns
+
+
+def _cross_entry(memo: _Memo, by: dict[str, dict[int, RunData]], run: RunData, kind: str, c: int) -> MetricEntry:
+    """Table 5.3 cell entry: ``run``'s data under the own ``kind`` encoder of the same seed's run."""
+    owner = by.get(kind, {}).get(run.seed)
+    if owner is None:
+        return memo.entry(run, c, kind)  # fitted on the data itself
+    if owner is run:
+        return memo.entry(run, c, "own")
+    return memo.entry(run, c, "cross", encoder_run=owner)
+
+
+def _summary_source(entries: Sequence[MetricEntry]) -> str:
+    sources = []
+    for e in entries:
+        if e.encoder == "own":
+            s = "own"
+        elif e.encoder in ENCODER_KINDS:
+            s = "fitted on the data itself"
+        else:
+            s = f"own encoder of the {e.encoder_kind} run of the same seed"
+        if s not in sources:
+            sources.append(s)
+    return "; ".join(sources)
+
+
+def _stat(entries: Sequence[MetricEntry], values: Iterable) -> SeedStat:
+    return seed_stat(list(values), [e.run_id for e in entries])
+
+
+def _coverage_stats(runs: Sequence[RunData], covs: Sequence[CoverageMetrics]) -> CoverageMeasures[SeedStat]:
+    """The seed stats of every coverage measure (smoothness flattened) over the runs of one variant."""
+    ids = [r.run_id for r in runs]
+    smooth = [cv.smoothness for cv in covs]
+    return CoverageMeasures[SeedStat](
+        joint_grid_cells=seed_stat([cv.joint_grid_cells for cv in covs], ids),
+        ee_voxels=seed_stat([cv.ee_voxels for cv in covs], ids),
+        knn_entropy=seed_stat([cv.knn_entropy for cv in covs], ids),
+        mean_abs_action_deg_s=seed_stat([cv.mean_abs_action_deg_s for cv in covs], ids),
+        acceleration_jumps=seed_stat([None if s is None else s.acceleration_jumps for s in smooth], ids),
+        peak_jerk=seed_stat([None if s is None else s.peak_jerk for s in smooth], ids),
+    )
+
+
+def _coverage_row(by: dict[str, dict[int, RunData]], memo: _Memo, c: int) -> CoverageRow:
+    """Coverage at checkpoint c: encoder-independent measures, best variant, comparisons against spread."""
+    per_variant = {}
+    for v, seeds in by.items():
+        runs = [seeds[s] for s in sorted(seeds)]
+        per_variant[v] = _coverage_stats(runs, [memo.coverage(r, c) for r in runs])
+    best = {}
+    for m in EXPLORATION_MEASURES:
+        means = {v: getattr(stats, m).mean for v, stats in per_variant.items() if getattr(stats, m).mean is not None}
+        top = max(means.values()) if means else None
+        best[m] = [v for v, x in means.items() if x == top]
+
+    def versus(v: str, other: str, measures: tuple[str, ...]) -> dict[str, Comparison]:
+        return {m: compare(getattr(per_variant[v], m), getattr(per_variant[other], m)) for m in measures}
+
+    vs_baseline = {}
+    if "baseline" in by:
+        for v in by:
+            if v != "baseline":
+                vs_baseline[v] = CoverageMeasures[Comparison](**versus(v, "baseline", COVERAGE_MEASURES))
+    vs_controls: dict[str, dict[str, ControlComparison]] = {}
+    for v in (x for x in NOVELTY_VARIANTS if x in by):
+        for ctrl in (x for x in CONTROL_VARIANTS if x in by):
+            vs_controls.setdefault(v, {})[ctrl] = ControlComparison(
+                measures=ExplorationMeasures[Comparison](**versus(v, ctrl, EXPLORATION_MEASURES)),
+                mean_abs_action_deg_s=Speeds(
+                    variant=per_variant[v].mean_abs_action_deg_s.mean,
+                    control=per_variant[ctrl].mean_abs_action_deg_s.mean,
+                ),
+            )
+    return CoverageRow(
+        checkpoint=c,
+        variants=per_variant,
+        best=ExplorationMeasures[list[str]](**best),
+        vs_baseline=vs_baseline,
+        vs_controls=vs_controls,
+    )
+
+
+@dataclass(frozen=True)
+class LatentColumn:
+    """One Table 5.2 column for Fig. 5.5: the codes (n, d) of data[:c] of its run of the lowest
+    seed under the column's encoder."""
+
+    column: EntropyColumn
+    run_id: str
+    seed: int
+    codes: np.ndarray
+    bandwidth: float
+
+
+@dataclass(frozen=True)
+class FigureInputs:
+    """What the report's figures show, from the data the report was computed from."""
+
+    checkpoints: list[int]
+    first_runs: dict[str, RunData]  # one run per variant, the lowest seed (Figs. 5.4, B.1-B.3)
+    latent: list[LatentColumn]  # every Table 5.2 column at the last checkpoint (Fig. 5.5)
+    autoencoder_runs: list[RunData]  # the autoencoder runs with training losses (Fig. 5.7)
+
+
+@dataclass(frozen=True)
+class ExperimentEvaluation:
+    report: Report
+    figures: FigureInputs
+
+
+def evaluate_experiment(
+    runs: Sequence[RunData],
+    checkpoints: Iterable[int],
+    joint_lower: np.ndarray | None = None,
+    joint_upper: np.ndarray | None = None,
+) -> ExperimentEvaluation:
+    """The report of one experiment (all runs, all variants present, any seeds): Tables 5.2, 5.3,
+    5.6, a shared-encoder table, coverage comparisons and the per-run metrics; and its figures'
+    inputs, each encoder fitted once for both."""
+    by = runs_by_variant(runs)
+    cps = check_runs_checkpoints(runs, checkpoints)
+    check_compatible(runs)
+    memo = _Memo(joint_lower, joint_upper)
+    shared = fit_shared_encoders(runs, cps)
+    variants = list(by)
+    table_variants = [v for v in TABLE_ORDER if v in by]  # the thesis' column order: AE, PCA, BL (+ controls)
+    runs_in = {v: [by[v][s] for s in sorted(by[v])] for v in variants}
+
+    # Table 5.2: entropy per compressed dimension (Eq. 5.1).
+    columns_52 = table_5_2_columns(variants)
+    rows_52 = []
+    for c in cps:
+        cells = {}
+        for col in columns_52:
+            entries = [memo.entry(r, c, col.encoder) for r in runs_in[col.data]]
+            cells[col.key] = _stat(entries, (e.entropy for e in entries))
+        rows_52.append(StatRow(checkpoint=c, cells=cells))
+
+    # Table 5.3: mean density (Eq. 5.2), every variant's data under every encoder kind.
+    rows_53 = []
+    for c in cps:
+        cross = []
+        for kind in ENCODER_KINDS:
+            for v in table_variants:
+                entries = [_cross_entry(memo, by, r, kind, c) for r in runs_in[v]]
+                cross.append(
+                    CrossCell(
+                        data=v,
+                        encoder=kind,
+                        label=f"{ABBREVIATIONS[v]} on {ABBREVIATIONS[kind]}",
+                        encoder_source=_summary_source(entries),
+                        encoder_runs=[e.encoder_run for e in entries],
+                        **dict(_stat(entries, (e.mean_density for e in entries))),
+                    )
+                )
+        rows_53.append(CrossRow(checkpoint=c, cells=cross))
+
+    # Table 5.6: reconstruction MSE (Eq. 5.3) of each novelty variant's own encoder on its own data.
+    columns_56 = [Column(key=v, label=LABELS[v]) for v in ("autoencoder", "pca") if v in by]
+    rows_56 = []
+    for c in cps:
+        cells = {}
+        for col in columns_56:
+            entries = [memo.entry(r, c, "own") for r in runs_in[col.key]]
+            cells[col.key] = _stat(entries, (e.reconstruction_mse for e in entries))
+        rows_56.append(StatRow(checkpoint=c, cells=cells))
+
+    # The shared encoder: every run on one PCA and fixed bins.
+    rows_shared = []
+    for c in cps:
+        shared_cells = {}
+        for v in variants:
+            entries = [memo.entry(r, c, "shared", shared=shared) for r in runs_in[v]]
+            shared_cells[v] = SharedCell(
+                entropy_shared_range=_stat(entries, (e.entropy_shared_range for e in entries)),
+                entropy=_stat(entries, (e.entropy for e in entries)),
+                mean_density=_stat(entries, (e.mean_density for e in entries)),
+                reconstruction_mse=_stat(entries, (e.reconstruction_mse for e in entries)),
+            )
+        rows_shared.append(SharedRow(checkpoint=c, value_ranges=shared[c][1].tolist(), cells=shared_cells))
+
+    rows_cov = [_coverage_row(by, memo, c) for c in cps]
+
+    # Fig. 5.5: the columns of Table 5.2 at the last checkpoint, on the encoders fitted for it.
+    last = max(cps)
+    latent = []
+    for col in columns_52:
+        seeds = by[col.data]
+        run = seeds[min(seeds)]
+        enc = memo.own(run, last) if col.encoder == "own" else memo.fitted(run, col.encoder, last)
+        latent.append(LatentColumn(col, run.run_id, run.seed, enc.encode(run.data(last)), run.config.kde_bandwidth))
+
+    report = Report(
+        metrics_version=METRICS_VERSION,
+        checkpoints=cps,
+        variants=variants,
+        seeds={v: sorted(by[v]) for v in variants},
+        run_ids={v: [r.run_id for r in runs_in[v]] for v in variants},
+        choices=dict(CHOICES),
+        table_5_2=Table52(columns=columns_52, rows=rows_52),
+        table_5_3=Table53(encoder_kinds=list(ENCODER_KINDS), data_variants=table_variants, rows=rows_53),
+        table_5_6=Table56(columns=columns_56, rows=rows_56),
+        shared_encoder=SharedEncoderTable(encoder_kind=SHARED_ENCODER_KIND, rows=rows_shared),
+        coverage=CoverageTable(
+            measures=list(COVERAGE_MEASURES),
+            exploration_measures=list(EXPLORATION_MEASURES),
+            spread_factor=SPREAD_FACTOR,
+            rows=rows_cov,
+        ),
+        runs=memo.entries(runs),
+    )
+    figures = FigureInputs(
+        checkpoints=cps,
+        first_runs=first_runs(runs),
+        latent=latent,
+        autoencoder_runs=[r for r in runs if r.variant == "autoencoder" and r.train_losses],
+    )
+    return ExperimentEvaluation(report, figures)
+
+
+def experiment_report(
+    runs: Sequence[RunData],
+    checkpoints: Iterable[int],
+    joint_lower: np.ndarray | None = None,
+    joint_upper: np.ndarray | None = None,
+) -> Report:
+    """The report of evaluate_experiment, without the figures' inputs."""
+    return evaluate_experiment(runs, checkpoints, joint_lower, joint_upper).report
