@@ -27,6 +27,14 @@ def test_workers_import_no_web_database_or_recording_code():
         assert not imports(path) & {"service", "storage", "fastapi", "duckdb", "rerun", "uvicorn"}, path
 
 
+def test_evaluation_is_pure_and_imports_only_the_engine_of_ours():
+    ours = {"engine", "evaluation", "service", "storage", "workers", "benchmarks"}
+    for path in modules("evaluation"):
+        names = imports(path)
+        assert names & ours <= {"engine", "evaluation"}, path
+        assert not names & {"fastapi", "uvicorn", "httpx", "duckdb", "rerun", "ray", "matplotlib"}, path
+
+
 def test_only_storage_imports_duckdb():
     for package in ("service", "workers", "benchmarks"):
         for path in modules(package):
