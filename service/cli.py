@@ -12,6 +12,8 @@ from typing import Any, TypeVar, get_args
 
 from pydantic import ValidationError
 
+from storage.states import Outcome, RunStatus
+
 T = TypeVar("T")
 USAGE_ERROR = 2
 DEFAULT_URL = "http://127.0.0.1:8000"  # argparse's own exit code for bad input
@@ -108,7 +110,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 result.train_losses,
             )
             bar.update(1)
-    catalog.finish_attempt(run_id, 1, "succeeded")
+    catalog.finish_attempt(run_id, 1, Outcome.SUCCEEDED)
     print(f"run {run_id}: {catalog.count_pairs(run_id)} pairs in {args.db}")
     catalog.close()
     return 0
@@ -207,7 +209,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
         f"   (run ids: {args.url}/runs?experiment_id={experiment['id']})\n"
         f"  docs:   {args.url}/docs"
     )
-    return 0 if experiment["status"] == "succeeded" else 1
+    return 0 if experiment["status"] == RunStatus.SUCCEEDED else 1
 
 
 def cmd_report(args: argparse.Namespace) -> int:

@@ -7,6 +7,8 @@ from typing import Any
 
 import httpx
 
+from storage.states import TERMINAL
+
 # Presets of `sanex submit --preset`: the thesis' protocol, and small ones that finish here.
 PRESETS: dict[str, dict[str, Any]] = {
     "thesis": {  # Chapter 5 and A.8: 3 variants x 5 seeds x 200 episodes x 200 decision steps
@@ -29,7 +31,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 POLL_SECONDS = 0.5
-ACTIVE = ("queued", "running")
 
 
 class ServiceError(Exception):
@@ -82,7 +83,7 @@ def follow(client: httpx.Client, experiment_id: str, show_progress: bool = True)
                 bar = bars[run["id"]]
                 bar.update(run["episodes_done"] - bar.n)
                 bar.set_postfix_str(run["status"])
-            if experiment["status"] not in ACTIVE:
+            if experiment["status"] in TERMINAL:
                 return experiment
             time.sleep(POLL_SECONDS)
             experiment = request(client, "GET", f"/experiments/{experiment_id}").json()

@@ -23,6 +23,7 @@ from evaluation.evaluation import (
 )
 from service import reports
 from storage.catalog import Catalog, RunRecord
+from storage.states import RunStatus
 
 CHECKPOINT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # the thesis reports after 50, 100, 150, 200 of 200 episodes
 
@@ -108,7 +109,7 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
         "encoder": encoder,
         "metrics_version": METRICS_VERSION,
         "episodes_available": run.episodes_done,
-        "partial": run.status != "succeeded",
+        "partial": run.status != RunStatus.SUCCEEDED,
         "checkpoints": [values[c] for c in cps],
     }
 
@@ -133,7 +134,7 @@ def report_cached(catalog: Catalog, experiment_id: str, checkpoints: list[int] |
         return json.loads(cached)
     report = experiment_report([load_run(catalog, r) for r in runs], cps)
     report["experiment_id"] = experiment_id
-    report["partial"] = any(r.status != "succeeded" for r in runs)
+    report["partial"] = any(r.status != RunStatus.SUCCEEDED for r in runs)
     catalog.put_report(experiment_id, key, METRICS_VERSION, data_key, json.dumps(report, allow_nan=False).encode())
     return report
 

@@ -18,7 +18,8 @@ import pyarrow as pa
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, ResumeState
-from storage.catalog import CANCELLED, SUCCEEDED, TERMINAL, Catalog, Claim, RunRecord, StaleAttempt
+from storage.catalog import Catalog, Claim, RunRecord, StaleAttempt
+from storage.states import TERMINAL, Outcome
 from workers.executors import Episode, Executor, Failed, Finished, JobHandle
 
 log = logging.getLogger("sanex.jobs")
@@ -30,7 +31,7 @@ def finish_outcome(catalog: Catalog, run_id: str, attempt: int) -> RunRecord:
     """A job ended by itself: succeeded if every episode is stored, else it was stopped (cancelled)."""
     run = catalog.get_run(run_id)
     done = run is not None and run.episodes_done == run.episodes_total
-    return catalog.finish_attempt(run_id, attempt, SUCCEEDED if done else CANCELLED)
+    return catalog.finish_attempt(run_id, attempt, Outcome.SUCCEEDED if done else Outcome.CANCELLED)
 
 
 class EpisodeListener(Protocol):
@@ -90,8 +91,11 @@ class JobManager:
                 log.exception("run %s: the job manager failed", claim.run.id)
 
     def resume_state(self, run_id: str) -> ResumeState | None:
-        done, pairs, checkpoint = self.catalog.resume_point(run_id)
-        return ResumeState(done, pairs, checkpoint) if done and checkpoint is not None else None
+        """The resume point with the stored pairs, as a job takes it; None: start afresh."""
+        done, checkpoint = self.catalog.resume_point(run_id)
+        if not done or checkpoint is None:
+            return None
+        return ResumeState(done, self.catalog.pairs_table(run_id), checkpoint)
 
     def _execute(self, claim: Claim) -> None:
         run, attempt = claim.run, claim.attempt
@@ -105,7 +109,7 @@ class JobManager:
             while True:
                 if self._stop.is_set():
                     handle.abort()
-                    self.finish(run.id, attempt, "interrupted", "the service shut down")
+                    self.finish(run.id, attempt, Outcome.INTERRUPTED, "the service shut down")
                     return
                 event = handle.next_event(POLL_SECONDS)
                 if event is None:
@@ -124,7 +128,7 @@ class JobManager:
                     self.finish(run.id, attempt)
                     return
                 elif isinstance(event, Failed):
-                    self.finish(run.id, attempt, "lost" if event.lost else "error", event.error)
+                    self.finish(run.id, attempt, Outcome.LOST if event.lost else Outcome.ERROR, event.error)
                     return
         except StaleAttempt as exc:
             log.warning("run %s attempt %d is stale (%s): dropping it", run.id, attempt, exc)
@@ -152,7 +156,7 @@ class JobManager:
             listener.episode_stored(run_id, pairs, control_steps)
         return stop
 
-    def finish(self, run_id: str, attempt: int, outcome: str | None = None, error: str | None = None) -> RunRecord:
+    def finish(self, run_id: str, attempt: int, outcome: Outcome | None = None, error: str | None = None) -> RunRecord:
         """End an attempt: ``outcome`` None means the job ended by itself (succeeded if every
         episode is stored, else cancelled); else ``lost``, ``error`` or ``interrupted``."""
         run = (

@@ -10,8 +10,7 @@ from pydantic.json_schema import SkipJsonSchema
 
 from engine.config import ExperimentConfig, Seed
 from engine.variants import Variant
-
-Status = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+from storage.states import RunStatus
 
 
 class ExperimentSettings(ExperimentConfig):
@@ -74,7 +73,7 @@ class Run(BaseModel):
     experiment_id: str | None
     variant: str
     seed: int
-    status: Status
+    status: RunStatus
     episodes_done: int
     episodes_total: int
     progress: float = Field(description="episodes_done / episodes_total")
@@ -109,7 +108,7 @@ class RunDetail(Run):
 class Experiment(BaseModel):
     id: str
     name: str | None
-    status: Status = Field(
+    status: RunStatus = Field(
         description="running while any run is queued or running; else failed, cancelled or succeeded"
     )
     created_at: dt.datetime

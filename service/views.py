@@ -5,7 +5,8 @@ from __future__ import annotations
 import datetime as dt
 
 from service.models import Attempt, Experiment, Run, RunDetail
-from storage.catalog import CANCELLED, FAILED, QUEUED, RUNNING, SUCCEEDED, Catalog, ExperimentRecord, RunRecord
+from storage.catalog import Catalog, ExperimentRecord, RunRecord
+from storage.states import RunStatus
 
 
 def run_view(run: RunRecord) -> Run:
@@ -50,16 +51,16 @@ def run_detail(catalog: Catalog, run: RunRecord) -> RunDetail:
     )
 
 
-def experiment_status(runs: list[RunRecord]) -> str:
+def experiment_status(runs: list[RunRecord]) -> RunStatus:
     statuses = {r.status for r in runs}
-    if statuses <= {QUEUED}:
-        return QUEUED
-    if statuses & {QUEUED, RUNNING}:
-        return RUNNING
-    for final in (FAILED, CANCELLED):
+    if statuses <= {RunStatus.QUEUED}:
+        return RunStatus.QUEUED
+    if statuses & {RunStatus.QUEUED, RunStatus.RUNNING}:
+        return RunStatus.RUNNING
+    for final in (RunStatus.FAILED, RunStatus.CANCELLED):
         if final in statuses:
             return final
-    return SUCCEEDED
+    return RunStatus.SUCCEEDED
 
 
 def experiment_view(catalog: Catalog, experiment: ExperimentRecord) -> Experiment:

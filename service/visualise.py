@@ -16,7 +16,8 @@ from evaluation.evaluation import RunData, default_joint_limits, fit_encoder, ow
 from evaluation.metrics import entropy_per_dimension, joint_grid_cells, workspace_voxels
 from service.evaluation import load_run
 from service.recording import LiveRecording, RunInfo, experiment_recording, run_recording
-from storage.catalog import TERMINAL, Catalog, RunRecord
+from storage.catalog import Catalog, RunRecord
+from storage.states import TERMINAL
 
 log = logging.getLogger("sanex.visualise")
 

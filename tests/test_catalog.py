@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pyarrow as pa
 import pytest
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
 from storage.catalog import Catalog, IllegalTransition, NewRun, StaleAttempt
+from storage.states import TERMINAL, TRANSITIONS, RunStatus, check_transition
 
 CONFIG = ExperimentConfig(episodes=2, steps_per_episode=3)
 
@@ -54,6 +57,67 @@ def store(catalog, run_id, attempt, episodes, i):
     )
 
 
+# The legal status changes, written out once more so that a change of the table is a change of this test.
+LEGAL = {
+    ("queued", "running"),
+    ("queued", "cancelled"),
+    ("running", "queued"),
+    ("running", "succeeded"),
+    ("running", "failed"),
+    ("running", "cancelled"),
+}
+
+
+@pytest.mark.parametrize(("old", "new"), list(itertools.product(RunStatus, RunStatus)))
+def test_the_transition_table_accepts_every_legal_change_and_refuses_the_others(old, new):
+    if (old, new) in LEGAL:
+        check_transition(old, new)
+    else:
+        with pytest.raises(IllegalTransition):
+            check_transition(old, new)
+
+
+def test_the_final_states_are_those_without_a_way_out():
+    assert TERMINAL == {s for s in RunStatus if not TRANSITIONS[s]} == {"succeeded", "failed", "cancelled"}
+    assert set(TRANSITIONS) == set(RunStatus)
+
+
+def test_the_catalog_makes_every_legal_change_and_no_other(catalog, episodes):
+    """Each legal change, made by the catalog method that owns it; a final run stays final."""
+    seen = set()
+
+    def change(run_id, act):
+        before = catalog.get_run(run_id).status
+        act()
+        seen.add((before, catalog.get_run(run_id).status))
+
+    def claim():
+        return catalog.claim_next("w", 60)
+
+    cancelled, succeeded, stopped, failed = new_experiment(catalog, n_runs=4, max_attempts=1)
+    change(cancelled, lambda: catalog.request_cancel(cancelled))  # queued -> cancelled
+    change(succeeded, claim)  # queued -> running
+    change(succeeded, lambda: catalog.finish_attempt(succeeded, 1, "interrupted"))  # running -> queued
+    claim()
+    for i in range(2):
+        store(catalog, succeeded, 2, episodes, i)
+    change(succeeded, lambda: catalog.finish_attempt(succeeded, 2, "succeeded"))  # running -> succeeded
+    claim()
+    change(stopped, lambda: catalog.finish_attempt(stopped, 1, "cancelled"))  # running -> cancelled
+    claim()
+    change(failed, lambda: catalog.finish_attempt(failed, 1, "error", "boom"))  # running -> failed
+    assert seen == LEGAL
+    for run_id in (cancelled, succeeded, stopped, failed):
+        final = catalog.get_run(run_id)
+        assert final.status in TERMINAL
+        assert catalog.request_cancel(run_id).status == final.status
+        with pytest.raises(StaleAttempt):
+            catalog.finish_attempt(run_id, final.attempts, "succeeded")
+    assert catalog.claim_next("w", 60) is None
+    with pytest.raises(IllegalTransition):
+        catalog.finish_attempt(succeeded, 2, "vanished")  # not an outcome
+
+
 def test_a_run_goes_queued_running_succeeded(catalog, episodes):
     (run_id,) = new_experiment(catalog)
     claim = catalog.claim_next("w", 60)
@@ -90,7 +154,7 @@ def test_an_episode_is_stored_whole_or_not_at_all(catalog, episodes):
     with pytest.raises(Exception):  # noqa: B017  (whichever error DuckDB raises for the missing column)
         catalog.store_episode(run_id, 1, 0, with_run_id(r.pairs, run_id), broken_control, r.checkpoint, r.timings, [])
     assert catalog.count_pairs(run_id) == 0 and catalog.get_run(run_id).episodes_done == 0
-    assert catalog.resume_point(run_id)[2] is None
+    assert catalog.resume_point(run_id) == (0, None) and catalog.checkpoints(run_id) == {}
     store(catalog, run_id, 1, episodes, 0)  # and the run goes on
     assert catalog.get_run(run_id).episodes_done == 1
 
@@ -102,8 +166,8 @@ def test_lost_attempts_are_retried_then_failed_with_the_reason(catalog, episodes
     assert catalog.finish_attempt(run_id, 1, "lost", "killed").status == "queued"
     claim = catalog.claim_next("w", 60)
     assert claim.attempt == 2 and claim.run.episodes_done == 1
-    done, pairs, checkpoint = catalog.resume_point(run_id)
-    assert done == 1 and pairs.num_rows == 3 and checkpoint == episodes[0].checkpoint
+    done, checkpoint = catalog.resume_point(run_id)
+    assert done == 1 and catalog.pairs_table(run_id).num_rows == 3 and checkpoint == episodes[0].checkpoint
     run = catalog.finish_attempt(run_id, 2, "error", "boom")
     assert run.status == "failed" and "2 failed attempts" in run.error and "boom" in run.error
     assert [a["outcome"] for a in catalog.attempts(run_id)] == ["lost", "error"]

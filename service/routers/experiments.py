@@ -15,6 +15,7 @@ from service.deps import CatalogDep, ExperimentDep, SettingsDep
 from service.models import INVALID, NOT_FOUND, CancelResult, Experiment, ExperimentCreate
 from service.views import experiment_view
 from storage.catalog import NewRun
+from storage.states import TERMINAL, RunStatus
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
 
@@ -94,7 +95,7 @@ def get_experiment(experiment: ExperimentDep, catalog: CatalogDep) -> Experiment
 def cancel_experiment(experiment: ExperimentDep, catalog: CatalogDep) -> CancelResult:
     result = CancelResult(cancelled=[], stopping=[])
     for run in catalog.list_runs(experiment.id):
-        if run.status in ("queued", "running"):
+        if run.status not in TERMINAL:
             after = catalog.request_cancel(run.id)
-            (result.cancelled if after and after.status == "cancelled" else result.stopping).append(run.id)
+            (result.cancelled if after and after.status == RunStatus.CANCELLED else result.stopping).append(run.id)
     return result

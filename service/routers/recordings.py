@@ -11,7 +11,7 @@ from pydantic import BaseModel, Field
 from service.deps import CatalogDep, ExperimentDep, RunDep
 from service.models import INVALID, NOT_FOUND
 from service.visualise import experiment_rrd, run_rrd
-from storage.catalog import TERMINAL
+from storage.states import TERMINAL
 
 router = APIRouter(tags=["recordings"])
 

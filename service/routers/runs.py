@@ -14,7 +14,7 @@ from service.deps import CatalogDep, RunDep
 from service.models import INVALID, NOT_FOUND, EpisodeInfo, Run, RunDetail
 from service.streams import csv_stream, json_stream, parquet_stream
 from service.views import run_detail, run_view
-from storage.catalog import TERMINAL
+from storage.states import TERMINAL
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 

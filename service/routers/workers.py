@@ -28,6 +28,7 @@ from service.models import (
 )
 from service.views import run_view
 from storage.catalog import RunRecord, StaleAttempt
+from storage.states import Outcome
 from workers.remote import arrow_from_b64
 
 router = APIRouter(prefix="/worker", tags=["workers"])
@@ -39,7 +40,7 @@ def claim(body: ClaimRequest, catalog: CatalogDep, settings: SettingsDep) -> Ass
     claimed = catalog.claim_next(worker=body.worker, lease_seconds=settings.lease_seconds)
     if claimed is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    done, _, checkpoint = catalog.resume_point(claimed.run.id)
+    done, checkpoint = catalog.resume_point(claimed.run.id)
     return Assignment(
         run_id=claimed.run.id,
         attempt=claimed.attempt,
@@ -109,8 +110,8 @@ def heartbeat(run: RunDep, body: HeartbeatRequest, catalog: CatalogDep, settings
 @router.post("/runs/{run_id}/finish", response_model=Run, responses={**NOT_FOUND, **STALE, **INVALID})
 def finish(run: RunDep, body: FinishRequest, jobs: JobsDep) -> Run:
     try:
-        if body.outcome == "error":
-            return run_view(jobs.finish(run.id, body.attempt, "error", body.error))
+        if body.outcome == Outcome.ERROR:
+            return run_view(jobs.finish(run.id, body.attempt, Outcome.ERROR, body.error))
         return run_view(jobs.finish(run.id, body.attempt))
     except StaleAttempt as exc:
         raise _stale(exc) from None

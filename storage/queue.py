@@ -1,0 +1,505 @@
+"""The durable queue: experiments, runs, their attempts and leases, and the one write of episodes.
+
+* **Which status changes are legal**: ``storage.states.TRANSITIONS``. A claim takes only a
+  queued run; every other change (ending an attempt, cancelling) is checked against the table.
+  Each claim opens a numbered attempt, and only the current attempt of a running run may store
+  episodes, renew its lease or end it (a fencing token), so a job never runs twice at the same
+  time and a stale worker cannot write.
+* **What is durable when.** ``store_episode`` commits an episode's pairs, its control-step
+  trajectory, its episode row, the strategy checkpoint and the run's progress in one
+  transaction: an episode is stored whole or not at all, and a committed episode survives a
+  crash of any process (DuckDB's write-ahead log). A run resumes after its last committed
+  episode, from the checkpoint stored with it.
+* **Leases.** A claim holds the run for ``lease_seconds``; every stored episode and every
+  renewal extends it. A holder that stops renewing loses its attempt (``expire_leases``), and so
+  do the attempts left running by a process that is gone (``requeue_orphans``).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import uuid
+from collections.abc import Sized
+from dataclasses import dataclass
+from typing import Any
+
+import duckdb
+import pyarrow as pa
+
+from storage.database import Database, first, now
+from storage.states import TERMINAL, IllegalTransition, Outcome, RunStatus, check_transition
+
+RUN_COLUMNS = (
+    "id, experiment_id, variant, seed, config, config_hash, status, episodes_done, episodes_total, attempts, "
+    "max_attempts, error, partial, cancel_requested, code_version, package_versions, worker, lease_expires_at, "
+    "created_at, started_at, finished_at, updated_at"
+)
+EXPERIMENT_COLUMNS = "id, name, spec_hash, spec, created_at"
+FAILURES = (Outcome.LOST, Outcome.ERROR)  # the outcomes that use up one of a run's attempts
+
+
+class StaleAttempt(Exception):
+    """The caller is not (or no longer) the current attempt of a running run."""
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    id: str
+    experiment_id: str | None
+    variant: str
+    seed: int
+    config: dict[str, Any]
+    config_hash: str
+    status: RunStatus
+    episodes_done: int
+    episodes_total: int
+    attempts: int
+    max_attempts: int
+    error: str | None
+    partial: bool
+    cancel_requested: bool
+    code_version: str
+    package_versions: dict[str, str]
+    worker: str | None
+    lease_expires_at: dt.datetime | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    updated_at: dt.datetime
+
+
+@dataclass(frozen=True)
+class ExperimentRecord:
+    id: str
+    name: str | None
+    spec_hash: str
+    spec: dict[str, Any]
+    created_at: dt.datetime
+
+
+@dataclass(frozen=True)
+class NewRun:
+    variant: str
+    seed: int
+    config: dict[str, Any]
+    config_hash: str
+    episodes_total: int
+
+
+@dataclass(frozen=True)
+class Claim:
+    run: RunRecord
+    attempt: int
+
+
+def new_id(prefix: str) -> str:
+    return f"{prefix}_{uuid.uuid4().hex[:12]}"
+
+
+def _run(row: tuple) -> RunRecord:
+    values = list(row)
+    values[4] = json.loads(values[4])
+    values[6] = RunStatus(values[6])
+    values[15] = json.loads(values[15])
+    return RunRecord(*values)
+
+
+def _experiment(row: tuple) -> ExperimentRecord:
+    return ExperimentRecord(row[0], row[1], row[2], json.loads(row[3]), row[4])
+
+
+def _marks(values: Sized) -> str:
+    """One ``?`` placeholder per value."""
+    return ", ".join("?" * len(values))
+
+
+def _insert(cur: duckdb.DuckDBPyConnection, table: str, row: dict[str, Any]) -> None:
+    """One row, by column name (the columns left out take their default: NULL, or the queue order)."""
+    cur.execute(f"INSERT INTO {table} ({', '.join(row)}) VALUES ({_marks(row)})", list(row.values()))
+
+
+class RunQueue(Database):
+    # -- experiments and runs --------------------------------------------------------------
+    def create_experiment(
+        self,
+        name: str | None,
+        spec: dict[str, Any],
+        spec_hash: str,
+        runs: list[NewRun],
+        *,
+        code_version: str,
+        package_versions: dict[str, str],
+        max_attempts: int,
+        force: bool = False,
+    ) -> tuple[ExperimentRecord, bool]:
+        """Create an experiment and its queued runs; returns (experiment, created). Unless
+        ``force``, an experiment of the same spec hash is returned instead of a new one."""
+        with self._transaction() as cur:
+            if not force:
+                row = first(
+                    cur.execute(
+                        f"SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE spec_hash = ? ORDER BY created_at LIMIT 1",
+                        [spec_hash],
+                    ).fetchall()
+                )
+                if row:
+                    return _experiment(row), False
+            created = now()
+            experiment = ExperimentRecord(new_id("exp"), name, spec_hash, spec, created)
+            _insert(
+                cur,
+                "experiments",
+                {
+                    "id": experiment.id,
+                    "name": name,
+                    "spec_hash": spec_hash,
+                    "spec": json.dumps(spec),
+                    "created_at": created,
+                },
+            )
+            versions = json.dumps(package_versions)
+            for run in runs:
+                _insert(
+                    cur,
+                    "runs",
+                    {
+                        "id": new_id("run"),
+                        "experiment_id": experiment.id,
+                        "variant": run.variant,
+                        "seed": run.seed,
+                        "config": json.dumps(run.config),
+                        "config_hash": run.config_hash,
+                        "status": RunStatus.QUEUED,
+                        "episodes_done": 0,
+                        "episodes_total": run.episodes_total,
+                        "attempts": 0,
+                        "max_attempts": max_attempts,
+                        "partial": False,
+                        "cancel_requested": False,
+                        "code_version": code_version,
+                        "package_versions": versions,
+                        "created_at": created,
+                        "updated_at": created,
+                    },
+                )
+            return experiment, True
+
+    def get_experiment(self, experiment_id: str) -> ExperimentRecord | None:
+        row = first(
+            self._cursor()
+            .execute(f"SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id = ?", [experiment_id])
+            .fetchall()
+        )
+        return _experiment(row) if row else None
+
+    def list_experiments(self, limit: int = 100, offset: int = 0) -> list[ExperimentRecord]:
+        rows = (
+            self._cursor()
+            .execute(
+                f"SELECT {EXPERIMENT_COLUMNS} FROM experiments ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                [limit, offset],
+            )
+            .fetchall()
+        )
+        return [_experiment(r) for r in rows]
+
+    def get_run(self, run_id: str) -> RunRecord | None:
+        row = first(self._cursor().execute(f"SELECT {RUN_COLUMNS} FROM runs WHERE id = ?", [run_id]).fetchall())
+        return _run(row) if row else None
+
+    def list_runs(self, experiment_id: str | None = None) -> list[RunRecord]:
+        if experiment_id is None:
+            rows = self._cursor().execute(f"SELECT {RUN_COLUMNS} FROM runs ORDER BY queue_order").fetchall()
+        else:
+            rows = (
+                self._cursor()
+                .execute(
+                    f"SELECT {RUN_COLUMNS} FROM runs WHERE experiment_id = ? ORDER BY queue_order", [experiment_id]
+                )
+                .fetchall()
+            )
+        return [_run(r) for r in rows]
+
+    def create_run(
+        self,
+        run_id: str,
+        variant: str,
+        seed: int,
+        config: dict[str, Any],
+        config_hash: str,
+        episodes_total: int,
+        *,
+        code_version: str,
+        package_versions: dict[str, str],
+    ) -> RunRecord:
+        """A run outside any experiment (``sanex run``), created directly as running under attempt 1."""
+        with self._transaction() as cur:
+            created = now()
+            _insert(
+                cur,
+                "runs",
+                {
+                    "id": run_id,
+                    "variant": variant,
+                    "seed": seed,
+                    "config": json.dumps(config),
+                    "config_hash": config_hash,
+                    "status": RunStatus.RUNNING,
+                    "episodes_done": 0,
+                    "episodes_total": episodes_total,
+                    "attempts": 1,
+                    "max_attempts": 1,
+                    "partial": False,
+                    "cancel_requested": False,
+                    "code_version": code_version,
+                    "package_versions": json.dumps(package_versions),
+                    "worker": "cli",
+                    "created_at": created,
+                    "started_at": created,
+                    "updated_at": created,
+                },
+            )
+            _insert(
+                cur,
+                "attempts",
+                {"run_id": run_id, "attempt": 1, "worker": "cli", "first_episode": 0, "started_at": created},
+            )
+        run = self.get_run(run_id)
+        assert run is not None
+        return run
+
+    def attempts(self, run_id: str) -> list[dict[str, Any]]:
+        cur = self._cursor().execute(
+            "SELECT attempt, worker, first_episode, started_at, finished_at, outcome, error FROM attempts "
+            "WHERE run_id = ? ORDER BY attempt",
+            [run_id],
+        )
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, row, strict=False)) for row in cur.fetchall()]
+
+    # -- claims, leases, episodes and attempts ----------------------------------------------------
+    def claim_next(self, worker: str, lease_seconds: float) -> Claim | None:
+        """The oldest queued run becomes running under a new attempt held by ``worker``."""
+        with self._transaction() as cur:
+            row = first(
+                cur.execute(
+                    "SELECT id, episodes_done FROM runs WHERE status = ? ORDER BY queue_order LIMIT 1",
+                    [RunStatus.QUEUED],
+                ).fetchall()
+            )
+            if row is None:
+                return None
+            run_id, first_episode = row
+            started = now()
+            cur.execute(
+                "UPDATE runs SET status = ?, attempts = attempts + 1, worker = ?, lease_expires_at = ?, "
+                "started_at = coalesce(started_at, ?), updated_at = ? WHERE id = ?",
+                [RunStatus.RUNNING, worker, started + dt.timedelta(seconds=lease_seconds), started, started, run_id],
+            )
+            attempt = first(cur.execute("SELECT attempts FROM runs WHERE id = ?", [run_id]).fetchall())[0]
+            _insert(
+                cur,
+                "attempts",
+                {
+                    "run_id": run_id,
+                    "attempt": attempt,
+                    "worker": worker,
+                    "first_episode": first_episode,
+                    "started_at": started,
+                },
+            )
+        run = self.get_run(run_id)
+        assert run is not None
+        return Claim(run, attempt)
+
+    def _current(self, cur: duckdb.DuckDBPyConnection, run_id: str, attempt: int) -> tuple:
+        row = first(
+            cur.execute(
+                "SELECT status, attempts, episodes_done, episodes_total, cancel_requested, max_attempts "
+                "FROM runs WHERE id = ?",
+                [run_id],
+            ).fetchall()
+        )
+        if row is None or row[0] != RunStatus.RUNNING or row[1] != attempt:
+            raise StaleAttempt(f"run {run_id} attempt {attempt} is not the running attempt")
+        return row
+
+    def resume_point(self, run_id: str) -> tuple[int, bytes | None]:
+        """(episodes stored, the checkpoint written with the last one: None before the first)."""
+        cur = self._cursor()
+        done = first(cur.execute("SELECT episodes_done FROM runs WHERE id = ?", [run_id]).fetchall())[0]
+        row = first(
+            cur.execute(
+                "SELECT episode, state FROM checkpoints WHERE run_id = ? ORDER BY episode DESC LIMIT 1", [run_id]
+            ).fetchall()
+        )
+        if done and (row is None or row[0] != done - 1):
+            raise RuntimeError(f"run {run_id}: checkpoint does not match {done} stored episodes")
+        return done, (row[1] if row else None)
+
+    def renew_lease(self, run_id: str, attempt: int, lease_seconds: float) -> bool:
+        """Extend the lease; returns whether a cancel was requested."""
+        with self._transaction() as cur:
+            row = self._current(cur, run_id, attempt)
+            cur.execute(
+                "UPDATE runs SET lease_expires_at = ? WHERE id = ?",
+                [now() + dt.timedelta(seconds=lease_seconds), run_id],
+            )
+            return bool(row[4])
+
+    def set_worker(self, run_id: str, attempt: int, worker: str) -> None:
+        with self._transaction() as cur:
+            self._current(cur, run_id, attempt)
+            cur.execute("UPDATE runs SET worker = ? WHERE id = ?", [worker, run_id])
+            cur.execute("UPDATE attempts SET worker = ? WHERE run_id = ? AND attempt = ?", [worker, run_id, attempt])
+
+    def store_episode(
+        self,
+        run_id: str,
+        attempt: int,
+        episode: int,
+        pairs: pa.Table,
+        control_steps: pa.Table,
+        checkpoint: bytes,
+        timings: dict[str, float],
+        train_losses: list[float],
+        lease_seconds: float = 600.0,
+    ) -> bool:
+        """Commit one whole episode; returns whether the run should stop (cancel requested)."""
+        with self._transaction() as cur:
+            _, _, done, total, cancel, _ = self._current(cur, run_id, attempt)
+            if episode != done or episode >= total:
+                raise StaleAttempt(f"run {run_id} expects episode {done}, got {episode}")
+            cur.register("_pairs", pairs)
+            cur.register("_control", control_steps)
+            try:
+                cur.execute("INSERT INTO pairs SELECT * FROM _pairs")
+                cur.execute("INSERT INTO control_steps SELECT * FROM _control")
+            finally:
+                cur.unregister("_pairs")
+                cur.unregister("_control")
+            stored = now()
+            _insert(
+                cur,
+                "episodes",
+                {
+                    "run_id": run_id,
+                    "episode": episode,
+                    "attempt": attempt,
+                    "stored_at": stored,
+                    "seconds": timings.get("total", 0.0),
+                    "physics_s": timings.get("physics", 0.0),
+                    "decide_s": timings.get("decide", 0.0),
+                    "fit_s": timings.get("fit", 0.0),
+                    "train_losses": list(train_losses),
+                    "peak_rss_mb": timings.get("peak_rss_mb"),
+                },
+            )
+            _insert(cur, "checkpoints", {"run_id": run_id, "episode": episode, "state": checkpoint})
+            cur.execute(
+                "UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = ?, updated_at = ? WHERE id = ?",
+                [stored + dt.timedelta(seconds=lease_seconds), stored, run_id],
+            )
+            return bool(cancel)
+
+    def finish_attempt(self, run_id: str, attempt: int, outcome: Outcome, error: str | None = None) -> RunRecord:
+        """End the current attempt (see ``Outcome``): ``succeeded`` (every episode stored) and
+        ``cancelled`` are final; ``lost`` and ``error`` queue the run again until ``max_attempts``
+        such failures, then fail it with the reason; ``interrupted`` queues it again without
+        counting as a failure. A run asked to stop is cancelled rather than queued again.
+        """
+        try:
+            outcome = Outcome(outcome)
+        except ValueError:
+            raise IllegalTransition(f"unknown outcome {outcome!r}") from None
+        with self._transaction() as cur:
+            _, _, done, total, cancel, max_attempts = self._current(cur, run_id, attempt)
+            cur.execute(
+                "UPDATE attempts SET finished_at = ?, outcome = ?, error = ? WHERE run_id = ? AND attempt = ?",
+                [now(), outcome, error, run_id, attempt],
+            )
+            if outcome == Outcome.SUCCEEDED and done != total:
+                raise IllegalTransition(f"run {run_id} has {done} of {total} episodes")
+            if outcome == Outcome.SUCCEEDED:
+                status = RunStatus.SUCCEEDED
+            elif outcome == Outcome.CANCELLED:
+                status = RunStatus.CANCELLED
+            elif outcome == Outcome.INTERRUPTED:
+                status = RunStatus.QUEUED
+            else:
+                failures = first(
+                    cur.execute(
+                        f"SELECT count(*) FROM attempts WHERE run_id = ? AND outcome IN ({_marks(FAILURES)})",
+                        [run_id, *FAILURES],
+                    ).fetchall()
+                )[0]
+                status = RunStatus.QUEUED if failures < max_attempts else RunStatus.FAILED
+                if status == RunStatus.FAILED:
+                    error = f"gave up after {failures} failed attempts; last: {error}"
+            if status == RunStatus.QUEUED and cancel:
+                status = RunStatus.CANCELLED  # asked to stop: not worth another attempt
+            partial = status == RunStatus.CANCELLED and done < total
+            self._transition(cur, run_id, RunStatus.RUNNING, status, error=error, partial=partial)
+        run = self.get_run(run_id)
+        assert run is not None
+        return run
+
+    def _transition(
+        self,
+        cur: duckdb.DuckDBPyConnection,
+        run_id: str,
+        old: RunStatus,
+        new: RunStatus,
+        *,
+        error: str | None = None,
+        partial: bool = False,
+    ) -> None:
+        check_transition(old, new)
+        changed = now()
+        cur.execute(
+            "UPDATE runs SET status = ?, error = coalesce(?, error), partial = ?, updated_at = ?, "
+            "finished_at = CASE WHEN ? THEN ? ELSE finished_at END, "
+            "lease_expires_at = CASE WHEN ? THEN lease_expires_at ELSE NULL END "
+            "WHERE id = ? AND status = ?",
+            [new, error, partial, changed, new in TERMINAL, changed, new == RunStatus.RUNNING, run_id, old],
+        )
+
+    def request_cancel(self, run_id: str) -> RunRecord | None:
+        """A queued run is cancelled at once; a running one stops after its current episode."""
+        with self._transaction() as cur:
+            row = first(cur.execute("SELECT status, episodes_done FROM runs WHERE id = ?", [run_id]).fetchall())
+            if row is None:
+                return None
+            status, done = row
+            if status == RunStatus.QUEUED:
+                self._transition(cur, run_id, RunStatus.QUEUED, RunStatus.CANCELLED, partial=done > 0)
+            elif status == RunStatus.RUNNING:
+                cur.execute("UPDATE runs SET cancel_requested = TRUE, updated_at = ? WHERE id = ?", [now(), run_id])
+        return self.get_run(run_id)
+
+    def requeue_orphans(self, reason: str) -> list[str]:
+        """Runs left running by a process that is gone (at start-up): their attempt is lost."""
+        rows = self._cursor().execute("SELECT id, attempts FROM runs WHERE status = ?", [RunStatus.RUNNING]).fetchall()
+        for run_id, attempt in rows:
+            self.finish_attempt(run_id, attempt, Outcome.LOST, reason)
+        return [r[0] for r in rows]
+
+    def expire_leases(self) -> list[str]:
+        """Running runs whose holder stopped renewing its lease: the attempt is lost."""
+        rows = (
+            self._cursor()
+            .execute(
+                "SELECT id, attempts, worker FROM runs WHERE status = ? AND lease_expires_at < ?",
+                [RunStatus.RUNNING, now()],
+            )
+            .fetchall()
+        )
+        expired = []
+        for run_id, attempt, worker in rows:
+            try:
+                self.finish_attempt(run_id, attempt, Outcome.LOST, f"lease of worker {worker} expired")
+                expired.append(run_id)
+            except StaleAttempt:
+                continue
+        return expired

@@ -1,0 +1,59 @@
+"""The states of a run and of its attempts, and which status changes are legal.
+
+A run is created ``queued`` (one of an experiment's runs) or directly ``running`` under its
+first attempt (``sanex run``'s own run, which no queue hands out). From there only the changes
+in ``TRANSITIONS`` happen, each made by one method of the queue (storage/queue.py):
+
+* queued -> running: ``claim_next`` opens a new attempt;
+* queued -> cancelled: ``request_cancel`` of a run nobody runs yet;
+* running -> succeeded: ``finish_attempt`` after every episode is stored;
+* running -> cancelled: ``finish_attempt`` of a run asked to stop (``request_cancel``) whose
+  attempt ended, in any way, before its last episode was stored;
+* running -> queued: ``finish_attempt`` of an attempt that was lost, raised or was interrupted:
+  the run is retried and resumes after its last stored episode;
+* running -> failed: the same, once ``max_attempts`` attempts were lost or raised.
+
+succeeded, failed and cancelled are final (``TERMINAL``). The strings are what SQL stores and
+what the API shows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from enum import StrEnum
+
+
+class RunStatus(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class Outcome(StrEnum):
+    """How one attempt of a running run ended."""
+
+    SUCCEEDED = "succeeded"  # every episode stored: the run succeeded
+    CANCELLED = "cancelled"  # the job stopped on a cancel request: the run is cancelled
+    LOST = "lost"  # the worker died or went silent: a failure, retried
+    ERROR = "error"  # the job raised: a failure, retried
+    INTERRUPTED = "interrupted"  # a graceful shutdown: retried without counting as a failure
+
+
+TERMINAL = frozenset({RunStatus.SUCCEEDED, RunStatus.FAILED, RunStatus.CANCELLED})
+TRANSITIONS: Mapping[RunStatus, frozenset[RunStatus]] = {
+    RunStatus.QUEUED: frozenset({RunStatus.RUNNING, RunStatus.CANCELLED}),
+    RunStatus.RUNNING: frozenset({RunStatus.QUEUED, RunStatus.SUCCEEDED, RunStatus.FAILED, RunStatus.CANCELLED}),
+    **{status: frozenset() for status in TERMINAL},
+}
+
+
+class IllegalTransition(Exception):
+    """A status change outside ``TRANSITIONS``, or an attempt ended in a way its run does not allow."""
+
+
+def check_transition(old: RunStatus, new: RunStatus) -> None:
+    """Raise ``IllegalTransition`` unless a run may go from ``old`` to ``new``."""
+    if new not in TRANSITIONS[RunStatus(old)]:
+        raise IllegalTransition(f"{old} -> {new}")
