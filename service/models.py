@@ -11,6 +11,7 @@ from pydantic.json_schema import SkipJsonSchema
 from engine.config import ExperimentConfig, Seed
 from engine.variants import Variant
 from storage.states import RunStatus
+from workers.protocol import Error
 
 
 class ExperimentSettings(ExperimentConfig):
@@ -141,10 +142,6 @@ class Health(BaseModel):
     duckdb_memory_limit: str = Field(description="the catalog's DuckDB buffer-pool cap (SANEX_DUCKDB_MEMORY_LIMIT)")
 
 
-class Error(BaseModel):
-    detail: str
-
-
 class ValidationErrorItem(BaseModel):
     loc: list[str | int]
     msg: str
@@ -161,52 +158,3 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {
 INVALID: dict[int | str, dict[str, Any]] = {
     422: {"model": ValidationErrorBody, "description": "Invalid input; `loc` names the field"}
 }
-
-
-# -- the standalone worker protocol ----------------------------------------------------------------
-# Its numbers are JSON numbers, never booleans: pydantic's lax mode would take true for 1.
-AttemptNumber = Annotated[int, Field(ge=1, le=2**31 - 1, strict=True)]
-EpisodeNumber = Annotated[int, Field(ge=0, le=2**31 - 1, strict=True)]
-Number = Annotated[float, Field(strict=True)]
-
-
-class ClaimRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    worker: Annotated[str, Field(min_length=1, max_length=200)]
-
-
-class Assignment(BaseModel):
-    run_id: str
-    attempt: int
-    variant: str
-    config: dict[str, Any]
-    next_episode: int = Field(description="resume here; fetch the stored pairs of episodes before it")
-    checkpoint: str | None = Field(description="base64 of the checkpoint stored with the last episode")
-    lease_seconds: float
-
-
-class EpisodeUpload(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    attempt: AttemptNumber
-    episode: EpisodeNumber
-    pairs: str = Field(description="base64 of an Arrow IPC stream of the episode's pairs")
-    control_steps: str = Field(description="base64 of an Arrow IPC stream of its control steps")
-    checkpoint: str = Field(description="base64 of the strategy checkpoint after the episode")
-    timings: dict[str, Number] = Field(default_factory=dict)
-    train_losses: list[Number] = Field(default_factory=list)
-
-
-class HeartbeatRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    attempt: AttemptNumber
-
-
-class FinishRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    attempt: AttemptNumber
-    outcome: Literal["succeeded", "cancelled", "error"]
-    error: Annotated[str | None, Field(max_length=20_000)] = None
-
-
-class GoOn(BaseModel):
-    go_on: bool = Field(description="false: a cancel was requested; stop after this episode")

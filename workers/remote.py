@@ -2,13 +2,12 @@
 
 It never opens the DuckDB file. Per episode it posts the pairs and control steps (Arrow IPC,
 base64 in JSON) and the checkpoint; the service stores them and answers whether to go on. A
-heartbeat thread renews the lease while an episode is computed.
+heartbeat thread renews the lease while an episode is computed. The messages are the models of
+workers/protocol.py.
 """
 
 from __future__ import annotations
 
-import base64
-import io
 import logging
 import os
 import socket
@@ -16,25 +15,26 @@ import threading
 import traceback
 
 import httpx
-import pyarrow as pa
-import pyarrow.parquet as pq
+from pydantic import BaseModel
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, ResumeState, run_job
+from workers.protocol import (
+    ERROR_CHARS,
+    Assignment,
+    ClaimRequest,
+    EpisodeUpload,
+    FinishRequest,
+    GoOn,
+    HeartbeatRequest,
+    arrow_from_parquet,
+    arrow_to_b64,
+    bytes_from_b64,
+    bytes_to_b64,
+)
 
 log = logging.getLogger("sanex.worker")
 IDLE_SECONDS = 1.0
-
-
-def arrow_to_b64(table: pa.Table) -> str:
-    sink = pa.BufferOutputStream()
-    with pa.ipc.new_stream(sink, table.schema) as writer:
-        writer.write_table(table)
-    return base64.b64encode(sink.getvalue().to_pybytes()).decode()
-
-
-def arrow_from_b64(text: str) -> pa.Table:
-    return pa.ipc.open_stream(base64.b64decode(text, validate=True)).read_all()
 
 
 def worker_name() -> str:
@@ -55,7 +55,7 @@ class RemoteWorker:
         jobs = 0
         while not self._stop.is_set() and (max_jobs is None or jobs < max_jobs):
             try:
-                response = self.client.post("/worker/claim", json={"worker": self.name})
+                response = self._post("/worker/claim", ClaimRequest(worker=self.name))
             except httpx.HTTPError as exc:
                 log.warning("the service is unreachable (%s); retrying", exc)
                 self._stop.wait(IDLE_SECONDS)
@@ -64,61 +64,63 @@ class RemoteWorker:
                 self._stop.wait(IDLE_SECONDS)
                 continue
             response.raise_for_status()
-            self.run_assignment(response.json())
+            self.run_assignment(Assignment.model_validate(response.json()))
             jobs += 1
         return jobs
 
-    def _resume(self, job: dict) -> ResumeState | None:
-        if not job["next_episode"] or not job["checkpoint"]:
+    def _post(self, path: str, body: BaseModel) -> httpx.Response:
+        # An optional field left unset (a finish's error) stays off the wire: the service's default.
+        return self.client.post(path, json=body.model_dump(mode="json", exclude_none=True))
+
+    def _resume(self, job: Assignment) -> ResumeState | None:
+        if not job.next_episode or not job.checkpoint:
             return None
         response = self.client.get(
-            f"/runs/{job['run_id']}/pairs", params={"format": "parquet", "episode_to": job["next_episode"] - 1}
+            f"/runs/{job.run_id}/pairs", params={"format": "parquet", "episode_to": job.next_episode - 1}
         )
         response.raise_for_status()
-        return ResumeState(
-            job["next_episode"], pq.read_table(io.BytesIO(response.content)), base64.b64decode(job["checkpoint"])
-        )
+        return ResumeState(job.next_episode, arrow_from_parquet(response.content), bytes_from_b64(job.checkpoint))
 
-    def run_assignment(self, job: dict) -> None:
-        run_id, attempt = job["run_id"], job["attempt"]
-        spec = JobSpec(run_id, job["variant"], ExperimentConfig(**job["config"]))
+    def run_assignment(self, job: Assignment) -> None:
+        run_id, attempt = job.run_id, job.attempt
+        spec = JobSpec(run_id, job.variant, ExperimentConfig(**job.config))
         beating = threading.Event()
         heart = threading.Thread(
-            target=self._heartbeat, args=(run_id, attempt, job["lease_seconds"] / 4, beating), daemon=True
+            target=self._heartbeat, args=(run_id, attempt, job.lease_seconds / 4, beating), daemon=True
         )
         heart.start()
         try:
             stopped = False
             for result in run_job(spec, self._resume(job), should_stop=self._stop.is_set):
-                response = self.client.post(
+                response = self._post(
                     f"/worker/runs/{run_id}/episodes",
-                    json={
-                        "attempt": attempt,
-                        "episode": result.episode,
-                        "pairs": arrow_to_b64(result.pairs),
-                        "control_steps": arrow_to_b64(result.control_steps),
-                        "checkpoint": base64.b64encode(result.checkpoint).decode(),
-                        "timings": result.timings,
-                        "train_losses": result.train_losses,
-                    },
+                    EpisodeUpload(
+                        attempt=attempt,
+                        episode=result.episode,
+                        pairs=arrow_to_b64(result.pairs),
+                        control_steps=arrow_to_b64(result.control_steps),
+                        checkpoint=bytes_to_b64(result.checkpoint),
+                        timings=result.timings,
+                        train_losses=result.train_losses,
+                    ),
                 )
                 if response.status_code == 409:
                     log.warning("run %s: no longer ours (%s)", run_id, response.text)
                     return
                 response.raise_for_status()
-                if not response.json()["go_on"]:
+                if not GoOn.model_validate(response.json()).go_on:
                     stopped = True
                     break
             if self._stop.is_set() and not stopped:
                 return  # shutting down mid-run: the lease expires and the run is queued again
-            self.client.post(
+            self._post(
                 f"/worker/runs/{run_id}/finish",
-                json={"attempt": attempt, "outcome": "cancelled" if stopped else "succeeded"},
+                FinishRequest(attempt=attempt, outcome="cancelled" if stopped else "succeeded"),
             )
         except Exception:
-            self.client.post(
+            self._post(
                 f"/worker/runs/{run_id}/finish",
-                json={"attempt": attempt, "outcome": "error", "error": traceback.format_exc(limit=20)},
+                FinishRequest(attempt=attempt, outcome="error", error=traceback.format_exc(limit=20)[-ERROR_CHARS:]),
             )
         finally:
             beating.set()
@@ -127,6 +129,6 @@ class RemoteWorker:
     def _heartbeat(self, run_id: str, attempt: int, every: float, done: threading.Event) -> None:
         while not done.wait(every):
             try:
-                self.client.post(f"/worker/runs/{run_id}/heartbeat", json={"attempt": attempt})
+                self._post(f"/worker/runs/{run_id}/heartbeat", HeartbeatRequest(attempt=attempt))
             except httpx.HTTPError:
                 continue

@@ -2,21 +2,22 @@
 
 They never open the DuckDB file: they claim a run here, fetch its stored pairs to resume, and
 post each finished episode back; this process stores it, as it does for embedded workers. A
-worker that stops renewing its lease loses its attempt, and the run is queued again.
+worker that stops renewing its lease loses its attempt, and the run is queued again. The
+messages are the models of workers/protocol.py.
 """
 
 from __future__ import annotations
-
-import base64
 
 import pyarrow as pa
 from fastapi import APIRouter, HTTPException, Response, status
 
 from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA
 from service.deps import CatalogDep, JobsDep, RunDep, SettingsDep
-from service.models import (
-    INVALID,
-    NOT_FOUND,
+from service.models import INVALID, NOT_FOUND, Run
+from service.views import run_view
+from storage.catalog import RunRecord, StaleAttempt
+from storage.states import Outcome
+from workers.protocol import (
     Assignment,
     ClaimRequest,
     EpisodeUpload,
@@ -24,12 +25,10 @@ from service.models import (
     FinishRequest,
     GoOn,
     HeartbeatRequest,
-    Run,
+    arrow_from_b64,
+    bytes_from_b64,
+    bytes_to_b64,
 )
-from service.views import run_view
-from storage.catalog import RunRecord, StaleAttempt
-from storage.states import Outcome
-from workers.remote import arrow_from_b64
 
 router = APIRouter(prefix="/worker", tags=["workers"])
 STALE = {409: {"model": Error, "description": "Not (or no longer) the running attempt of this run"}}
@@ -48,7 +47,7 @@ def claim(body: ClaimRequest, catalog: CatalogDep, settings: SettingsDep) -> Ass
         config=claimed.run.config,
         next_episode=done,
         lease_seconds=settings.lease_seconds,
-        checkpoint=base64.b64encode(checkpoint).decode() if checkpoint and done else None,
+        checkpoint=bytes_to_b64(checkpoint) if checkpoint and done else None,
     )
 
 
@@ -73,7 +72,7 @@ def _episode_tables(run: RunRecord, body: EpisodeUpload) -> tuple[pa.Table, pa.T
             raise _invalid(field, "rows of another run or episode")
         tables.append(table)
     try:
-        checkpoint = base64.b64decode(body.checkpoint, validate=True)
+        checkpoint = bytes_from_b64(body.checkpoint)
     except ValueError as exc:
         raise _invalid("checkpoint", f"not base64: {exc}") from None
     return tables[0], tables[1], checkpoint

@@ -1,0 +1,106 @@
+"""The standalone worker's protocol: the wire models of ``/worker/...`` and their codec.
+
+Both ends import this one module: the service's worker routes (service/routers/workers.py)
+validate requests and answer with these models; ``sanex worker`` (workers/remote.py) sends them
+(``model_dump(mode="json")``) and reads the answers. The exchange of one job:
+
+1. ``POST /worker/claim`` (``ClaimRequest``): 200 ``Assignment``, or 204 when nothing is queued.
+   A resuming worker fetches the pairs stored before ``next_episode`` as Parquet from
+   ``GET /runs/{id}/pairs`` and restores the strategy from the assignment's checkpoint.
+2. Per episode ``POST /worker/runs/{id}/episodes`` (``EpisodeUpload``), and meanwhile
+   ``POST /worker/runs/{id}/heartbeat`` (``HeartbeatRequest``) to renew the lease while it
+   computes: both answer ``GoOn``.
+3. ``POST /worker/runs/{id}/finish`` (``FinishRequest``).
+
+An attempt that is not (or no longer) the running one is answered 409 with an ``Error``.
+Tables travel inside the JSON as base64 Arrow IPC streams, the checkpoint as base64 bytes.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from typing import Annotated, Any, Literal
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from pydantic import BaseModel, ConfigDict, Field
+
+# Its numbers are JSON numbers, never booleans: pydantic's lax mode would take true for 1.
+AttemptNumber = Annotated[int, Field(ge=1, le=2**31 - 1, strict=True)]
+EpisodeNumber = Annotated[int, Field(ge=0, le=2**31 - 1, strict=True)]
+Number = Annotated[float, Field(strict=True)]
+ERROR_CHARS = 20_000  # the longest error a worker reports (the tail of its traceback)
+
+
+class ClaimRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    worker: Annotated[str, Field(min_length=1, max_length=200)]
+
+
+class Assignment(BaseModel):
+    run_id: str
+    attempt: int
+    variant: str
+    config: dict[str, Any]
+    next_episode: int = Field(description="resume here; fetch the stored pairs of episodes before it")
+    checkpoint: str | None = Field(description="base64 of the checkpoint stored with the last episode")
+    lease_seconds: float
+
+
+class EpisodeUpload(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    attempt: AttemptNumber
+    episode: EpisodeNumber
+    pairs: str = Field(description="base64 of an Arrow IPC stream of the episode's pairs")
+    control_steps: str = Field(description="base64 of an Arrow IPC stream of its control steps")
+    checkpoint: str = Field(description="base64 of the strategy checkpoint after the episode")
+    timings: dict[str, Number] = Field(default_factory=dict)
+    train_losses: list[Number] = Field(default_factory=list)
+
+
+class HeartbeatRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    attempt: AttemptNumber
+
+
+class FinishRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    attempt: AttemptNumber
+    outcome: Literal["succeeded", "cancelled", "error"]
+    error: Annotated[str | None, Field(max_length=ERROR_CHARS)] = None
+
+
+class GoOn(BaseModel):
+    go_on: bool = Field(description="false: a cancel was requested; stop after this episode")
+
+
+class Error(BaseModel):
+    detail: str
+
+
+# -- the codec ---------------------------------------------------------------------------------------
+def bytes_to_b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
+
+
+def bytes_from_b64(text: str) -> bytes:
+    """Raises ``ValueError`` on anything but base64."""
+    return base64.b64decode(text, validate=True)
+
+
+def arrow_to_b64(table: pa.Table) -> str:
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        writer.write_table(table)
+    return bytes_to_b64(sink.getvalue().to_pybytes())
+
+
+def arrow_from_b64(text: str) -> pa.Table:
+    """Raises ``ValueError`` (not base64) or ``pa.ArrowException`` (not an Arrow IPC stream)."""
+    return pa.ipc.open_stream(bytes_from_b64(text)).read_all()
+
+
+def arrow_from_parquet(data: bytes) -> pa.Table:
+    """A table from the Parquet bytes of ``GET /runs/{id}/pairs?format=parquet``."""
+    return pq.read_table(io.BytesIO(data))
