@@ -12,7 +12,7 @@ from typing import Any, TypeVar, get_args
 
 from pydantic import ValidationError
 
-from storage.states import Outcome, RunStatus
+from storage.states import RunStatus
 
 T = TypeVar("T")
 USAGE_ERROR = 2
@@ -66,6 +66,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from engine.provenance import code_version, package_versions
     from engine.runner import JobSpec, run_job
     from engine.strategies import STRATEGIES
+    from service.jobs import finish_outcome
     from storage.catalog import Catalog, new_id
 
     if args.variant not in STRATEGIES:
@@ -110,7 +111,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 result.train_losses,
             )
             bar.update(1)
-    catalog.finish_attempt(run_id, 1, Outcome.SUCCEEDED)
+    finish_outcome(catalog, run_id, 1)
     print(f"run {run_id}: {catalog.count_pairs(run_id)} pairs in {args.db}")
     catalog.close()
     return 0

@@ -1,9 +1,11 @@
-"""The job manager: the bridge between the durable queue (storage) and an executor.
+"""The job manager: the bridge between the durable queue (storage) and the workers.
 
-It is the only writer of episodes: each slot thread claims the oldest queued run, submits it to
-the executor, stores every episode the job hands back (one transaction each) and answers whether
-to go on. A lost worker or a job that raised ends the attempt; the run is queued again and
-resumes after its last stored episode, until its attempts are used up.
+It is the one queue manager: the only caller of the catalog's claims, leases, resume points and
+attempt endings, and the only writer of episodes, for embedded and standalone workers alike (the
+worker routes call it, never the catalog). Each slot thread claims the oldest queued run,
+submits it to the executor, stores every episode the job hands back (one transaction each) and
+answers whether to go on. A lost worker or a job that raised ends the attempt; the run is queued
+again and resumes after its last stored episode, until its attempts are used up.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ POLL_SECONDS = 0.2  # how often an idle slot looks for queued runs, and a busy o
 
 
 def finish_outcome(catalog: Catalog, run_id: str, attempt: int) -> RunRecord:
-    """A job ended by itself: succeeded if every episode is stored, else it was stopped (cancelled)."""
+    """A job ended by itself (one of the manager's, or ``sanex run``'s own): succeeded if every
+    episode is stored, else it was stopped (cancelled)."""
     run = catalog.get_run(run_id)
     done = run is not None and run.episodes_done == run.episodes_total
     return catalog.finish_attempt(run_id, attempt, Outcome.SUCCEEDED if done else Outcome.CANCELLED)
@@ -78,7 +81,7 @@ class JobManager:
     def _slot(self) -> None:
         while not self._stop.is_set():
             try:
-                claim = self.catalog.claim_next(worker="embedded", lease_seconds=self.lease_seconds)
+                claim = self.claim("embedded")
             except Exception:
                 log.exception("claiming a run failed")
                 claim = None
@@ -90,12 +93,25 @@ class JobManager:
             except Exception:
                 log.exception("run %s: the job manager failed", claim.run.id)
 
+    # -- the queue, for the slots and the worker routes ----------------------------------------------
+    def claim(self, worker: str) -> Claim | None:
+        """The oldest queued run, as a new attempt held by ``worker`` for one lease."""
+        return self.catalog.claim_next(worker, self.lease_seconds)
+
+    def resume_point(self, run_id: str) -> tuple[int, bytes | None]:
+        """(episodes stored, the checkpoint stored with the last one): where a claimed run resumes."""
+        return self.catalog.resume_point(run_id)
+
     def resume_state(self, run_id: str) -> ResumeState | None:
         """The resume point with the stored pairs, as a job takes it; None: start afresh."""
-        done, checkpoint = self.catalog.resume_point(run_id)
+        done, checkpoint = self.resume_point(run_id)
         if not done or checkpoint is None:
             return None
         return ResumeState(done, self.catalog.pairs_table(run_id), checkpoint)
+
+    def renew_lease(self, run_id: str, attempt: int) -> bool:
+        """Extend the attempt's lease; returns whether a cancel was requested."""
+        return self.catalog.renew_lease(run_id, attempt, self.lease_seconds)
 
     def _execute(self, claim: Claim) -> None:
         run, attempt = claim.run, claim.attempt
@@ -114,7 +130,7 @@ class JobManager:
                 event = handle.next_event(POLL_SECONDS)
                 if event is None:
                     if time.monotonic() - last_renewal > self.lease_seconds / 4:
-                        self.catalog.renew_lease(run.id, attempt, self.lease_seconds)
+                        self.renew_lease(run.id, attempt)
                         last_renewal = time.monotonic()
                     continue
                 if isinstance(event, Episode):

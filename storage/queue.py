@@ -13,6 +13,9 @@
 * **Leases.** A claim holds the run for ``lease_seconds``; every stored episode and every
   renewal extends it. A holder that stops renewing loses its attempt (``expire_leases``), and so
   do the attempts left running by a process that is gone (``requeue_orphans``).
+
+Only the job manager (service/jobs.py) claims runs, renews leases, reads resume points and ends
+attempts; ``sanex run`` stores the episodes of its own run, which no queue hands out.
 """
 
 from __future__ import annotations

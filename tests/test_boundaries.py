@@ -53,3 +53,31 @@ def test_ray_is_imported_only_by_its_executor():
         if "ray" in imports(p)
     ]
     assert users in ([], ["workers/ray_executor.py"])
+
+
+QUEUE_METHODS = {
+    "claim_next",
+    "renew_lease",
+    "resume_point",
+    "set_worker",
+    "finish_attempt",
+    "requeue_orphans",
+    "expire_leases",
+}
+
+
+def catalog_queue_calls(path: Path) -> list[str]:
+    """Calls of the catalog's claim, lease, resume and attempt methods (on ``catalog`` or ``x.catalog``)."""
+    calls = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr in QUEUE_METHODS:
+            receiver = node.func.value
+            name = receiver.id if isinstance(receiver, ast.Name) else getattr(receiver, "attr", None)
+            if name == "catalog":
+                calls.append(f"{path.relative_to(ROOT).as_posix()}:{node.lineno} {node.func.attr}")
+    return calls
+
+
+def test_only_the_job_manager_claims_leases_resumes_and_ends_attempts():
+    calls = [c for pkg in ("service", "workers", "benchmarks") for p in modules(pkg) for c in catalog_queue_calls(p)]
+    assert calls and all(c.startswith("service/jobs.py:") for c in calls), calls

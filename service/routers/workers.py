@@ -1,9 +1,11 @@
 """/worker: the protocol of standalone `sanex worker` processes (compose replicas).
 
 They never open the DuckDB file: they claim a run here, fetch its stored pairs to resume, and
-post each finished episode back; this process stores it, as it does for embedded workers. A
+post each finished episode back; the job manager stores it, as it does for embedded workers. A
 worker that stops renewing its lease loses its attempt, and the run is queued again. The
-messages are the models of workers/protocol.py.
+messages are the models of workers/protocol.py; these routes check what only the service can
+(an upload's tables against the engine's schemas and the run) and hand the rest to the job
+manager.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import pyarrow as pa
 from fastapi import APIRouter, HTTPException, Response, status
 
 from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA
-from service.deps import CatalogDep, JobsDep, RunDep, SettingsDep
+from service.deps import JobsDep, RunDep
 from service.models import INVALID, NOT_FOUND, Run
 from service.views import run_view
 from storage.catalog import RunRecord, StaleAttempt
@@ -35,18 +37,18 @@ STALE = {409: {"model": Error, "description": "Not (or no longer) the running at
 
 
 @router.post("/claim", response_model=Assignment, responses={204: {"description": "Nothing queued"}, **INVALID})
-def claim(body: ClaimRequest, catalog: CatalogDep, settings: SettingsDep) -> Assignment | Response:
-    claimed = catalog.claim_next(worker=body.worker, lease_seconds=settings.lease_seconds)
+def claim(body: ClaimRequest, jobs: JobsDep) -> Assignment | Response:
+    claimed = jobs.claim(body.worker)
     if claimed is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    done, checkpoint = catalog.resume_point(claimed.run.id)
+    done, checkpoint = jobs.resume_point(claimed.run.id)
     return Assignment(
         run_id=claimed.run.id,
         attempt=claimed.attempt,
         variant=claimed.run.variant,
         config=claimed.run.config,
         next_episode=done,
-        lease_seconds=settings.lease_seconds,
+        lease_seconds=jobs.lease_seconds,
         checkpoint=bytes_to_b64(checkpoint) if checkpoint and done else None,
     )
 
@@ -99,9 +101,9 @@ def store_episode(run: RunDep, body: EpisodeUpload, jobs: JobsDep) -> GoOn:
 
 
 @router.post("/runs/{run_id}/heartbeat", response_model=GoOn, responses={**NOT_FOUND, **STALE, **INVALID})
-def heartbeat(run: RunDep, body: HeartbeatRequest, catalog: CatalogDep, settings: SettingsDep) -> GoOn:
+def heartbeat(run: RunDep, body: HeartbeatRequest, jobs: JobsDep) -> GoOn:
     try:
-        return GoOn(go_on=not catalog.renew_lease(run.id, body.attempt, settings.lease_seconds))
+        return GoOn(go_on=not jobs.renew_lease(run.id, body.attempt))
     except StaleAttempt as exc:
         raise _stale(exc) from None
 
