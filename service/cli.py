@@ -12,6 +12,8 @@ from typing import Any, TypeVar, get_args
 
 from pydantic import ValidationError
 
+from storage.states import RunStatus
+
 T = TypeVar("T")
 USAGE_ERROR = 2
 DEFAULT_URL = "http://127.0.0.1:8000"  # argparse's own exit code for bad input
@@ -64,6 +66,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from engine.provenance import code_version, package_versions
     from engine.runner import JobSpec, run_job
     from engine.variants import VARIANTS
+    from service.jobs import finish_outcome
     from storage.catalog import Catalog, new_id
 
     if args.variant not in VARIANTS:
@@ -108,7 +111,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 result.train_losses,
             )
             bar.update(1)
-    catalog.finish_attempt(run_id, 1, "succeeded")
+    finish_outcome(catalog, run_id, 1)
     print(f"run {run_id}: {catalog.count_pairs(run_id)} pairs in {args.db}")
     catalog.close()
     return 0
@@ -205,7 +208,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
         f"   (run ids: {args.url}/runs?experiment_id={experiment['id']})\n"
         f"  docs:   {args.url}/docs"
     )
-    return 0 if experiment["status"] == "succeeded" else 1
+    return 0 if experiment["status"] == RunStatus.SUCCEEDED else 1
 
 
 def cmd_report(args: argparse.Namespace) -> int:

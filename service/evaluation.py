@@ -22,6 +22,7 @@ from evaluation.models import MetricEntry, Report
 from evaluation.report import METRICS_VERSION, evaluate_experiment, run_metrics
 from service import reports
 from storage.catalog import Catalog, RunRecord
+from storage.states import RunStatus
 
 CHECKPOINT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # the thesis reports after 50, 100, 150, 200 of 200 episodes
 REPORT = "report"  # the name of the report among the figures' names of one experiment's results
@@ -189,7 +190,7 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
         encoder=encoder,
         metrics_version=METRICS_VERSION,
         episodes_available=run.episodes_done,
-        partial=run.status != "succeeded",
+        partial=run.status != RunStatus.SUCCEEDED,
         checkpoints=list(values.values()),
     )
 
@@ -229,7 +230,7 @@ def report_cached(
     """The experiment's report, and the PNGs of the named figures (from the same data)."""
     runs, values = _experiment_results(catalog, experiment_id, checkpoints, [REPORT, *figures])
     report = Report.model_validate_json(values.pop(REPORT))
-    partial = any(r.status != "succeeded" for r in runs)
+    partial = any(r.status != RunStatus.SUCCEEDED for r in runs)
     return ExperimentReport(**dict(report), experiment_id=experiment_id, partial=partial), values
 
 

@@ -1,9 +1,11 @@
-"""The job manager: the bridge between the durable queue (storage) and an executor.
+"""The job manager: the bridge between the durable queue (storage) and the workers.
 
-It is the only writer of episodes: each slot thread claims the oldest queued run, submits it to
-the executor, stores every episode the job hands back (one transaction each) and answers whether
-to go on. A lost worker or a job that raised ends the attempt; the run is queued again and
-resumes after its last stored episode, until its attempts are used up.
+It is the one queue manager: the only caller of the catalog's claims, leases, resume points and
+attempt endings, and the only writer of episodes, for embedded and standalone workers alike (the
+worker routes call it, never the catalog). Each slot thread claims the oldest queued run,
+submits it to the executor, stores every episode the job hands back (one transaction each) and
+answers whether to go on. A lost worker or a job that raised ends the attempt; the run is queued
+again and resumes after its last stored episode, until its attempts are used up.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import pyarrow as pa
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, ResumeState
-from storage.catalog import CANCELLED, SUCCEEDED, TERMINAL, Catalog, Claim, RunRecord, StaleAttempt
+from storage.catalog import Catalog, Claim, RunRecord, StaleAttempt
+from storage.states import TERMINAL, Outcome
 from workers.executors import Episode, Executor, Failed, Finished, JobHandle
 
 log = logging.getLogger("sanex.jobs")
@@ -27,10 +30,11 @@ POLL_SECONDS = 0.2  # how often an idle slot looks for queued runs, and a busy o
 
 
 def finish_outcome(catalog: Catalog, run_id: str, attempt: int) -> RunRecord:
-    """A job ended by itself: succeeded if every episode is stored, else it was stopped (cancelled)."""
+    """A job ended by itself (one of the manager's, or ``sanex run``'s own): succeeded if every
+    episode is stored, else it was stopped (cancelled)."""
     run = catalog.get_run(run_id)
     done = run is not None and run.episodes_done == run.episodes_total
-    return catalog.finish_attempt(run_id, attempt, SUCCEEDED if done else CANCELLED)
+    return catalog.finish_attempt(run_id, attempt, Outcome.SUCCEEDED if done else Outcome.CANCELLED)
 
 
 class EpisodeListener(Protocol):
@@ -77,7 +81,7 @@ class JobManager:
     def _slot(self) -> None:
         while not self._stop.is_set():
             try:
-                claim = self.catalog.claim_next(worker="embedded", lease_seconds=self.lease_seconds)
+                claim = self.claim("embedded")
             except Exception:
                 log.exception("claiming a run failed")
                 claim = None
@@ -89,9 +93,25 @@ class JobManager:
             except Exception:
                 log.exception("run %s: the job manager failed", claim.run.id)
 
+    # -- the queue, for the slots and the worker routes ----------------------------------------------
+    def claim(self, worker: str) -> Claim | None:
+        """The oldest queued run, as a new attempt held by ``worker`` for one lease."""
+        return self.catalog.claim_next(worker, self.lease_seconds)
+
+    def resume_point(self, run_id: str) -> tuple[int, bytes | None]:
+        """(episodes stored, the checkpoint stored with the last one): where a claimed run resumes."""
+        return self.catalog.resume_point(run_id)
+
     def resume_state(self, run_id: str) -> ResumeState | None:
-        done, pairs, checkpoint = self.catalog.resume_point(run_id)
-        return ResumeState(done, pairs, checkpoint) if done and checkpoint is not None else None
+        """The resume point with the stored pairs, as a job takes it; None: start afresh."""
+        done, checkpoint = self.resume_point(run_id)
+        if not done or checkpoint is None:
+            return None
+        return ResumeState(done, self.catalog.pairs_table(run_id), checkpoint)
+
+    def renew_lease(self, run_id: str, attempt: int) -> bool:
+        """Extend the attempt's lease; returns whether a cancel was requested."""
+        return self.catalog.renew_lease(run_id, attempt, self.lease_seconds)
 
     def _execute(self, claim: Claim) -> None:
         run, attempt = claim.run, claim.attempt
@@ -105,12 +125,12 @@ class JobManager:
             while True:
                 if self._stop.is_set():
                     handle.abort()
-                    self.finish(run.id, attempt, "interrupted", "the service shut down")
+                    self.finish(run.id, attempt, Outcome.INTERRUPTED, "the service shut down")
                     return
                 event = handle.next_event(POLL_SECONDS)
                 if event is None:
                     if time.monotonic() - last_renewal > self.lease_seconds / 4:
-                        self.catalog.renew_lease(run.id, attempt, self.lease_seconds)
+                        self.renew_lease(run.id, attempt)
                         last_renewal = time.monotonic()
                     continue
                 if isinstance(event, Episode):
@@ -124,7 +144,7 @@ class JobManager:
                     self.finish(run.id, attempt)
                     return
                 elif isinstance(event, Failed):
-                    self.finish(run.id, attempt, "lost" if event.lost else "error", event.error)
+                    self.finish(run.id, attempt, Outcome.LOST if event.lost else Outcome.ERROR, event.error)
                     return
         except StaleAttempt as exc:
             log.warning("run %s attempt %d is stale (%s): dropping it", run.id, attempt, exc)
@@ -152,7 +172,7 @@ class JobManager:
             listener.episode_stored(run_id, pairs, control_steps)
         return stop
 
-    def finish(self, run_id: str, attempt: int, outcome: str | None = None, error: str | None = None) -> RunRecord:
+    def finish(self, run_id: str, attempt: int, outcome: Outcome | None = None, error: str | None = None) -> RunRecord:
         """End an attempt: ``outcome`` None means the job ended by itself (succeeded if every
         episode is stored, else cancelled); else ``lost``, ``error`` or ``interrupted``."""
         run = (

@@ -17,7 +17,8 @@ from evaluation.encoders import fit_encoder, own_encoder
 from evaluation.metrics import entropy_per_dimension, joint_grid_cells, workspace_voxels
 from service.evaluation import load_run
 from service.recording import LiveRecording, RunInfo, experiment_recording, run_recording
-from storage.catalog import TERMINAL, Catalog, RunRecord
+from storage.catalog import Catalog, RunRecord
+from storage.states import TERMINAL
 
 log = logging.getLogger("sanex.visualise")
 

@@ -1,22 +1,25 @@
 """/worker: the protocol of standalone `sanex worker` processes (compose replicas).
 
 They never open the DuckDB file: they claim a run here, fetch its stored pairs to resume, and
-post each finished episode back; this process stores it, as it does for embedded workers. A
-worker that stops renewing its lease loses its attempt, and the run is queued again.
+post each finished episode back; the job manager stores it, as it does for embedded workers. A
+worker that stops renewing its lease loses its attempt, and the run is queued again. The
+messages are the models of workers/protocol.py; these routes check what only the service can
+(an upload's tables against the engine's schemas and the run) and hand the rest to the job
+manager.
 """
 
 from __future__ import annotations
-
-import base64
 
 import pyarrow as pa
 from fastapi import APIRouter, HTTPException, Response, status
 
 from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA
-from service.deps import CatalogDep, JobsDep, RunDep, SettingsDep
-from service.models import (
-    INVALID,
-    NOT_FOUND,
+from service.deps import JobsDep, RunDep
+from service.models import INVALID, NOT_FOUND, Run
+from service.views import run_view
+from storage.catalog import RunRecord, StaleAttempt
+from storage.states import Outcome
+from workers.protocol import (
     Assignment,
     ClaimRequest,
     EpisodeUpload,
@@ -24,30 +27,29 @@ from service.models import (
     FinishRequest,
     GoOn,
     HeartbeatRequest,
-    Run,
+    arrow_from_b64,
+    bytes_from_b64,
+    bytes_to_b64,
 )
-from service.views import run_view
-from storage.catalog import RunRecord, StaleAttempt
-from workers.remote import arrow_from_b64
 
 router = APIRouter(prefix="/worker", tags=["workers"])
 STALE = {409: {"model": Error, "description": "Not (or no longer) the running attempt of this run"}}
 
 
 @router.post("/claim", response_model=Assignment, responses={204: {"description": "Nothing queued"}, **INVALID})
-def claim(body: ClaimRequest, catalog: CatalogDep, settings: SettingsDep) -> Assignment | Response:
-    claimed = catalog.claim_next(worker=body.worker, lease_seconds=settings.lease_seconds)
+def claim(body: ClaimRequest, jobs: JobsDep) -> Assignment | Response:
+    claimed = jobs.claim(body.worker)
     if claimed is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    done, _, checkpoint = catalog.resume_point(claimed.run.id)
+    done, checkpoint = jobs.resume_point(claimed.run.id)
     return Assignment(
         run_id=claimed.run.id,
         attempt=claimed.attempt,
         variant=claimed.run.variant,
         config=claimed.run.config,
         next_episode=done,
-        lease_seconds=settings.lease_seconds,
-        checkpoint=base64.b64encode(checkpoint).decode() if checkpoint and done else None,
+        lease_seconds=jobs.lease_seconds,
+        checkpoint=bytes_to_b64(checkpoint) if checkpoint and done else None,
     )
 
 
@@ -72,7 +74,7 @@ def _episode_tables(run: RunRecord, body: EpisodeUpload) -> tuple[pa.Table, pa.T
             raise _invalid(field, "rows of another run or episode")
         tables.append(table)
     try:
-        checkpoint = base64.b64decode(body.checkpoint, validate=True)
+        checkpoint = bytes_from_b64(body.checkpoint)
     except ValueError as exc:
         raise _invalid("checkpoint", f"not base64: {exc}") from None
     return tables[0], tables[1], checkpoint
@@ -99,9 +101,9 @@ def store_episode(run: RunDep, body: EpisodeUpload, jobs: JobsDep) -> GoOn:
 
 
 @router.post("/runs/{run_id}/heartbeat", response_model=GoOn, responses={**NOT_FOUND, **STALE, **INVALID})
-def heartbeat(run: RunDep, body: HeartbeatRequest, catalog: CatalogDep, settings: SettingsDep) -> GoOn:
+def heartbeat(run: RunDep, body: HeartbeatRequest, jobs: JobsDep) -> GoOn:
     try:
-        return GoOn(go_on=not catalog.renew_lease(run.id, body.attempt, settings.lease_seconds))
+        return GoOn(go_on=not jobs.renew_lease(run.id, body.attempt))
     except StaleAttempt as exc:
         raise _stale(exc) from None
 
@@ -109,8 +111,8 @@ def heartbeat(run: RunDep, body: HeartbeatRequest, catalog: CatalogDep, settings
 @router.post("/runs/{run_id}/finish", response_model=Run, responses={**NOT_FOUND, **STALE, **INVALID})
 def finish(run: RunDep, body: FinishRequest, jobs: JobsDep) -> Run:
     try:
-        if body.outcome == "error":
-            return run_view(jobs.finish(run.id, body.attempt, "error", body.error))
+        if body.outcome == Outcome.ERROR:
+            return run_view(jobs.finish(run.id, body.attempt, Outcome.ERROR, body.error))
         return run_view(jobs.finish(run.id, body.attempt))
     except StaleAttempt as exc:
         raise _stale(exc) from None
