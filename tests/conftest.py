@@ -1,14 +1,11 @@
+"""The fixtures every test module may use: the installed CLI, real `sanex serve`s, a client of
+a module's `server`, and an environment for the rerun CLI. Plain helpers live in tests/helpers."""
+
 import os
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-SANEX = str(Path(sys.executable).with_name("sanex"))
+from tests.helpers.server import SANEX, Server
 
 
 @pytest.fixture
@@ -16,3 +13,37 @@ def sanex_cmd():
     """The installed console script, as a newcomer would call it."""
     assert os.path.exists(SANEX), "install the project first: pip install -e '.[test]'"
     return SANEX
+
+
+@pytest.fixture(scope="module")
+def serve(tmp_path_factory):
+    """The one server factory: ``serve(data_dir=None, *, timeout=60.0, **options)`` starts a real
+    `sanex serve` (real uvicorn, real worker processes) with tests.helpers.server.Server's options
+    (workers, port, env, extra_args, ready) and returns it once it is up; a fresh temporary data
+    directory unless one is given. Every one still running at the module's end is stopped."""
+    started: list[Server] = []
+
+    def start(data_dir=None, *, timeout: float = 60.0, **options) -> Server:
+        server = Server(data_dir or tmp_path_factory.mktemp("serve"), **options)
+        started.append(server)
+        return server.start(timeout)
+
+    yield start
+    for server in reversed(started):
+        if server.proc is not None:
+            server.stop()
+
+
+@pytest.fixture
+def client(server):
+    """An HTTP client of the module's own `server` fixture."""
+    with server.client() as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def rerun_env(tmp_path_factory):
+    """Environment for the rerun CLI, with its files in a temporary home."""
+    from tests.helpers import rrd  # here, so that a session without recordings never imports rerun
+
+    return rrd.cli_env(tmp_path_factory.mktemp("rerun_home"))

@@ -11,23 +11,13 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.server import Server
-
 CAP = 2000  # decision steps per experiment on this server
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(serve):
     # No embedded workers: what is accepted stays queued, so the fuzz never waits on a job.
-    s = Server(tmp_path_factory.mktemp("input"), workers=0, env={"SANEX_MAX_DECISION_STEPS": str(CAP)}).start()
-    yield s
-    s.stop()
-
-
-@pytest.fixture
-def client(server):
-    with server.client() as c:
-        yield c
+    return serve(workers=0, env={"SANEX_MAX_DECISION_STEPS": str(CAP)})
 
 
 def count(client: httpx.Client) -> tuple[int, int]:

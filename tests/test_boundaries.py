@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -53,3 +54,11 @@ def test_ray_is_imported_only_by_its_executor():
         if "ray" in imports(p)
     ]
     assert users in ([], ["workers/ray_executor.py"])
+
+
+def test_no_test_module_imports_another():
+    """Shared test code lives in tests/conftest.py (fixtures) and tests/helpers (plain functions); the
+    source text is searched, so an import inside a string run by a subprocess counts too."""
+    importing = re.compile(r"\b(?:from|import)\s+(?:tests\.)?test_\w+")
+    for path in sorted((ROOT / "tests").rglob("*.py")):
+        assert not importing.search(path.read_text()), path

@@ -12,16 +12,14 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.server import SANEX, Server, free_port
+from tests.helpers.server import SANEX, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("client"), workers=2).start()
-    yield s
-    s.stop()
+def server(serve):
+    return serve(workers=2)
 
 
 def submit(server, *args, timeout=180):

@@ -1,7 +1,6 @@
 """The exploration engine: environment, strategies, determinism, resume."""
 
 import copy
-import hashlib
 import subprocess
 import sys
 
@@ -18,21 +17,9 @@ from engine.runner import JobSpec, ResumeState, run_job
 from engine.strategies import History, make_strategy
 from engine.strategies.baseline import sample_baseline_action
 from engine.strategies.novelty import SEED_BOUND, constraint_penalty
+from tests.helpers.pairs import pairs_hash, run_pairs
 
 LIMIT = np.radians(10.0)
-
-
-def run_pairs(variant, **overrides) -> pa.Table:
-    config = ExperimentConfig(**overrides)
-    return pa.concat_tables([r.pairs for r in run_job(JobSpec("r", variant, config))])
-
-
-def pairs_hash(table: pa.Table) -> str:
-    h = hashlib.sha256()
-    for name in table.column_names:
-        h.update(name.encode())
-        h.update(repr(table.column(name).to_pylist()).encode())
-    return h.hexdigest()
 
 
 @pytest.mark.parametrize("variant", ["baseline", "uniform", "max_speed", "pca", "autoencoder"])
@@ -204,7 +191,7 @@ def test_same_seed_same_pairs_other_seed_other_pairs(variant):
 def test_pairs_are_identical_in_another_process():
     code = (
         "import sys, pyarrow as pa; sys.path.insert(0, '.');"
-        "from tests.test_engine import run_pairs, pairs_hash;"
+        "from tests.helpers.pairs import run_pairs, pairs_hash;"
         "print(pairs_hash(run_pairs('autoencoder', episodes=3, steps_per_episode=8, seed=7)))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()[-1]

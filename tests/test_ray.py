@@ -24,8 +24,8 @@ from pathlib import Path
 import psutil
 import pytest
 
-from tests.server import Server, free_port, wait_for
-from tests.test_service import reference_pairs, served_pairs, wait_experiment
+from tests.helpers.pairs import reference_pairs
+from tests.helpers.server import SANEX, free_port, served_pairs, wait_experiment, wait_for
 
 # Ray itself is imported only by the processes started here, never by pytest's.
 pytestmark = pytest.mark.skipif(
@@ -34,7 +34,6 @@ pytestmark = pytest.mark.skipif(
 )
 
 RAY = str(Path(sys.executable).with_name("ray"))
-SANEX = str(Path(sys.executable).with_name("sanex"))
 SMALL = {"episodes": 3, "steps_per_episode": 4}
 
 
@@ -106,17 +105,12 @@ class RayHead:
         self._log.close()
 
 
-class RayServer(Server):
-    """A `sanex serve --executor ray`; up once /health lists a live Ray node (whose pid is None:
-    a node is not one process, so tests.server's wait for every worker's pid does not fit)."""
-
-    def start(self, timeout: float = 90.0) -> RayServer:
-        return super().start(timeout)
-
-    def ready(self, health: dict) -> bool:
-        return health["executor"] == "ray" and any(
-            w["alive"] and w["name"].startswith("ray-node:") for w in health["workers"]
-        )
+def ray_node_listed(health: dict) -> bool:
+    """A `sanex serve --executor ray` is up once /health lists a live Ray node (whose pid is None:
+    a node is not one process, so the default wait for every worker's pid does not fit)."""
+    return health["executor"] == "ray" and any(
+        w["alive"] and w["name"].startswith("ray-node:") for w in health["workers"]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -132,22 +126,17 @@ def ray_head():
 
 
 @pytest.fixture(scope="module")
-def server(ray_head, tmp_path_factory):
-    s = RayServer(
-        tmp_path_factory.mktemp("ray-serve"),
+def server(ray_head, serve):
+    s = serve(
         workers=2,
         env=ray_head.env,
         extra_args=["--executor", "ray", "--ray-address", ray_head.address],
-    ).start()
+        ready=ray_node_listed,
+        timeout=90.0,
+    )
     yield s
     code = s.stop()
     assert code in (0, -signal.SIGTERM), s.log.read_text()[-3000:]  # a clean shutdown, Ray and all
-
-
-@pytest.fixture
-def client(server):
-    with server.client() as c:
-        yield c
 
 
 def test_health_shows_the_ray_node(client):

@@ -11,11 +11,7 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
-import sys
 import time
-import warnings
-from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -28,17 +24,8 @@ from engine.encoders import PCAEncoder
 from engine.records import pairs_from_table
 from engine.runner import JobSpec, run_job
 from service.recording import LiveRecording, RunInfo, append_episodes, experiment_recording, run_recording
-
-RERUN = str(Path(sys.executable).with_name("rerun"))  # the console script (a wrapper process)
-
-
-def _rerun_binary() -> str:
-    """The CLI binary itself: .venv/bin/rerun runs it as a child, so terminating the wrapper
-    would leave the binary (and its connection) running."""
-    import rerun_cli
-
-    return str(Path(rerun_cli.__file__).with_name("rerun"))
-
+from tests.helpers import rrd
+from tests.helpers.server import free_port
 
 TIMELINES = {"sim_time", "step", "episode"}
 JOINTS = [f"lbr_iiwa_joint_{k}" for k in range(1, 8)]
@@ -93,69 +80,7 @@ def _args(d: dict) -> tuple:
     return d["run"], d["pairs"], d["control"], d["latent"], d["density"], d["metrics"]
 
 
-@pytest.fixture(scope="module")
-def rerun_env(tmp_path_factory):
-    """Environment for the rerun CLI: its config/analytics files in a temporary home, analytics
-    off before the first real command (it prints a notice and writes a config on first use)."""
-    home = tmp_path_factory.mktemp("rerun_home")
-    env = dict(
-        os.environ,
-        XDG_CONFIG_HOME=str(home / "config"),
-        XDG_DATA_HOME=str(home / "data"),
-        XDG_CACHE_HOME=str(home / "cache"),
-        HOME=str(home),
-    )
-    subprocess.run([RERUN, "analytics", "disable"], env=env, capture_output=True, timeout=30, check=True)
-    return env
-
-
 # ----------------------------------------------------------------------------- reading back
-
-
-def _chunks(path: Path, *, store=None, streaming: bool = False) -> list:
-    if streaming:  # a file without footer (still being written): whole-file scan
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return list(RrdReader(path).stream().to_chunks())
-    reader = RrdReader(path)
-    if store is not None:
-        return list(reader.stream(store=store).to_chunks())
-    return list(reader.store().stream().to_chunks())  # the indexed reader: needs the footer/manifest
-
-
-def _by_entity(chunks) -> dict[str, list]:
-    grouped = defaultdict(list)
-    for chunk in chunks:
-        grouped[chunk.entity_path].append(chunk)
-    return grouped
-
-
-def _rows(grouped, path: str, *, static: bool = False) -> int:
-    """Rows of an entity's temporal (or static) chunks."""
-    return sum(c.num_rows for c in grouped.get(path, []) if c.is_static == static)
-
-
-def _column(grouped, path: str, name: str) -> list:
-    """One column of an entity over all its chunks that have it, in sim_time order (static: as stored)."""
-    rows = []
-    for chunk in grouped[path]:
-        batch = chunk.to_record_batch()
-        names = batch.schema.names
-        if name not in names:
-            continue
-        column = batch.column(names.index(name))
-        values = column.cast(pa.int64()).to_pylist() if name == "sim_time" else column.to_pylist()
-        sim = (
-            batch.column(names.index("sim_time")).cast(pa.int64()).to_pylist()
-            if "sim_time" in names
-            else [0] * len(values)
-        )
-        rows.extend(zip(sim, range(len(values)), values, strict=False))
-    return [v for _, _, v in sorted(rows, key=lambda r: (r[0], r[1]))]
-
-
-def _timeline(grouped, path: str, timeline: str) -> np.ndarray:
-    return np.array(_column(grouped, path, timeline))
 
 
 def _check_run(grouped, prefix: str, d: dict) -> None:
@@ -169,38 +94,38 @@ def _check_run(grouped, prefix: str, d: dict) -> None:
     visuals = [e for e in grouped if e.startswith(f"{p}/robot/lbr_iiwa/visual_geometries/")]
     assert len({v.split("/visual_geometries/")[1].split("/")[0] for v in visuals}) == 8
     assert all(c.is_static for v in visuals for c in grouped[v])
-    assert _rows(grouped, f"{p}/robot/tf_static", static=True) == 7
+    assert rrd.rows(grouped, f"{p}/robot/tf_static", static=True) == 7
     assert all(c.is_static for c in grouped[f"{p}/robot/mount"])
     # ... animated: one transform per control step and joint
     for joint in JOINTS:
-        assert _rows(grouped, f"{p}/robot/joints/{joint}") == n_control, joint
+        assert rrd.rows(grouped, f"{p}/robot/joints/{joint}") == n_control, joint
 
     # the trail: one point per decision step (pairs row), one per row
     trail = f"{p}/end_effector/trail"
-    assert _rows(grouped, trail) == n_pairs
-    positions = _column(grouped, trail, "Points3D:positions")
+    assert rrd.rows(grouped, trail) == n_pairs
+    positions = rrd.column(grouped, trail, "Points3D:positions")
     assert all(len(row) == 1 for row in positions)
     expected = np.column_stack([pairs.column(c).to_numpy() for c in ("ee_x", "ee_y", "ee_z")])
     np.testing.assert_allclose(np.array([row[0] for row in positions]), expected, atol=1e-6)
-    colors = [row[0] for row in _column(grouped, trail, "Points3D:colors")]
+    colors = [row[0] for row in rrd.column(grouped, trail, "Points3D:colors")]
     assert len(set(colors)) == 2  # coloured by episode: two episodes, two colours
 
     for k in range(1, 8):
-        assert _rows(grouped, f"{p}/actions/a{k}") == n_pairs
+        assert rrd.rows(grouped, f"{p}/actions/a{k}") == n_pairs
         for series, column in (("commanded", f"v{k}"), ("measured", f"dq{k}")):
             path = f"{p}/joints/j{k}/{series}"
-            assert _rows(grouped, path) == n_control
-            values = np.array([row[0] for row in _column(grouped, path, "Scalars:scalars")])
+            assert rrd.rows(grouped, path) == n_control
+            values = np.array([row[0] for row in rrd.column(grouped, path, "Scalars:scalars")])
             np.testing.assert_allclose(values, control.column(column).to_numpy())
 
     # latent: one static batch of one point per pair
     latent = grouped[f"{p}/latent/pairs"]
     assert all(c.is_static for c in latent)
-    assert len(_column(grouped, f"{p}/latent/pairs", "Points3D:positions")[0]) == n_pairs
+    assert len(rrd.column(grouped, f"{p}/latent/pairs", "Points3D:positions")[0]) == n_pairs
 
     # metrics: one row per episode; the non-numeric "stop_reason" is left out
-    assert _rows(grouped, f"{p}/metrics/ee_path_m") == 2
-    assert [len(row) for row in _column(grouped, f"{p}/metrics/ee_mean_xyz", "Scalars:scalars")] == [3, 3]
+    assert rrd.rows(grouped, f"{p}/metrics/ee_path_m") == 2
+    assert [len(row) for row in rrd.column(grouped, f"{p}/metrics/ee_mean_xyz", "Scalars:scalars")] == [3, 3]
     assert f"{p}/metrics/stop_reason" not in grouped
 
     # timelines: all three on every temporal entity, monotonic, with the documented values
@@ -222,16 +147,10 @@ def _check_run(grouped, prefix: str, d: dict) -> None:
         ),
         (f"{p}/metrics/ee_path_m", np.array([m, 2 * m]) * decision, np.array([m - 1, 2 * m - 1]), np.array([0, 1])),
     ):
-        sim, step, episode = (_timeline(grouped, entity, t) for t in ("sim_time", "step", "episode"))
+        sim, step, episode = (rrd.timeline(grouped, entity, t) for t in ("sim_time", "step", "episode"))
         assert np.all(np.diff(sim) > 0) and np.all(np.diff(step) >= 0) and np.all(np.diff(episode) >= 0), entity
         np.testing.assert_allclose(sim / 1e9, t_expected, atol=1e-9)
         assert list(step) == list(step_expected) and list(episode) == list(episode_expected), entity
-
-
-def _verify(path: Path, env: dict) -> None:
-    result = subprocess.run([RERUN, "rrd", "verify", str(path)], env=env, capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "verified without error" in result.stdout + result.stderr
 
 
 # ----------------------------------------------------------------------------- tests
@@ -244,8 +163,8 @@ def test_run_recording_holds_the_run(baseline, tmp_path, rerun_env):
     [recording] = reader.recordings()
     assert (recording.application_id, recording.recording_id) == ("sanex-run", "r1")
     assert len(reader.blueprints()) == 1
-    _check_run(_by_entity(_chunks(path)), "", baseline)
-    _verify(path, rerun_env)
+    _check_run(rrd.by_entity(rrd.chunks(path)), "", baseline)
+    rrd.verify(path, rerun_env)
 
 
 def test_robot_in_the_recording_is_where_the_simulation_put_it(baseline, tmp_path):
@@ -254,9 +173,9 @@ def test_robot_in_the_recording_is_where_the_simulation_put_it(baseline, tmp_pat
     decision step's state."""
     path = tmp_path / "run.rrd"
     path.write_bytes(run_recording(*_args(baseline)))
-    grouped = _by_entity(_chunks(path))
-    translations = {j: _column(grouped, f"/robot/joints/{j}", "Transform3D:translation") for j in JOINTS}
-    quaternions = {j: _column(grouped, f"/robot/joints/{j}", "Transform3D:quaternion") for j in JOINTS}
+    grouped = rrd.by_entity(rrd.chunks(path))
+    translations = {j: rrd.column(grouped, f"/robot/joints/{j}", "Transform3D:translation") for j in JOINTS}
+    quaternions = {j: rrd.column(grouped, f"/robot/joints/{j}", "Transform3D:quaternion") for j in JOINTS}
     control, pairs = baseline["control"], baseline["pairs"]
     per = baseline["run"].control_steps_per_decision
     columns = ("episode", "step", "ee_x", "ee_y", "ee_z")
@@ -292,13 +211,13 @@ def test_experiment_recording_lays_runs_side_by_side(baseline, pca, tmp_path, re
     reader = RrdReader(path)
     [recording] = reader.recordings()
     assert (recording.application_id, recording.recording_id) == ("sanex-experiment", "exp1")
-    grouped = _by_entity(_chunks(path))
+    grouped = rrd.by_entity(rrd.chunks(path))
     runs = {"/".join(e.split("/")[1:3]) for e in grouped if e.count("/") >= 2 and not e.startswith("/__")}
     assert runs == {"baseline/seed_0", "pca/seed_1"}
     for prefix, d in (("/baseline/seed_0", baseline), ("/pca/seed_1", pca)):
         _check_run(grouped, prefix, d)
         # each robot has its own named frames, hung below its own entity path
-        child = _column(grouped, f"{prefix}/robot/joints/{JOINTS[0]}", "Transform3D:child_frame")
+        child = rrd.column(grouped, f"{prefix}/robot/joints/{JOINTS[0]}", "Transform3D:child_frame")
         assert child[0] == [f"{prefix[1:]}/lbr_iiwa_link_1"]
         mount = grouped[f"{prefix}/robot/mount"][0].to_record_batch()
         assert mount.column("Transform3D:parent_frame").to_pylist() == [[f"tf#{prefix}/robot"]]
@@ -307,7 +226,7 @@ def test_experiment_recording_lays_runs_side_by_side(baseline, pca, tmp_path, re
     # the blueprint: one 3D view per run, in a Grid
     [blueprint] = reader.blueprints()
     views, grids = {}, []
-    for chunk in _chunks(path, store=blueprint):
+    for chunk in rrd.chunks(path, store=blueprint):
         batch = chunk.to_record_batch()
         names = batch.schema.names
 
@@ -320,43 +239,30 @@ def test_experiment_recording_lays_runs_side_by_side(baseline, pca, tmp_path, re
             grids.append(value("ContainerBlueprint:contents"))
     assert sorted(views.values()) == ["/baseline/seed_0", "/pca/seed_1"]
     assert len(grids) == 1 and sorted(grids[0]) == sorted(views)
-    _verify(path, rerun_env)
+    rrd.verify(path, rerun_env)
 
 
 def test_control_stride_thins_only_the_control_steps(baseline, tmp_path):
     per = baseline["run"].control_steps_per_decision
     path = tmp_path / "thin.rrd"
     path.write_bytes(run_recording(*_args(baseline), control_stride=per))
-    grouped = _by_entity(_chunks(path))
-    assert _rows(grouped, "/end_effector/trail") == baseline["pairs"].num_rows
+    grouped = rrd.by_entity(rrd.chunks(path))
+    assert rrd.rows(grouped, "/end_effector/trail") == baseline["pairs"].num_rows
     # one control step (the last) per decision step
-    assert _rows(grouped, f"/robot/joints/{JOINTS[0]}") == baseline["pairs"].num_rows
-    assert _rows(grouped, "/joints/j1/measured") == baseline["pairs"].num_rows
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _trail_points(path: Path) -> int | None:
-    try:
-        return _rows(_by_entity(_chunks(path, streaming=True)), "/end_effector/trail")
-    except Exception:  # noqa: BLE001 -- a file caught mid-write
-        return None
+    assert rrd.rows(grouped, f"/robot/joints/{JOINTS[0]}") == baseline["pairs"].num_rows
+    assert rrd.rows(grouped, "/joints/j1/measured") == baseline["pairs"].num_rows
 
 
 def test_live_recording_is_followed_episode_by_episode(baseline, tmp_path, rerun_env):
     """A second process connects to the live URL like a viewer (``rerun download`` is a gRPC
     client of the same proxy) and sees each episode once it is logged; the kept copy is one
     valid .rrd holding the whole run."""
-    live = LiveRecording(baseline["run"], port=_free_port(), keep_copy=True)
+    live = LiveRecording(baseline["run"], port=free_port(), keep_copy=True)
     assert live.url.startswith("rerun+http://127.0.0.1:") and live.url.endswith("/proxy")
     out = tmp_path / "follower"
     out.mkdir()
     follower = subprocess.Popen(
-        [_rerun_binary(), "download", live.url, "-o", str(out)],
+        [rrd.rerun_binary(), "download", live.url, "-o", str(out)],
         env=rerun_env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -370,7 +276,7 @@ def test_live_recording_is_followed_episode_by_episode(baseline, tmp_path, rerun
             seen = None
             while time.monotonic() < deadline:
                 files = list(out.glob("*.rrd"))
-                seen = _trail_points(files[0]) if files else None
+                seen = rrd.trail_points(files[0]) if files else None
                 if seen == expected:
                     break
                 time.sleep(0.1)
@@ -392,9 +298,9 @@ def test_live_recording_is_followed_episode_by_episode(baseline, tmp_path, rerun
     assert not _listening(port), "the gRPC server still listens after close() with no client left"
     path = tmp_path / "live_copy.rrd"
     path.write_bytes(copy)
-    _check_run(_by_entity(_chunks(path)), "", baseline)
+    _check_run(rrd.by_entity(rrd.chunks(path)), "", baseline)
     assert len(RrdReader(path).blueprints()) == 1  # the default blueprint went to the copy too
-    _verify(path, rerun_env)
+    rrd.verify(path, rerun_env)
 
 
 def _listening(port: int) -> bool:
@@ -406,7 +312,7 @@ def _listening(port: int) -> bool:
 
 
 def test_live_recording_on_a_taken_port_fails_loudly(baseline):
-    with LiveRecording(baseline["run"], port=_free_port()) as first:
+    with LiveRecording(baseline["run"], port=free_port()) as first:
         port = int(first.url.rsplit(":", 1)[1].split("/")[0])
         with pytest.raises(OSError, match="port in use"):
             LiveRecording(baseline["run"], port=port)
@@ -423,10 +329,10 @@ def test_episode_append_is_the_same_as_one_batch(baseline, tmp_path):
     rec.flush()
     path = tmp_path / "appended.rrd"
     path.write_bytes(memory.drain_as_bytes())
-    grouped = _by_entity(_chunks(path))
-    assert _rows(grouped, "/end_effector/trail") == baseline["pairs"].num_rows
+    grouped = rrd.by_entity(rrd.chunks(path))
+    assert rrd.rows(grouped, "/end_effector/trail") == baseline["pairs"].num_rows
     for joint in JOINTS:
-        assert _rows(grouped, f"/robot/joints/{joint}") == baseline["control"].num_rows
+        assert rrd.rows(grouped, f"/robot/joints/{joint}") == baseline["control"].num_rows
 
 
 @pytest.mark.skipif(
@@ -439,8 +345,10 @@ def test_live_recording_in_a_headless_viewer(baseline, rerun_env, monkeypatch):
     for key in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
         monkeypatch.setenv(key, rerun_env[key])
     m = baseline["run"].steps_per_episode
-    with LiveRecording(baseline["run"], port=_free_port()) as live:
-        viewer = ViewerClient.spawn(headless=True, port=_free_port(), executable_path=RERUN, hide_welcome_screen=True)
+    with LiveRecording(baseline["run"], port=free_port()) as live:
+        viewer = ViewerClient.spawn(
+            headless=True, port=free_port(), executable_path=rrd.RERUN, hide_welcome_screen=True
+        )
         try:
             viewer.open(live.url)
             for result in baseline["results"]:

@@ -19,28 +19,16 @@ import pytest
 from engine.config import ExperimentConfig
 from evaluation.evaluation import run_data_from_tables, run_metrics
 from service.reports import FIGURE_NAMES
-from tests.server import SANEX, Server, wait_for
-from tests.test_recording import (
-    _by_entity,
-    _chunks,
-    _rerun_binary,
-    _rows,
-    _timeline,
-    _trail_points,
-    _verify,
-    rerun_env,  # noqa: F401 - a fixture
-)
-from tests.test_service import wait_experiment
+from tests.helpers import rrd
+from tests.helpers.server import SANEX, wait_experiment, wait_for
 
 CONFIG = {"episodes": 4, "steps_per_episode": 10}
 VARIANTS = ["baseline", "pca", "autoencoder", "uniform", "max_speed"]
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("results"), workers=2).start()
-    yield s
-    s.stop()
+def server(serve):
+    return serve(workers=2)
 
 
 @pytest.fixture(scope="module")
@@ -52,12 +40,6 @@ def experiment(server):
         exp = wait_experiment(c, exp["id"], timeout=300)
     assert exp["status"] == "succeeded"
     return exp
-
-
-@pytest.fixture
-def client(server):
-    with server.client() as c:
-        yield c
 
 
 def run_of(experiment, variant, seed=0):
@@ -234,21 +216,21 @@ def test_the_html_report_renders_in_headless_chromium_with_every_figure_loaded(c
     assert loaded == [True] * len(FIGURE_NAMES)
 
 
-def test_a_run_recording_holds_what_duckdb_holds(client, server, experiment, tmp_path, rerun_env):  # noqa: F811
+def test_a_run_recording_holds_what_duckdb_holds(client, server, experiment, tmp_path, rerun_env):
     run = run_of(experiment, "pca")
     path = tmp_path / "run.rrd"
     response = client.get(f"/runs/{run['id']}/recording.rrd")
     assert response.status_code == 200 and response.headers["content-type"] == "application/vnd.rerun.rrd"
     path.write_bytes(response.content)
-    _verify(path, rerun_env)
-    grouped = _by_entity(_chunks(path))
+    rrd.verify(path, rerun_env)
+    grouped = rrd.by_entity(rrd.chunks(path))
     pairs = client.get(f"/runs/{run['id']}/pairs", params={"format": "json"}).json()
-    assert _rows(grouped, "/end_effector/trail") == len(pairs) == 40
+    assert rrd.rows(grouped, "/end_effector/trail") == len(pairs) == 40
     joints = [p for p in grouped if p.startswith("/robot/joints/")]
-    assert len(joints) == 7 and all(_rows(grouped, j) == 40 * 20 for j in joints)
-    assert _rows(grouped, "/latent/pairs", static=True) >= 1 and any(p.startswith("/metrics/") for p in grouped)
+    assert len(joints) == 7 and all(rrd.rows(grouped, j) == 40 * 20 for j in joints)
+    assert rrd.rows(grouped, "/latent/pairs", static=True) >= 1 and any(p.startswith("/metrics/") for p in grouped)
     for timeline in ("sim_time", "step", "episode"):
-        values = _timeline(grouped, "/end_effector/trail", timeline)
+        values = rrd.timeline(grouped, "/end_effector/trail", timeline)
         assert len(values) == 40 and np.all(np.diff(values) >= 0)
     # `sanex record` writes the same recording from the command line.
     out = tmp_path / "cli.rrd"
@@ -256,24 +238,24 @@ def test_a_run_recording_holds_what_duckdb_holds(client, server, experiment, tmp
         [SANEX, "record", run["id"], "-o", str(out), "--url", server.url], capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 0, proc.stderr
-    cli = _by_entity(_chunks(out))
-    assert {p: _rows(grouped, p) for p in grouped} == {p: _rows(cli, p) for p in grouped}
+    cli = rrd.by_entity(rrd.chunks(out))
+    assert {p: rrd.rows(grouped, p) for p in grouped} == {p: rrd.rows(cli, p) for p in grouped}
 
 
-def test_an_experiment_recording_puts_each_run_under_its_own_path(client, experiment, tmp_path, rerun_env):  # noqa: F811
+def test_an_experiment_recording_puts_each_run_under_its_own_path(client, experiment, tmp_path, rerun_env):
     path = tmp_path / "exp.rrd"
     path.write_bytes(client.get(f"/experiments/{experiment['id']}/recording.rrd").content)
-    _verify(path, rerun_env)
-    grouped = _by_entity(_chunks(path))
+    rrd.verify(path, rerun_env)
+    grouped = rrd.by_entity(rrd.chunks(path))
     for variant in VARIANTS:
         for seed in (0, 1):
-            assert _rows(grouped, f"/{variant}/seed_{seed}/end_effector/trail") == 40
+            assert rrd.rows(grouped, f"/{variant}/seed_{seed}/end_effector/trail") == 40
     from rerun.chunk import RrdReader
 
     assert len(RrdReader(path).blueprints()) == 1
 
 
-def test_a_running_run_is_followed_live_until_it_ends(client, tmp_path, rerun_env):  # noqa: F811
+def test_a_running_run_is_followed_live_until_it_ends(client, tmp_path, rerun_env):
     config = {"episodes": 8, "steps_per_episode": 15}
     exp = client.post("/experiments", json={"name": "live", "variants": ["pca"], "seeds": [1], "config": config}).json()
     run_id = exp["runs"][0]["id"]
@@ -283,7 +265,7 @@ def test_a_running_run_is_followed_live_until_it_ends(client, tmp_path, rerun_en
     out = tmp_path / "follower"
     out.mkdir()
     follower = subprocess.Popen(
-        [_rerun_binary(), "download", live["url"], "-o", str(out)],
+        [rrd.rerun_binary(), "download", live["url"], "-o", str(out)],
         env=rerun_env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -292,14 +274,14 @@ def test_a_running_run_is_followed_live_until_it_ends(client, tmp_path, rerun_en
         seen_while_running = set()
         while client.get(f"/runs/{run_id}").json()["status"] == "running":
             files = list(out.glob("*.rrd"))
-            points = _trail_points(files[0]) if files else None
+            points = rrd.trail_points(files[0]) if files else None
             if points:
                 seen_while_running.add(points)
             time.sleep(0.2)
         assert client.get(f"/runs/{run_id}").json()["status"] == "succeeded"
         total = 8 * 15
         wait_for(
-            lambda: (files := list(out.glob("*.rrd"))) and _trail_points(files[0]) == total,
+            lambda: (files := list(out.glob("*.rrd"))) and rrd.trail_points(files[0]) == total,
             timeout=30,
             what="every episode at the follower",
         )

@@ -10,53 +10,21 @@ import signal
 import subprocess
 import threading
 
-import httpx
-import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
-from engine.config import ExperimentConfig
-from engine.runner import JobSpec, run_job
 from engine.strategies import STRATEGIES
 from engine.variants import DEAREST_FIRST
-from tests.server import Server, free_port, wait_for
+from tests.helpers.pairs import reference_pairs
+from tests.helpers.server import free_port, served_pairs, wait_experiment, wait_for
 
 SMALL = {"episodes": 3, "steps_per_episode": 4}
 
 
-def reference_pairs(variant: str, config: dict, seed: int) -> pa.Table:
-    """The same run, uninterrupted, in this process (what `sanex run` computes)."""
-    cfg = ExperimentConfig(**{**config, "seed": seed})
-    table = pa.concat_tables([r.pairs for r in run_job(JobSpec("ref", variant, cfg))])
-    return table.drop_columns(["run_id"])
-
-
-def served_pairs(client: httpx.Client, run_id: str) -> pa.Table:
-    response = client.get(f"/runs/{run_id}/pairs", params={"format": "parquet"})
-    assert response.status_code == 200
-    return pq.read_table(io.BytesIO(response.content)).drop_columns(["run_id"])
-
-
-def wait_experiment(client: httpx.Client, exp_id: str, timeout: float = 180.0) -> dict:
-    def done():
-        body = client.get(f"/experiments/{exp_id}").json()
-        return body if body["status"] not in ("queued", "running") else None
-
-    return wait_for(done, timeout, what=f"experiment {exp_id} to end")
-
-
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("serve"), workers=2).start()
-    yield s
-    s.stop()
-
-
-@pytest.fixture
-def client(server):
-    with server.client() as c:
-        yield c
+def server(serve):
+    return serve(workers=2)
 
 
 def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_formats(client):
@@ -219,9 +187,9 @@ def test_a_worker_killed_mid_run_is_replaced_and_the_run_resumes_bit_identically
     assert all(w["alive"] for w in client.get("/health").json()["workers"])
 
 
-def test_restarting_the_service_mid_experiment_completes_the_experiment(tmp_path):
+def test_restarting_the_service_mid_experiment_completes_the_experiment(serve, tmp_path):
     config = {"episodes": 8, "steps_per_episode": 8}
-    server = Server(tmp_path / "restart", workers=1).start()
+    server = serve(tmp_path / "restart", workers=1)
     with server.client() as c:
         exp = c.post(
             "/experiments", json={"variants": ["autoencoder", "baseline"], "seeds": [1], "config": config}
@@ -229,7 +197,7 @@ def test_restarting_the_service_mid_experiment_completes_the_experiment(tmp_path
         wait_for(lambda: c.get(f"/experiments/{exp['id']}").json()["episodes_done"] >= 2, what="progress")
     assert server.stop(signal.SIGTERM) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once shut down
     assert "Application shutdown complete" in server.log.read_text()
-    server = Server(tmp_path / "restart", workers=1, port=server.port).start()
+    server = serve(tmp_path / "restart", workers=1, port=server.port)
     try:
         with server.client() as c:
             before = c.get(f"/experiments/{exp['id']}").json()
@@ -242,16 +210,16 @@ def test_restarting_the_service_mid_experiment_completes_the_experiment(tmp_path
         server.stop()
 
 
-def test_a_sigkilled_service_loses_no_stored_episode(tmp_path):
+def test_a_sigkilled_service_loses_no_stored_episode(serve, tmp_path):
     config = {"episodes": 30, "steps_per_episode": 8}
-    server = Server(tmp_path / "crash", workers=1).start()
+    server = serve(tmp_path / "crash", workers=1)
     with server.client() as c:
         exp = c.post("/experiments", json={"variants": ["baseline"], "seeds": [4], "config": config}).json()
         run_id = exp["runs"][0]["id"]
         wait_for(lambda: c.get(f"/runs/{run_id}").json()["episodes_done"] >= 3, what="progress")
         stored = c.get(f"/runs/{run_id}").json()["episodes_done"]
     server.stop(signal.SIGKILL)
-    server = Server(tmp_path / "crash", workers=1, port=server.port).start()
+    server = serve(tmp_path / "crash", workers=1, port=server.port)
     try:
         with server.client() as c:
             assert c.get(f"/runs/{run_id}").json()["episodes_done"] >= stored
@@ -263,11 +231,11 @@ def test_a_sigkilled_service_loses_no_stored_episode(tmp_path):
         server.stop()
 
 
-def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_it(tmp_path):
+def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_it(serve, tmp_path):
     """SANEX_DUCKDB_MEMORY_LIMIT (or --duckdb-memory-limit) caps DuckDB's buffer pool; /health
     shows the cap in force, and an experiment runs to the same pairs under the smallest one
     allowed."""
-    server = Server(tmp_path / "capped", workers=1, env={"SANEX_DUCKDB_MEMORY_LIMIT": "64MiB"}).start()
+    server = serve(tmp_path / "capped", workers=1, env={"SANEX_DUCKDB_MEMORY_LIMIT": "64MiB"})
     try:
         with server.client() as c:
             assert c.get("/health").json()["duckdb_memory_limit"] == "64.0 MiB"

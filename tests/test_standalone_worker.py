@@ -8,8 +8,8 @@ import subprocess
 
 import pytest
 
-from tests.server import SANEX, Server, wait_for
-from tests.test_service import reference_pairs, served_pairs, wait_experiment
+from tests.helpers.pairs import reference_pairs
+from tests.helpers.server import SANEX, served_pairs, wait_experiment, wait_for
 
 
 def start_worker(url: str, log) -> subprocess.Popen:
@@ -17,8 +17,8 @@ def start_worker(url: str, log) -> subprocess.Popen:
 
 
 @pytest.fixture
-def server(tmp_path):
-    s = Server(tmp_path, workers=0, env={"SANEX_LEASE_SECONDS": "4"}).start()
+def server(serve, tmp_path):
+    s = serve(tmp_path, workers=0, env={"SANEX_LEASE_SECONDS": "4"})
     yield s
     s.stop()
 

@@ -1,16 +1,22 @@
-"""A real `sanex serve` on a loopback port, in its own process, for the tests."""
+"""A real `sanex serve` on a loopback port, in its own process, and what the tests ask of it.
+
+conftest.py's `serve` fixture is the one way the tests start one."""
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 SANEX = str(Path(sys.executable).with_name("sanex"))
 
@@ -21,6 +27,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_for(predicate, timeout: float = 120.0, interval: float = 0.2, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def every_worker_started(health: dict) -> bool:
+    """Up once every embedded worker process has started."""
+    return all(w["pid"] for w in health["workers"])
+
+
 class Server:
     def __init__(
         self,
@@ -29,12 +50,14 @@ class Server:
         port: int | None = None,
         env: dict | None = None,
         extra_args: list[str] | None = None,
+        ready: Callable[[dict], bool] = every_worker_started,
     ) -> None:
         self.data_dir, self.workers = data_dir, workers
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {**os.environ, **(env or {})}
         self.extra_args = extra_args or []
+        self.ready = ready
         self.proc: subprocess.Popen | None = None
         self.log = data_dir / f"serve-{self.port}.log"
 
@@ -71,11 +94,8 @@ class Server:
         wait_for(up, timeout, what="sanex serve to come up: " + str(self.log))
         return self
 
-    def ready(self, health: dict) -> bool:
-        """Up once every embedded worker process has started."""
-        return all(w["pid"] for w in health["workers"])
-
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
+        """Stop the service (a no-op once it has exited) and return its exit code."""
         assert self.proc is not None
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
@@ -91,11 +111,15 @@ class Server:
         return httpx.Client(base_url=self.url, timeout=30.0)
 
 
-def wait_for(predicate, timeout: float = 120.0, interval: float = 0.2, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out waiting for {what}")
+def wait_experiment(client: httpx.Client, exp_id: str, timeout: float = 180.0) -> dict:
+    def done():
+        body = client.get(f"/experiments/{exp_id}").json()
+        return body if body["status"] not in ("queued", "running") else None
+
+    return wait_for(done, timeout, what=f"experiment {exp_id} to end")
+
+
+def served_pairs(client: httpx.Client, run_id: str) -> pa.Table:
+    response = client.get(f"/runs/{run_id}/pairs", params={"format": "parquet"})
+    assert response.status_code == 200
+    return pq.read_table(io.BytesIO(response.content)).drop_columns(["run_id"])
