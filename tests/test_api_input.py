@@ -141,6 +141,7 @@ def test_booleans_are_not_numbers_in_a_workers_requests(client, route, body, fie
     assert client.get(f"/runs/{run_id}").json()["status"] == "queued"  # nothing changed
 
 
+@pytest.mark.slow
 def test_schemathesis_finds_no_server_error_and_no_response_contradicting_the_schema(server):
     """Every check but positive_data_acceptance: this server's cap on experiment size (and the
     uniqueness of an idempotent submission) refuse some schema-valid bodies by design."""

@@ -28,6 +28,7 @@ def submit(server, *args, timeout=180):
     )
 
 
+@pytest.mark.slow
 def test_submit_waits_with_progress_and_reports_success(server, tmp_path):
     config = tmp_path / "c.json"
     config.write_text(json.dumps({"episodes": 2, "steps_per_episode": 3}))
@@ -71,6 +72,7 @@ def test_submit_to_an_unreachable_service_exits_1():
     assert proc.returncode == 1 and "cannot reach" in proc.stderr
 
 
+@pytest.mark.slow
 def test_the_readme_demo_command_runs_the_demo_to_completion(tmp_path):
     port = free_port()
     env = {**os.environ, "SANEX_PORT": str(port), "SANEX_DATA_DIR": str(tmp_path / "data")}

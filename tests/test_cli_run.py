@@ -15,6 +15,7 @@ PAIR_COLUMNS = (
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["baseline", "pca", "autoencoder", "uniform", "max_speed"])
 def test_a_short_run_writes_one_row_per_decision_step(tmp_path, sanex_cmd, variant):
     db = tmp_path / "runs.duckdb"
@@ -36,6 +37,7 @@ def test_a_short_run_writes_one_row_per_decision_step(tmp_path, sanex_cmd, varia
     assert "torch" in json.loads(versions)
 
 
+@pytest.mark.slow
 def test_a_config_file_sets_any_field(tmp_path, sanex_cmd):
     config = tmp_path / "c.json"
     config.write_text(json.dumps({"episodes": 2, "steps_per_episode": 4, "velocity_limit_deg_s": 5.0}))
@@ -51,6 +53,7 @@ def test_a_config_file_sets_any_field(tmp_path, sanex_cmd):
     assert con.execute("SELECT max(abs(a1)) FROM pairs").fetchall()[0][0] == pytest.approx(0.0872664626, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_search_flag_picks_the_lean_search_and_episodes_record_the_worker_memory(tmp_path, sanex_cmd):
     db = tmp_path / "lean.duckdb"
     proc = subprocess.run(

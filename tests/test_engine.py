@@ -30,6 +30,7 @@ def test_every_executed_action_is_inside_the_velocity_box(variant):
     assert np.abs(actions).max() <= LIMIT
 
 
+@pytest.mark.slow
 def test_the_arm_stays_within_its_joint_limits_over_a_long_run():
     config = ExperimentConfig(episodes=1, steps_per_episode=400, seed=1)
     result = next(run_job(JobSpec("r", "max_speed", config)))
@@ -179,6 +180,7 @@ def test_baseline_draws_are_truncated_gaussians_with_the_thesis_sigma():
     assert a.std() == pytest.approx(0.5037 * LIMIT, rel=0.03)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["baseline", "pca", "autoencoder"])
 def test_same_seed_same_pairs_other_seed_other_pairs(variant):
     a = run_pairs(variant, episodes=3, steps_per_episode=8, seed=7)
@@ -188,6 +190,7 @@ def test_same_seed_same_pairs_other_seed_other_pairs(variant):
     assert pairs_hash(a) != pairs_hash(c)
 
 
+@pytest.mark.slow
 def test_pairs_are_identical_in_another_process():
     code = (
         "import sys, pyarrow as pa; sys.path.insert(0, '.');"
@@ -209,6 +212,7 @@ def test_resuming_from_a_checkpoint_continues_exactly(variant):
         assert a.pairs.equals(b.pairs) and a.control_steps.equals(b.control_steps)
 
 
+@pytest.mark.slow
 def test_the_search_chooses_how_the_autoencoder_trains():
     """search: cma trains by torch's kernels (autograd's weights bit for bit, as the naive
     reference must see), search: lean by the compiled kernel: each strategy's weights after an
@@ -231,6 +235,7 @@ def test_the_search_chooses_how_the_autoencoder_trains():
         assert float((trained["lean"][key] - value).abs().max()) <= 1e-4 * float(value.abs().max()), key
 
 
+@pytest.mark.slow
 def test_autoencoder_trains_at_every_episode_end_and_its_loss_falls():
     config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=1)
     results = list(run_job(JobSpec("r", "autoencoder", config)))

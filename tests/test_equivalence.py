@@ -18,6 +18,8 @@ from engine.runner import JobSpec, run_job
 from engine.strategies import make_strategy
 from engine.strategies.novelty import constraint_penalty
 
+pytestmark = pytest.mark.slow  # every test runs the naive reference, which refits at every decision step
+
 COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
 
 

@@ -215,6 +215,7 @@ def baseline_runs():
     return [exploration_statistics("baseline", "cma", seed) for seed in SEEDS]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["pca", "autoencoder"])
 def test_lean_and_pycma_explore_alike(variant, baseline_runs):
     runs = {s: [exploration_statistics(variant, s, seed) for seed in SEEDS] for s in ("cma", "lean")}

@@ -25,6 +25,8 @@ from tests.helpers.server import SANEX, wait_experiment, wait_for
 CONFIG = {"episodes": 4, "steps_per_episode": 10}
 VARIANTS = ["baseline", "pca", "autoencoder", "uniform", "max_speed"]
 
+pytestmark = pytest.mark.slow  # nearly every test reads the one experiment of ten runs below
+
 
 @pytest.fixture(scope="module")
 def server(serve):

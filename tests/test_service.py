@@ -27,6 +27,7 @@ def server(serve):
     return serve(workers=2)
 
 
+@pytest.mark.slow
 def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_formats(client):
     body = {"name": "small", "variants": ["baseline", "pca", "autoencoder"], "seeds": [0, 1], "config": SMALL}
     response = client.post("/experiments", json=body)
@@ -75,6 +76,7 @@ def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_fo
     assert [r["episode"] for r in one] == [1] * 4
 
 
+@pytest.mark.slow
 def test_the_service_computes_what_sanex_run_computes(client):
     exp = client.post("/experiments", json={"variants": ["autoencoder"], "seeds": [5], "config": SMALL}).json()
     exp = wait_experiment(client, exp["id"])
@@ -129,6 +131,7 @@ def test_cancel_stops_a_running_run_within_an_episode_and_keeps_what_it_stored(c
     assert client.post(f"/runs/{running['id']}/cancel").json()["status"] == "cancelled"  # final, and idempotent
 
 
+@pytest.mark.slow
 def test_twenty_concurrent_submissions_and_reads_lose_nothing_and_duplicate_nothing(client, server):
     results: list[tuple[int, dict]] = []
     errors: list[BaseException] = []
@@ -171,6 +174,7 @@ def test_health_lists_the_worker_processes(client):
     assert all(w["alive"] and w["pid"] != os.getpid() for w in health["workers"])
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_run_is_replaced_and_the_run_resumes_bit_identically(client):
     config = {"episodes": 6, "steps_per_episode": 8}
     exp = client.post("/experiments", json={"name": "kill", "variants": ["pca"], "seeds": [2], "config": config}).json()
@@ -187,6 +191,7 @@ def test_a_worker_killed_mid_run_is_replaced_and_the_run_resumes_bit_identically
     assert all(w["alive"] for w in client.get("/health").json()["workers"])
 
 
+@pytest.mark.slow
 def test_restarting_the_service_mid_experiment_completes_the_experiment(serve, tmp_path):
     config = {"episodes": 8, "steps_per_episode": 8}
     server = serve(tmp_path / "restart", workers=1)
@@ -210,6 +215,7 @@ def test_restarting_the_service_mid_experiment_completes_the_experiment(serve, t
         server.stop()
 
 
+@pytest.mark.slow
 def test_a_sigkilled_service_loses_no_stored_episode(serve, tmp_path):
     config = {"episodes": 30, "steps_per_episode": 8}
     server = serve(tmp_path / "crash", workers=1)
@@ -231,6 +237,7 @@ def test_a_sigkilled_service_loses_no_stored_episode(serve, tmp_path):
         server.stop()
 
 
+@pytest.mark.slow
 def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_it(serve, tmp_path):
     """SANEX_DUCKDB_MEMORY_LIMIT (or --duckdb-memory-limit) caps DuckDB's buffer pool; /health
     shows the cap in force, and an experiment runs to the same pairs under the smallest one
@@ -247,6 +254,7 @@ def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_
         server.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "value, message", [("lots", "a size such as 512MiB"), ("1MiB", "at least 64MiB"), ("2 PB", "a size such as")]
 )

@@ -11,6 +11,8 @@ import pytest
 from tests.helpers.pairs import reference_pairs
 from tests.helpers.server import SANEX, served_pairs, wait_experiment, wait_for
 
+pytestmark = pytest.mark.slow  # a service and its workers per test, jobs run to the end
+
 
 def start_worker(url: str, log) -> subprocess.Popen:
     return subprocess.Popen([SANEX, "worker", "--url", url], stdout=log, stderr=subprocess.STDOUT)
