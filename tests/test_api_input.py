@@ -11,23 +11,13 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.server import Server
-
 CAP = 2000  # decision steps per experiment on this server
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(serve):
     # No embedded workers: what is accepted stays queued, so the fuzz never waits on a job.
-    s = Server(tmp_path_factory.mktemp("input"), workers=0, env={"SANEX_MAX_DECISION_STEPS": str(CAP)}).start()
-    yield s
-    s.stop()
-
-
-@pytest.fixture
-def client(server):
-    with server.client() as c:
-        yield c
+    return serve(workers=0, env={"SANEX_MAX_DECISION_STEPS": str(CAP)})
 
 
 def count(client: httpx.Client) -> tuple[int, int]:
@@ -151,6 +141,7 @@ def test_booleans_are_not_numbers_in_a_workers_requests(client, route, body, fie
     assert client.get(f"/runs/{run_id}").json()["status"] == "queued"  # nothing changed
 
 
+@pytest.mark.slow
 def test_schemathesis_finds_no_server_error_and_no_response_contradicting_the_schema(server):
     """Every check but positive_data_acceptance: this server's cap on experiment size (and the
     uniqueness of an idempotent submission) refuse some schema-valid bodies by design."""

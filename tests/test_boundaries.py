@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -89,3 +90,11 @@ def catalog_queue_calls(path: Path) -> list[str]:
 def test_only_the_job_manager_claims_leases_resumes_and_ends_attempts():
     calls = [c for pkg in ("service", "workers", "benchmarks") for p in modules(pkg) for c in catalog_queue_calls(p)]
     assert calls and all(c.startswith("service/jobs.py:") for c in calls), calls
+
+
+def test_no_test_module_imports_another():
+    """Shared test code lives in tests/conftest.py (fixtures) and tests/helpers (plain functions); the
+    source text is searched, so an import inside a string run by a subprocess counts too."""
+    importing = re.compile(r"\b(?:from|import)\s+(?:tests\.)?test_\w+")
+    for path in sorted((ROOT / "tests").rglob("*.py")):
+        assert not importing.search(path.read_text()), path

@@ -12,16 +12,14 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.server import SANEX, Server, free_port
+from tests.helpers.server import SANEX, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("client"), workers=2).start()
-    yield s
-    s.stop()
+def server(serve):
+    return serve(workers=2)
 
 
 def submit(server, *args, timeout=180):
@@ -30,6 +28,7 @@ def submit(server, *args, timeout=180):
     )
 
 
+@pytest.mark.slow
 def test_submit_waits_with_progress_and_reports_success(server, tmp_path):
     config = tmp_path / "c.json"
     config.write_text(json.dumps({"episodes": 2, "steps_per_episode": 3}))
@@ -73,6 +72,7 @@ def test_submit_to_an_unreachable_service_exits_1():
     assert proc.returncode == 1 and "cannot reach" in proc.stderr
 
 
+@pytest.mark.slow
 def test_the_readme_demo_command_runs_the_demo_to_completion(tmp_path):
     port = free_port()
     env = {**os.environ, "SANEX_PORT": str(port), "SANEX_DATA_DIR": str(tmp_path / "data")}
