@@ -62,7 +62,9 @@ def submit(client: httpx.Client, body: dict[str, Any]) -> tuple[dict, bool]:
     return response.json(), response.status_code == 201
 
 
-def _stream_once(client: httpx.Client, path: str, last_id: str | None) -> Iterator[tuple[str | None, str, Any]]:
+def stream_events(client: httpx.Client, path: str, last_id: str | None = None) -> Iterator[tuple[str | None, str, Any]]:
+    """One connection to the server-sent events of ``path`` (after ``last_id``, if given), as
+    (id, event, data) until the server closes it."""
     headers = {"Accept": "text/event-stream"} | ({"Last-Event-ID": last_id} if last_id is not None else {})
     with client.stream("GET", path, headers=headers) as response:
         if response.status_code >= 400:
@@ -95,7 +97,7 @@ def events(client: httpx.Client, path: str) -> Iterator[tuple[str, Any]]:
     broken_since: float | None = None
     while True:
         try:
-            for event_id, event, data in _stream_once(client, path, last_id):
+            for event_id, event, data in stream_events(client, path, last_id):
                 broken_since = None
                 if event_id is not None:
                     last_id = event_id
