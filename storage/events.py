@@ -37,6 +37,9 @@ STATE_COLUMNS = (
 )
 
 
+COLUMNS = "id, experiment_id, run_id, kind, logged_at, data"
+
+
 @dataclass(frozen=True)
 class Event:
     id: int
@@ -45,6 +48,10 @@ class Event:
     kind: str
     at: dt.datetime
     data: dict[str, Any]
+
+
+def _event(row: tuple) -> Event:
+    return Event(row[0], row[1], row[2], row[3], row[4], json.loads(row[5]))
 
 
 def record(
@@ -74,11 +81,10 @@ def after(
     assert (experiment_id is None) != (run_id is None), "one experiment or one run"
     column, value = ("experiment_id", experiment_id) if run_id is None else ("run_id", run_id)
     rows = cur.execute(
-        f"SELECT id, experiment_id, run_id, kind, logged_at, data FROM events WHERE {column} = ? AND id > ? "
-        "ORDER BY id LIMIT ?",
+        f"SELECT {COLUMNS} FROM events WHERE {column} = ? AND id > ? ORDER BY id LIMIT ?",
         [value, last_id, limit],
     ).fetchall()
-    return [Event(r[0], r[1], r[2], r[3], r[4], json.loads(r[5])) for r in rows]
+    return [_event(r) for r in rows]
 
 
 def last_id(cur: duckdb.DuckDBPyConnection, *, experiment_id: str | None = None, run_id: str | None = None) -> int:
@@ -86,6 +92,16 @@ def last_id(cur: duckdb.DuckDBPyConnection, *, experiment_id: str | None = None,
     assert (experiment_id is None) != (run_id is None), "one experiment or one run"
     column, value = ("experiment_id", experiment_id) if run_id is None else ("run_id", run_id)
     return cur.execute(f"SELECT coalesce(max(id), 0) FROM events WHERE {column} = ?", [value]).fetchall()[0][0]
+
+
+def latest_per_run(cur: duckdb.DuckDBPyConnection, experiment_id: str, kind: str) -> dict[str, Event]:
+    """The newest event of ``kind`` of each run of an experiment, by run id."""
+    rows = cur.execute(
+        f"SELECT {COLUMNS} FROM events WHERE experiment_id = ? AND kind = ? "
+        "QUALIFY row_number() OVER (PARTITION BY run_id ORDER BY id DESC) = 1",
+        [experiment_id, kind],
+    ).fetchall()
+    return {r[2]: _event(r) for r in rows}
 
 
 class EventLog(Database):
@@ -98,3 +114,6 @@ class EventLog(Database):
 
     def last_event_id(self, *, experiment_id: str | None = None, run_id: str | None = None) -> int:
         return last_id(self._cursor(), experiment_id=experiment_id, run_id=run_id)
+
+    def latest_events(self, experiment_id: str, kind: str) -> dict[str, Event]:
+        return latest_per_run(self._cursor(), experiment_id, kind)
