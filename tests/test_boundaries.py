@@ -23,6 +23,13 @@ def modules(package: str) -> list[Path]:
     return sorted((ROOT / package).rglob("*.py"))
 
 
+def test_engine_imports_nothing_of_ours_outside_the_engine():
+    for path in modules("engine"):
+        names = imports(path)
+        assert not names & {"service", "storage", "workers", "evaluation", "benchmarks"}, path
+        assert not names & {"fastapi", "uvicorn", "httpx", "duckdb", "rerun", "ray", "matplotlib"}, path
+
+
 def test_workers_import_no_web_database_or_recording_code():
     for path in modules("workers"):
         assert not imports(path) & {"service", "storage", "fastapi", "duckdb", "rerun", "uvicorn"}, path
@@ -37,7 +44,7 @@ def test_evaluation_is_pure_and_imports_only_the_engine_of_ours():
 
 
 def test_only_storage_imports_duckdb():
-    for package in ("service", "workers", "benchmarks"):
+    for package in ("engine", "evaluation", "service", "workers", "benchmarks"):
         for path in modules(package):
             assert "duckdb" not in imports(path), path
 
@@ -49,7 +56,10 @@ def test_storage_knows_nothing_of_the_http_layer_or_the_engine():
 
 def test_every_rerun_import_is_in_one_module():
     users = [
-        p for pkg in ("service", "workers", "storage", "benchmarks") for p in modules(pkg) if "rerun" in imports(p)
+        p
+        for pkg in ("engine", "evaluation", "service", "workers", "storage", "benchmarks")
+        for p in modules(pkg)
+        if "rerun" in imports(p)
     ]
     assert [p.relative_to(ROOT).as_posix() for p in users] == ["service/recording.py"]
 
@@ -57,7 +67,7 @@ def test_every_rerun_import_is_in_one_module():
 def test_ray_is_imported_only_by_its_executor():
     users = [
         p.relative_to(ROOT).as_posix()
-        for pkg in ("service", "workers", "storage")
+        for pkg in ("engine", "evaluation", "service", "workers", "storage", "benchmarks")
         for p in modules(pkg)
         if "ray" in imports(p)
     ]
