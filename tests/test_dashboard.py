@@ -12,7 +12,7 @@ from urllib.parse import urlsplit
 import pytest
 from playwright.sync_api import expect, sync_playwright
 
-from tests.helpers.server import Server, wait_for
+from tests.helpers.server import wait_for
 
 pytestmark = pytest.mark.skipif(
     shutil.which("chromium") is None and not os.environ.get("CI"),
@@ -31,10 +31,8 @@ HOSTILE = "<script>alert(1)</script>"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("dashboard"), workers=2).start()
-    yield s
-    s.stop()
+def server(serve):
+    return serve(workers=2)
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +112,8 @@ def test_the_form_shows_the_services_422_beside_the_field_it_names(watched, serv
     assert page.url.endswith("/ui/new")  # nothing submitted: the form stays
 
 
-def test_the_demo_preset_runs_to_100_percent_live_and_opens_its_report_figures_and_viewer(watched, server):
+@pytest.mark.slow
+def test_the_demo_preset_runs_to_100_percent_live_and_opens_its_report_figures_comparison_and_viewer(watched, server):
     page = watched.page
     page.goto(server.url + "/")
     page.click("text=New experiment")
@@ -140,6 +139,13 @@ def test_the_demo_preset_runs_to_100_percent_live_and_opens_its_report_figures_a
     with page.expect_navigation() as figure:
         page.locator("a.figure-link").first.click()
     assert figure.value.ok and figure.value.headers["content-type"] == "image/png"
+
+    page.goto(experiment_page)
+    page.click("text=with other experiments")
+    page.select_option('select[name="measure"]', "ee_voxels")
+    page.click('form.compare button[type="submit"]')
+    expect(page.locator("table.comparison tbody tr")).to_have_count(5)  # the strategies side by side
+    expect(page.locator("#comparison-figure rect")).to_have_count(5)
 
     page.goto(experiment_page)
     page.locator("tr[data-run] td a").first.click()  # the first run's page

@@ -17,7 +17,7 @@ from engine.runner import JobSpec, run_job
 from service.client import stream_events
 from service.events import episode_summary
 from storage.catalog import Catalog, NewRun, StaleAttempt
-from tests.helpers.server import SANEX, Server
+from tests.helpers.server import SANEX
 
 CONFIG = ExperimentConfig(episodes=2, steps_per_episode=3)
 
@@ -98,16 +98,8 @@ def test_an_episodes_summary_counts_coverage_over_every_pair_stored_so_far(episo
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("events"), workers=2).start()
-    yield s
-    s.stop()
-
-
-@pytest.fixture
-def client(server):
-    with server.client() as c:
-        yield c
+def server(serve):
+    return serve(workers=2)
 
 
 def submit(client, name: str, episodes: int = 3, steps: int = 3) -> dict:
@@ -161,9 +153,9 @@ def test_the_run_stream_has_ids_and_skips_what_a_reconnecting_client_saw(client)
 
 
 @pytest.mark.slow
-def test_sanex_submit_follows_the_stream_across_a_restart_of_the_service(tmp_path):
+def test_sanex_submit_follows_the_stream_across_a_restart_of_the_service(serve, tmp_path):
     # No worker at first: the experiment waits, so the restart surely comes while submit follows it.
-    first = Server(tmp_path / "data", workers=0).start()
+    first = serve(tmp_path / "data", workers=0)
     config = tmp_path / "c.json"
     config.write_text(json.dumps({"episodes": 3, "steps_per_episode": 5}))
     proc = subprocess.Popen(
@@ -172,14 +164,12 @@ def test_sanex_submit_follows_the_stream_across_a_restart_of_the_service(tmp_pat
         stderr=subprocess.PIPE,
         text=True,
     )
-    second = Server(tmp_path / "data", workers=1, port=first.port)
     try:
         assert "submitted" in proc.stdout.readline()
         first.stop()
-        second.start()
+        serve(tmp_path / "data", workers=1, port=first.port)
         out, err = proc.communicate(timeout=300)
     finally:
         proc.kill()
-        second.stop()
     assert proc.returncode == 0, err[-3000:]
     assert ": succeeded" in out and "3/3" in err

@@ -112,7 +112,7 @@ def compare_page(
     catalog: CatalogDep,
     experiment: Annotated[list[str], Query(max_length=20)] = [],  # noqa: B006 (FastAPI copies the default)
     measure: Annotated[str, Query(max_length=100)] = dashboard.COMPARISON_MEASURES[0],
-    checkpoint: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    checkpoint: Annotated[str, Query(pattern=r"^([1-9][0-9]{0,8})?$", description="empty: the largest all have")] = "",
 ) -> HTMLResponse:
     """Pick experiments, a measure and a checkpoint: the strategies side by side."""
     if measure not in dashboard.COMPARISON_MEASURES:
@@ -120,7 +120,8 @@ def compare_page(
         raise HTTPException(422, [{"loc": ["query", "measure"], "msg": f"one of {known}", "type": "value_error"}])
     choices = [v for v in dashboard.experiments(catalog) if v.episodes_done > 0]
     chosen = [v for v in choices if v.id in experiment]
-    comparison = dashboard.compare(catalog, chosen, measure, checkpoint) if chosen else None
+    episodes = int(checkpoint) if checkpoint else None
+    comparison = dashboard.compare(catalog, chosen, measure, episodes) if chosen else None
     chart = dashboard.bars(comparison) if comparison and comparison.variants else None
     return _page(
         "compare.html",
@@ -128,7 +129,7 @@ def compare_page(
         chosen={v.id for v in chosen},
         measure=measure,
         measures=MEASURE_LABELS,
-        checkpoint=checkpoint,
+        checkpoint=episodes,
         comparison=comparison,
         chart=chart,
         chart_size=(dashboard.CHART_WIDTH, dashboard.CHART_HEIGHT, dashboard.CHART_MARGIN),
