@@ -26,7 +26,8 @@ CHROMIUM_FLAGS = [
     "--disable-sync",
     "--no-first-run",
 ]
-SLOW_PAGE_MS = 300_000  # the longest a page may take here: a report computing, the viewer compiling
+SLOW_SECONDS = 300  # the longest a step may take here: a run, a report computing, the viewer compiling
+SLOW_PAGE_MS = SLOW_SECONDS * 1000
 HOSTILE = "<script>alert(1)</script>"
 
 
@@ -165,7 +166,7 @@ def test_a_hostile_name_shows_as_text_on_every_page_and_never_runs(watched, serv
             "config": {"episodes": 1, "steps_per_episode": 6},
         }
         exp = client.post("/experiments", json=body).json()
-        wait_for(lambda: client.get(f"/experiments/{exp['id']}").json()["status"] == "succeeded", 300)
+        wait_for(lambda: client.get(f"/experiments/{exp['id']}").json()["status"] == "succeeded", SLOW_SECONDS)
     page = watched.page
     pages = {
         "/?name=script": f'tr[data-experiment="{exp["id"]}"] td a',
@@ -187,7 +188,7 @@ def test_a_running_run_streams_live_into_the_viewer_from_its_page(watched, serve
     with server.client() as client:
         body = {"name": "live", "variants": ["pca"], "seeds": [0], "config": {"episodes": 1000, "steps_per_episode": 2}}
         run_id = client.post("/experiments", json=body).json()["runs"][0]["id"]
-        wait_for(lambda: client.get(f"/runs/{run_id}").json()["episodes_done"] > 0, 300, what="a stored episode")
+        wait_for(lambda: client.get(f"/runs/{run_id}").json()["episodes_done"] > 0, SLOW_SECONDS, what="an episode")
         stream = urlsplit(client.get(f"/runs/{run_id}/live").json()["url"])
         watched.allowed.add(f"http://{stream.netloc}")  # the run's live stream, a port the service opened for it
         try:
@@ -195,6 +196,10 @@ def test_a_running_run_streams_live_into_the_viewer_from_its_page(watched, serve
             page.goto(server.url + f"/ui/runs/{run_id}")
             page.click("#live-link")
             expect(page.locator("body")).to_have_attribute("data-viewer", "started")
-            wait_for(lambda: any(stream.netloc in url for url in watched.requests), 120, what="the viewer to connect")
+
+            def connected() -> bool:
+                return any(stream.netloc in url for url in watched.requests)
+
+            wait_for(connected, SLOW_SECONDS, what=f"the viewer to connect to {stream.netloc}")
         finally:
             client.post(f"/runs/{run_id}/cancel")
