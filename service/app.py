@@ -17,10 +17,13 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
+from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.dashboard import WebViewerFiles
 from service.jobs import JobManager
-from service.routers import evaluation, experiments, health, recordings, runs, workers
+from service.routers import dashboard, evaluation, experiments, health, recordings, runs, workers
 from service.settings import Settings
 from service.visualise import LiveHub
 from storage.catalog import Catalog
@@ -42,6 +45,7 @@ def create_app(settings: Settings) -> FastAPI:
         live = LiveHub(catalog, settings.host)
         jobs = JobManager(catalog, make_executor(settings), settings.lease_seconds, listeners=[live])
         app.state.settings, app.state.catalog, app.state.jobs, app.state.live = settings, catalog, jobs, live
+        app.state.web_viewer = WebViewerFiles(settings.data_dir)
         jobs.start()
         try:
             yield
@@ -50,14 +54,19 @@ def create_app(settings: Settings) -> FastAPI:
             live.close()
             catalog.close()
 
-    app = FastAPI(
+    # /docs with its assets served from here (fastapi-offline), not from a CDN; /redoc is the
+    # dashboard's (service.routers.dashboard), from the same package's copy of ReDoc.
+    app = FastAPIOffline(
+        redoc_url=None,
+        static_url=dashboard.DOCS_ASSETS,
         title="sanex",
         version="0.1.0",
         lifespan=lifespan,
         description="State-action novelty exploration of a simulated KUKA iiwa: experiments, runs, pairs.",
     )
-    for module in (health, experiments, runs, evaluation, recordings, workers):
+    for module in (health, experiments, runs, evaluation, recordings, workers, dashboard):
         app.include_router(module.router)
+    app.mount("/ui/static", StaticFiles(directory=dashboard.STATIC_DIR), name="dashboard-static")
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     return app

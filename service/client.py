@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import httpx
-
-from storage.states import TERMINAL
 
 # Presets of `sanex submit --preset`: the thesis' protocol, and small ones for a first look.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -30,7 +30,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "config": {"episodes": 5, "steps_per_episode": 30},
     },
 }
-POLL_SECONDS = 0.5
+RECONNECT_SECONDS = 60.0  # how long a follower keeps reconnecting to a stream that broke off
+RETRY_SECONDS = 1.0  # the pause before each reconnection
 
 
 class ServiceError(Exception):
@@ -61,32 +62,88 @@ def submit(client: httpx.Client, body: dict[str, Any]) -> tuple[dict, bool]:
     return response.json(), response.status_code == 201
 
 
+def stream_events(client: httpx.Client, path: str, last_id: str | None = None) -> Iterator[tuple[str | None, str, Any]]:
+    """One connection to the server-sent events of ``path`` (after ``last_id``, if given), as
+    (id, event, data) until the server closes it."""
+    headers = {"Accept": "text/event-stream"} | ({"Last-Event-ID": last_id} if last_id is not None else {})
+    with client.stream("GET", path, headers=headers) as response:
+        if response.status_code >= 400:
+            response.read()
+            raise ServiceError(response.status_code, _detail(response))
+        event_id, event, data = None, "message", []
+        for line in response.iter_lines():
+            if not line:  # a blank line ends an event
+                if data:
+                    yield event_id, event, json.loads("\n".join(data))
+                event_id, event, data = None, "message", []
+            elif line.startswith(":"):
+                continue  # a comment: the server's keep-alive
+            else:
+                field, _, value = line.partition(":")
+                value = value.removeprefix(" ")
+                if field == "id":
+                    event_id = value
+                elif field == "event":
+                    event = value
+                elif field == "data":
+                    data.append(value)
+
+
+def events(client: httpx.Client, path: str) -> Iterator[tuple[str, Any]]:
+    """The server-sent events of ``path`` as (event, data) until its ``end`` event. When the
+    connection breaks (the service restarts, the network drops), reconnect with the last id
+    seen, so no event is lost; give up after ``RECONNECT_SECONDS`` without a connection."""
+    last_id: str | None = None
+    broken_since: float | None = None
+    while True:
+        try:
+            for event_id, event, data in stream_events(client, path, last_id):
+                broken_since = None
+                if event_id is not None:
+                    last_id = event_id
+                yield event, data
+                if event == "end":
+                    return
+        except httpx.TransportError:
+            pass
+        # The stream ended without its end event, or broke: reconnect.
+        broken_since = broken_since or time.monotonic()
+        if time.monotonic() - broken_since > RECONNECT_SECONDS:
+            raise httpx.ConnectError(f"the event stream {path} broke off and did not come back")
+        time.sleep(RETRY_SECONDS)
+
+
 def follow(client: httpx.Client, experiment_id: str, show_progress: bool = True) -> dict:
-    """Poll until every run has ended, with one progress bar per run."""
+    """Follow the experiment's event stream until every run has ended, with one progress bar
+    per run; return the experiment as it ended."""
     from tqdm import tqdm
 
-    experiment = request(client, "GET", f"/experiments/{experiment_id}").json()
-    bars = {
-        r["id"]: tqdm(
-            total=r["episodes_total"],
-            desc=f"{r['variant']:>11} seed {r['seed']}",
-            unit="ep",
-            position=i,
-            leave=True,
-            disable=not show_progress,
-        )
-        for i, r in enumerate(experiment["runs"])
-    }
+    bars: dict[str, tqdm] = {}
+
+    def show(run_id: str, run: dict) -> None:
+        bar = bars[run_id]
+        bar.update(run["episodes_done"] - bar.n)
+        bar.set_postfix_str(run["status"])
+
     try:
-        while True:
-            for run in experiment["runs"]:
-                bar = bars[run["id"]]
-                bar.update(run["episodes_done"] - bar.n)
-                bar.set_postfix_str(run["status"])
-            if experiment["status"] in TERMINAL:
-                return experiment
-            time.sleep(POLL_SECONDS)
-            experiment = request(client, "GET", f"/experiments/{experiment_id}").json()
+        for event, data in events(client, f"/experiments/{experiment_id}/events"):
+            if event == "experiment":
+                for i, r in enumerate(data["runs"]):
+                    bars.setdefault(
+                        r["id"],
+                        tqdm(
+                            total=r["episodes_total"],
+                            desc=f"{r['variant']:>11} seed {r['seed']}",
+                            unit="ep",
+                            position=i,
+                            leave=True,
+                            disable=not show_progress,
+                        ),
+                    )
+                    show(r["id"], r)
+            elif event in ("run", "episode"):
+                show(data["run_id"], data)
+        return request(client, "GET", f"/experiments/{experiment_id}").json()
     finally:
         for bar in bars.values():
             bar.close()

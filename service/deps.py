@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, Header, HTTPException, Request
 
 from service.jobs import JobManager
 from service.settings import Settings
@@ -44,3 +44,6 @@ def get_experiment(experiment_id: str, catalog: CatalogDep) -> ExperimentRecord:
 
 RunDep = Annotated[RunRecord, Depends(get_run)]
 ExperimentDep = Annotated[ExperimentRecord, Depends(get_experiment)]
+
+# The id of the last server-sent event a reconnecting client saw (EventSource sends it itself).
+LastEventId = Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=2**63 - 1)]

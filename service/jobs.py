@@ -20,6 +20,7 @@ import pyarrow as pa
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, ResumeState
+from service.events import episode_summary
 from storage.catalog import Catalog, Claim, RunRecord, StaleAttempt
 from storage.states import TERMINAL, Outcome
 from workers.executors import Episode, Executor, Failed, Finished, JobHandle
@@ -164,9 +165,20 @@ class JobManager:
         timings: dict[str, float],
         train_losses: list[float],
     ) -> bool:
-        """Store one episode (for embedded and standalone workers alike); True: the job should stop."""
+        """Store one episode (for embedded and standalone workers alike); True: the job should stop.
+        Its event carries the per-episode metrics of ``service.events.episode_summary``."""
+        summary = episode_summary(self.catalog.pairs_table(run_id), pairs, train_losses)
         stop = self.catalog.store_episode(
-            run_id, attempt, episode, pairs, control_steps, checkpoint, timings, train_losses, self.lease_seconds
+            run_id,
+            attempt,
+            episode,
+            pairs,
+            control_steps,
+            checkpoint,
+            timings,
+            train_losses,
+            self.lease_seconds,
+            summary=summary,
         )
         for listener in self.listeners:
             listener.episode_stored(run_id, pairs, control_steps)

@@ -158,3 +158,5 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {
 INVALID: dict[int | str, dict[str, Any]] = {
     422: {"model": ValidationErrorBody, "description": "Invalid input; `loc` names the field"}
 }
+# The same, for routes whose success is not JSON (server-sent events): their 422 still is.
+INVALID_JSON: dict[int | str, dict[str, Any]] = {422: {**INVALID[422], "content": {"application/json": {}}}}

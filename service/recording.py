@@ -28,9 +28,13 @@ prefix, so several robots do not share (and fight over) one set of frame names.
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -426,6 +430,55 @@ class LiveRecording:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# ----------------------------------------------------------------------------- web viewer
+
+# rerun's web viewer: its script and its Wasm module, named as rerun's own page loads them.
+WEB_VIEWER_VERSION = rr.__version__
+WEB_VIEWER_ASSETS = {"re_viewer.js": "text/javascript", "re_viewer_bg.wasm": "application/wasm"}
+_WEB_VIEWER_HOST = """
+import sys, threading
+import rerun
+rerun.serve_web_viewer(web_port=int(sys.argv[1]), open_browser=False)
+threading.Event().wait()
+"""
+
+
+def copy_web_viewer(destination: Path, port: int, timeout: float = 60.0) -> None:
+    """Write the web viewer that ships inside rerun-sdk (``WEB_VIEWER_ASSETS``) into ``destination``.
+
+    rerun hosts it only from its own HTTP server, which listens on every interface and cannot
+    be stopped once started; a child process hosts it on ``port`` for the copy and is ended
+    after it, so the service itself never opens that port. Each file is written under a
+    temporary name and renamed, so a reader never sees half a file."""
+    import httpx
+
+    destination.mkdir(parents=True, exist_ok=True)
+    host = subprocess.Popen(
+        [sys.executable, "-c", _WEB_VIEWER_HOST, str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    try:
+        deadline = time.monotonic() + timeout
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=timeout) as client:
+            for name in WEB_VIEWER_ASSETS:
+                while True:
+                    try:
+                        with client.stream("GET", f"/{name}") as response:
+                            response.raise_for_status()
+                            partial = destination / f".{name}.part"
+                            with partial.open("wb") as out:
+                                for chunk in response.iter_bytes():
+                                    out.write(chunk)
+                            partial.replace(destination / name)
+                        break
+                    except httpx.TransportError:
+                        if host.poll() is not None or time.monotonic() > deadline:
+                            raise
+                        time.sleep(0.1)  # not listening yet
+    finally:
+        host.kill()
+        host.wait()
 
 
 # ----------------------------------------------------------------------------- colours

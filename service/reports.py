@@ -308,20 +308,22 @@ figcaption, .caption { color: #555; font-size: 0.9em; }
 """
 
 
-def render_html(report: Report, figures: dict[str, bytes]) -> str:
-    """A self-contained HTML page: the tables of render_markdown and every figure inline (base64 PNG)."""
+def render_html(report: Report, figures: dict[str, bytes], name: str | None = None) -> str:
+    """A self-contained HTML page: the tables of render_markdown and every figure inline (base64 PNG),
+    headed by the experiment's ``name`` (as text, whatever it holds)."""
     e = html.escape
     intro, choices = _preamble(report)
+    named = f": {name}" if name else ""
     out = [
         "<!DOCTYPE html>",
         '<html lang="en">',
         "<head>",
         '<meta charset="utf-8">',
-        "<title>sanex experiment report</title>",
+        f"<title>sanex experiment report{e(named)}</title>",
         f"<style>{_CSS}</style>",
         "</head>",
         "<body>",
-        "<h1>Experiment report</h1>",
+        f"<h1>Experiment report{e(named)}</h1>",
         f"<p>{e(intro)}</p>",
         "<ul>",
     ]

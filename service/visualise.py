@@ -10,11 +10,12 @@ import threading
 import numpy as np
 import pyarrow as pa
 
-from engine.config import ExperimentConfig
+from engine.config import N_JOINTS, ExperimentConfig
 from engine.density import gaussian_kde_log_density
-from evaluation.data import RunData, default_joint_limits
+from evaluation.data import RunData
 from evaluation.encoders import fit_encoder, own_encoder
-from evaluation.metrics import entropy_per_dimension, joint_grid_cells, workspace_voxels
+from evaluation.metrics import entropy_per_dimension
+from evaluation.progress import episode_progress
 from service.evaluation import load_run
 from service.recording import LiveRecording, RunInfo, experiment_recording, run_recording
 from storage.catalog import Catalog, RunRecord
@@ -38,7 +39,6 @@ def episode_metrics(data: RunData, codes: np.ndarray, pairs: pa.Table) -> list[d
     """Per episode, cumulative over episodes 0..e: entropy of the codes (mean over dimensions,
     Eq. 5.1), joint-grid cells and end-effector voxels; and the episode's mean |a| and mean log
     density of the chosen pairs under the search's KDE (novelty variants only)."""
-    lower, upper = default_joint_limits()
     log_density = pairs.column("log_density").to_numpy(zero_copy_only=False)
     out = []
     for e in range(data.episodes_available):
@@ -46,9 +46,7 @@ def episode_metrics(data: RunData, codes: np.ndarray, pairs: pa.Table) -> list[d
         entry = {
             "episode": e,
             "entropy_bits": float(np.mean(entropy_per_dimension(codes[:end]))),
-            "joint_grid_cells": joint_grid_cells(data.pairs[:end, :7], lower, upper),
-            "ee_voxels": workspace_voxels(data.ee[:end]),
-            "mean_abs_action_deg_s": float(np.degrees(np.abs(data.pairs[start:end, 14:]).mean())),
+            **episode_progress(data.pairs[:end, :N_JOINTS], data.ee[:end], data.pairs[start:end, 2 * N_JOINTS :]),
         }
         chosen = log_density[start:end].astype(float)
         if np.isfinite(chosen).any():

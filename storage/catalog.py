@@ -6,13 +6,16 @@ halves of what it holds:
 * the queue (storage/queue.py): experiments, runs, attempts and leases, the one write of an
   episode, and the status changes of storage/states.py;
 * the results (storage/results.py): the stored pairs, control steps, episodes and checkpoints,
-  and the caches of metric values and reports.
+  and the caches of metric values and reports;
+* the event log (storage/events.py): one event per change of a run, which the queue appends in
+  the change's own transaction.
 
 The records and errors its methods hand out are importable from here.
 """
 
 from __future__ import annotations
 
+from storage.events import EventLog
 from storage.queue import Claim, ExperimentRecord, NewRun, RunQueue, RunRecord, StaleAttempt, new_id
 from storage.results import Results
 from storage.states import IllegalTransition
@@ -29,5 +32,5 @@ __all__ = [
 ]
 
 
-class Catalog(RunQueue, Results):
-    """One DuckDB file: its queue and its results, over one connection and one write lock."""
+class Catalog(RunQueue, Results, EventLog):
+    """One DuckDB file: its queue, its results and its event log, over one connection and one write lock."""

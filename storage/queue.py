@@ -30,6 +30,7 @@ from typing import Any
 import duckdb
 import pyarrow as pa
 
+from storage import events
 from storage.database import Database, first, now
 from storage.states import TERMINAL, IllegalTransition, Outcome, RunStatus, check_transition
 
@@ -163,11 +164,12 @@ class RunQueue(Database):
             )
             versions = json.dumps(package_versions)
             for run in runs:
+                run_id = new_id("run")
                 _insert(
                     cur,
                     "runs",
                     {
-                        "id": new_id("run"),
+                        "id": run_id,
                         "experiment_id": experiment.id,
                         "variant": run.variant,
                         "seed": run.seed,
@@ -186,6 +188,7 @@ class RunQueue(Database):
                         "updated_at": created,
                     },
                 )
+                events.record(cur, run_id, events.RUN, created)
             return experiment, True
 
     def get_experiment(self, experiment_id: str) -> ExperimentRecord | None:
@@ -268,6 +271,7 @@ class RunQueue(Database):
                 "attempts",
                 {"run_id": run_id, "attempt": 1, "worker": "cli", "first_episode": 0, "started_at": created},
             )
+            events.record(cur, run_id, events.RUN, created)
         run = self.get_run(run_id)
         assert run is not None
         return run
@@ -312,6 +316,7 @@ class RunQueue(Database):
                     "started_at": started,
                 },
             )
+            events.record(cur, run_id, events.RUN, started)
         run = self.get_run(run_id)
         assert run is not None
         return Claim(run, attempt)
@@ -368,8 +373,10 @@ class RunQueue(Database):
         timings: dict[str, float],
         train_losses: list[float],
         lease_seconds: float = 600.0,
+        summary: dict[str, Any] | None = None,
     ) -> bool:
-        """Commit one whole episode; returns whether the run should stop (cancel requested)."""
+        """Commit one whole episode; returns whether the run should stop (cancel requested).
+        ``summary`` (numbers such as per-episode metrics) goes into the episode's event."""
         with self._transaction() as cur:
             _, _, done, total, cancel, _ = self._current(cur, run_id, attempt)
             if episode != done or episode >= total:
@@ -404,6 +411,8 @@ class RunQueue(Database):
                 "UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = ?, updated_at = ? WHERE id = ?",
                 [stored + dt.timedelta(seconds=lease_seconds), stored, run_id],
             )
+            episode_event = {"episode": episode, "attempt": attempt, "seconds": timings.get("total", 0.0)}
+            events.record(cur, run_id, events.EPISODE, stored, {**episode_event, **(summary or {})})
             return bool(cancel)
 
     def finish_attempt(self, run_id: str, attempt: int, outcome: Outcome, error: str | None = None) -> RunRecord:
@@ -467,6 +476,7 @@ class RunQueue(Database):
             "WHERE id = ? AND status = ?",
             [new, error, partial, changed, new in TERMINAL, changed, new == RunStatus.RUNNING, run_id, old],
         )
+        events.record(cur, run_id, events.RUN, changed)
 
     def request_cancel(self, run_id: str) -> RunRecord | None:
         """A queued run is cancelled at once; a running one stops after its current episode."""
@@ -478,7 +488,9 @@ class RunQueue(Database):
             if status == RunStatus.QUEUED:
                 self._transition(cur, run_id, RunStatus.QUEUED, RunStatus.CANCELLED, partial=done > 0)
             elif status == RunStatus.RUNNING:
-                cur.execute("UPDATE runs SET cancel_requested = TRUE, updated_at = ? WHERE id = ?", [now(), run_id])
+                asked = now()
+                cur.execute("UPDATE runs SET cancel_requested = TRUE, updated_at = ? WHERE id = ?", [asked, run_id])
+                events.record(cur, run_id, events.RUN, asked)
         return self.get_run(run_id)
 
     def requeue_orphans(self, reason: str) -> list[str]:

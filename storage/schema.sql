@@ -98,3 +98,14 @@ CREATE TABLE IF NOT EXISTS reports (
     computed_at   TIMESTAMPTZ NOT NULL,
     PRIMARY KEY (experiment_id, key)
 );
+-- The event log of the server-sent event streams (storage/events.py): one row per change of a
+-- run, appended in the transaction that made it; id is the stream's event id.
+CREATE SEQUENCE IF NOT EXISTS event_order;
+CREATE TABLE IF NOT EXISTS events (
+    id             BIGINT PRIMARY KEY,
+    experiment_id  VARCHAR,
+    run_id         VARCHAR NOT NULL,
+    kind           VARCHAR NOT NULL,   -- 'run' (status, attempts, cancel request) or 'episode' (one stored)
+    logged_at      TIMESTAMPTZ NOT NULL,
+    data           JSON NOT NULL       -- the run's state after the change (+ an episode's numbers)
+);

@@ -129,3 +129,9 @@ def test_figures_work_without_autoencoder_runs(runs):
     some = [r for r in runs if r.variant in ("baseline", "pca")]
     figs = figures(evaluate_experiment(some, [2]).figures)
     assert tuple(figs) == FIGURE_NAMES and all(f.startswith(PNG_MAGIC) for f in figs.values())
+
+
+def test_html_shows_the_experiments_name_as_text(report, figs):
+    page = render_html(report, figs, "<script>alert(1)</script> & co")
+    assert "<script>" not in page
+    assert "<h1>Experiment report: &lt;script&gt;alert(1)&lt;/script&gt; &amp; co</h1>" in page

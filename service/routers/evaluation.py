@@ -84,7 +84,7 @@ def get_report(
     if format == "markdown":
         return PlainTextResponse(reports.render_markdown(report), media_type="text/markdown")
     if format == "html":
-        return HTMLResponse(reports.render_html(report, pngs))
+        return HTMLResponse(reports.render_html(report, pngs, experiment.name))
     return Response(content=json.dumps(report.model_dump(mode="json")), media_type="application/json")
 
 

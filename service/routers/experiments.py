@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response, status
 from fastapi.exceptions import RequestValidationError
+from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from engine.provenance import code_version, package_versions
 from engine.variants import DEAREST_FIRST
-from service.deps import CatalogDep, ExperimentDep, SettingsDep
-from service.models import INVALID, NOT_FOUND, CancelResult, Experiment, ExperimentCreate
+from service.deps import CatalogDep, ExperimentDep, LastEventId, SettingsDep
+from service.events import experiment_stream
+from service.models import INVALID, INVALID_JSON, NOT_FOUND, CancelResult, Experiment, ExperimentCreate
 from service.views import experiment_view
 from storage.catalog import NewRun
 from storage.states import TERMINAL, RunStatus
@@ -89,6 +92,19 @@ def list_experiments(
 @router.get("/{experiment_id}", response_model=Experiment, responses=NOT_FOUND)
 def get_experiment(experiment: ExperimentDep, catalog: CatalogDep) -> Experiment:
     return experiment_view(catalog, experiment)
+
+
+@router.get("/{experiment_id}/events", response_class=EventSourceResponse, responses={**NOT_FOUND, **INVALID_JSON})
+async def experiment_events(
+    experiment: ExperimentDep, catalog: CatalogDep, last_event_id: LastEventId = None
+) -> AsyncIterator[ServerSentEvent]:
+    """Server-sent events of every run of the experiment: ``experiment`` (the whole experiment,
+    on a fresh connection), then ``run`` (a change of status, attempts or cancel request) and
+    ``episode`` (an episode stored, with its metrics: coverage so far, mean |a|, the
+    autoencoder's last loss), each with an id and the run's whole state after it; ``end`` when
+    every run has ended. Reconnecting with ``Last-Event-ID`` resumes after that event."""
+    async for event in experiment_stream(catalog, experiment.id, last_event_id):
+        yield event
 
 
 @router.post("/{experiment_id}/cancel", response_model=CancelResult, responses=NOT_FOUND)

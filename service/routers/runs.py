@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import AsyncIterator
 from typing import Annotated, Literal
 
@@ -10,15 +9,14 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from service.deps import CatalogDep, RunDep
-from service.models import INVALID, NOT_FOUND, EpisodeInfo, Run, RunDetail
+from service.deps import CatalogDep, LastEventId, RunDep
+from service.events import run_stream
+from service.models import INVALID, INVALID_JSON, NOT_FOUND, EpisodeInfo, Run, RunDetail
 from service.streams import csv_stream, json_stream, parquet_stream
 from service.views import run_detail, run_view
-from storage.states import TERMINAL
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
-EVENT_POLL_SECONDS = 0.25
 MEDIA = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
 STREAMS = {"parquet": parquet_stream, "csv": csv_stream, "json": json_stream}
 Episode = Annotated[int | None, Query(ge=0, le=2**31 - 1)]
@@ -73,22 +71,15 @@ def get_pairs(
     )
 
 
-@router.get("/{run_id}/events", response_class=EventSourceResponse, responses=NOT_FOUND)
-async def run_events(run: RunDep, catalog: CatalogDep) -> AsyncIterator[ServerSentEvent]:
-    """Server-sent events: one ``progress`` event per change of status, episodes or attempts,
-    then ``end`` when the run has ended."""
-    last = None
-    while True:
-        current = await asyncio.to_thread(catalog.get_run, run.id)
-        assert current is not None
-        key = (current.status, current.episodes_done, current.attempts, current.cancel_requested)
-        if key != last:
-            last = key
-            yield ServerSentEvent(event="progress", data=run_view(current).model_dump(mode="json"))
-        if current.status in TERMINAL:
-            yield ServerSentEvent(event="end", data={"status": current.status})
-            return
-        await asyncio.sleep(EVENT_POLL_SECONDS)
+@router.get("/{run_id}/events", response_class=EventSourceResponse, responses={**NOT_FOUND, **INVALID_JSON})
+async def run_events(
+    run: RunDep, catalog: CatalogDep, last_event_id: LastEventId = None
+) -> AsyncIterator[ServerSentEvent]:
+    """Server-sent events: one ``progress`` event per change of status, episodes, attempts or
+    cancel request, each with an id; then ``end`` when the run has ended. Reconnecting with
+    ``Last-Event-ID`` skips what the client has seen already."""
+    async for event in run_stream(catalog, run.id, last_event_id):
+        yield event
 
 
 @router.get("/{run_id}/episodes", response_model=list[EpisodeInfo], responses=NOT_FOUND)

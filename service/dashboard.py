@@ -1,0 +1,204 @@
+"""What the dashboard's pages show, gathered from the catalog and the evaluation: the list of
+experiments with its filters, the submission form's fields, the comparison of experiments,
+and the local copy of rerun's web viewer. The pages themselves are ``service.routers.dashboard``."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from engine.variants import LABELS, TABLE_ORDER
+from evaluation.models import COVERAGE_MEASURES
+from service.evaluation import EvaluationError, report_cached
+from service.models import Experiment, ExperimentSettings
+from service.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION, copy_web_viewer
+from service.reports import format_number
+from service.views import experiment_view
+from service.visualise import free_port
+from storage.catalog import Catalog
+
+LISTED = 1000  # the newest experiments the list and the comparison choose from
+
+
+def experiments(catalog: Catalog, status: str | None = None, name: str | None = None) -> list[Experiment]:
+    """The newest experiments first; ``status`` keeps one status, ``name`` the names that contain it
+    (case-insensitive)."""
+    views = [experiment_view(catalog, e) for e in catalog.list_experiments(LISTED)]
+    needle = (name or "").strip().lower()
+    return [v for v in views if (not status or v.status == status) and (not needle or needle in (v.name or "").lower())]
+
+
+# ----------------------------------------------------------------------------- the form
+
+
+@dataclass(frozen=True)
+class FormField:
+    """One config field of the submission form, as ``ExperimentSettings`` defines it."""
+
+    name: str
+    kind: str  # "integer", "number", "boolean", "choice" or "list" (of numbers)
+    default: Any
+    help: str = ""
+    choices: tuple[str, ...] = ()
+    bounds: str = ""
+
+
+def _bounds(spec: dict[str, Any]) -> str:
+    parts = [f"{op} {spec[key]}" for key, op in (("minimum", ">="), ("exclusiveMinimum", ">")) if key in spec]
+    parts += [f"{op} {spec[key]}" for key, op in (("maximum", "<="), ("exclusiveMaximum", "<")) if key in spec]
+    return ", ".join(parts)
+
+
+def form_fields() -> list[FormField]:
+    """Every config field a submission may set, with its default: left empty, a field keeps it."""
+    out = []
+    for name, spec in ExperimentSettings.model_json_schema()["properties"].items():
+        if "enum" in spec:
+            kind = "choice"
+        elif spec.get("type") == "array":
+            kind = "list"
+        else:
+            kind = spec["type"]
+        default = spec.get("default")
+        if kind == "list":
+            default = ", ".join(format_number(v) for v in default)
+        out.append(
+            FormField(
+                name=name,
+                kind=kind,
+                default=default,
+                help=spec.get("description", ""),
+                choices=tuple(spec.get("enum", ())),
+                bounds=_bounds(spec),
+            )
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------- comparison
+
+COMPARISON_MEASURES = COVERAGE_MEASURES  # the report's coverage measures: no encoder, so experiments compare
+
+
+@dataclass
+class Comparison:
+    """One measure at one checkpoint: per strategy (rows) and experiment (columns), the mean and
+    standard deviation over seeds from each experiment's report."""
+
+    measure: str
+    checkpoint: int | None
+    experiments: list[Experiment]
+    variants: list[str] = field(default_factory=list)
+    cells: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)  # (variant, experiment id)
+    errors: dict[str, str] = field(default_factory=dict)  # experiment id -> why it has no column
+
+    def label(self, variant: str) -> str:
+        return LABELS.get(variant, variant)
+
+
+def common_checkpoint(views: list[Experiment]) -> int | None:
+    """The largest checkpoint every chosen experiment has: the fewest episodes stored by a run
+    that stored any (the report leaves runs without episodes out)."""
+    stored = [r.episodes_done for v in views for r in v.runs if r.episodes_done > 0]
+    return min(stored) if stored else None
+
+
+def compare(catalog: Catalog, views: list[Experiment], measure: str, checkpoint: int | None) -> Comparison:
+    assert measure in COMPARISON_MEASURES
+    checkpoint = checkpoint or common_checkpoint(views)
+    out = Comparison(measure, checkpoint, views)
+    present: set[str] = set()
+    for view in views:
+        try:
+            report, _ = report_cached(catalog, view.id, [checkpoint] if checkpoint else None)
+        except (EvaluationError, ValueError) as exc:  # ValueError: too few pairs yet to fit an encoder
+            out.errors[view.id] = str(exc)
+            continue
+        (row,) = (r for r in report.coverage.rows if r.checkpoint == checkpoint)
+        for variant, measures in row.variants.items():
+            stat = getattr(measures, measure)
+            out.cells[(variant, view.id)] = {
+                "mean": stat.mean,
+                "sd": stat.variance**0.5 if stat.variance is not None else None,
+                "n": stat.n,
+            }
+            present.add(variant)
+    out.variants = [v for v in TABLE_ORDER if v in present]
+    return out
+
+
+@dataclass(frozen=True)
+class Bar:
+    x: float
+    y: float
+    width: float
+    height: float
+    colour: str
+    title: str
+    error: tuple[float, float] | None  # y of the error bar's ends
+
+
+CHART_WIDTH, CHART_HEIGHT, CHART_MARGIN = 640, 260, 40
+PALETTE = ("#3b528b", "#21918c", "#5ec962", "#fde725", "#440154", "#e16462", "#fca636", "#0d0887")
+
+
+def bars(comparison: Comparison) -> tuple[list[Bar], list[tuple[float, str]], float]:
+    """The comparison as grouped bars (one group per strategy, one bar per experiment, ± one
+    standard deviation), in SVG coordinates; with the groups' label positions and the top value."""
+    ids = [v.id for v in comparison.experiments if v.id not in comparison.errors]
+    values = [c["mean"] + (c["sd"] or 0) for c in comparison.cells.values() if c["mean"] is not None]
+    top = max(values, default=0.0) or 1.0
+    plot_height = CHART_HEIGHT - 2 * CHART_MARGIN
+    group = (CHART_WIDTH - 2 * CHART_MARGIN) / max(1, len(comparison.variants))
+    width = group * 0.8 / max(1, len(ids))
+    out, labels = [], []
+    for g, variant in enumerate(comparison.variants):
+        left = CHART_MARGIN + g * group + group * 0.1
+        labels.append((left + group * 0.4, comparison.label(variant)))
+        for i, experiment_id in enumerate(ids):
+            cell = comparison.cells.get((variant, experiment_id))
+            if cell is None or cell["mean"] is None:
+                continue
+            height = plot_height * cell["mean"] / top
+            y = CHART_HEIGHT - CHART_MARGIN - height
+            error = None
+            if cell["sd"] is not None:
+                spread = plot_height * cell["sd"] / top
+                error = (y - spread, y + spread)
+            out.append(
+                Bar(
+                    left + i * width,
+                    y,
+                    width * 0.9,
+                    height,
+                    PALETTE[i % len(PALETTE)],
+                    f"{comparison.label(variant)}: {format_number(cell['mean'])}",
+                    error,
+                )
+            )
+    return out, labels, top
+
+
+# ----------------------------------------------------------------------------- the web viewer
+
+
+class WebViewerFiles:
+    """rerun's web viewer as files of this service (copied once per rerun version into the data
+    directory), so the viewer page loads nothing from any other origin."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.directory = data_dir / "web-viewer" / WEB_VIEWER_VERSION
+        self._lock = threading.Lock()
+
+    def _ensure(self) -> None:
+        with self._lock:
+            if not all((self.directory / name).exists() for name in WEB_VIEWER_ASSETS):
+                copy_web_viewer(self.directory, free_port(""))
+
+    async def path(self, name: str) -> Path:
+        assert name in WEB_VIEWER_ASSETS
+        await asyncio.to_thread(self._ensure)
+        return self.directory / name

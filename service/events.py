@@ -1,0 +1,97 @@
+"""The server-sent event streams of experiments and runs, read from the event log (storage.events).
+
+``GET /experiments/{id}/events`` sends, in order:
+
+* ``experiment`` (a fresh connection only): the experiment as ``GET /experiments/{id}`` shows it,
+  with the id of the newest event it includes;
+* ``run`` and ``episode``: each logged change of one of its runs, oldest first, each with its id
+  from the log and the run's whole state after it (an episode adds its number, attempt and
+  per-episode metrics: coverage so far, mean |a|, the autoencoder's last loss);
+* ``end`` once every run has ended and everything logged was sent.
+
+A client that reconnects with ``Last-Event-ID: N`` gets every event after N, then goes on live.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+from fastapi.sse import ServerSentEvent
+
+from engine.records import EE, A, Q
+from evaluation.progress import episode_progress
+from service.views import experiment_status, experiment_view, run_view
+from storage.catalog import Catalog
+from storage.events import Event
+from storage.states import TERMINAL
+
+POLL_SECONDS = 0.25  # how often a stream looks for new events
+BATCH = 1000  # events read at once
+
+
+def _columns(table: pa.Table, names: list[str]) -> np.ndarray:
+    return np.column_stack([table.column(n).to_numpy() for n in names])
+
+
+def episode_summary(stored: pa.Table, pairs: pa.Table, train_losses: list[float]) -> dict[str, Any]:
+    """The per-episode metrics an episode's event carries: ``stored`` holds the run's pairs
+    before this episode, ``pairs`` the episode's own."""
+    both = pa.concat_tables([stored.select(Q + EE), pairs.select(Q + EE)])
+    return episode_progress(_columns(both, Q), _columns(both, EE), _columns(pairs, A), train_losses)
+
+
+def event_data(event: Event) -> dict[str, Any]:
+    return {"run_id": event.run_id, "at": event.at.isoformat(), **event.data}
+
+
+def _sse(event: Event) -> ServerSentEvent:
+    return ServerSentEvent(id=str(event.id), event=event.kind, data=event_data(event))
+
+
+async def experiment_stream(
+    catalog: Catalog, experiment_id: str, last_id: int | None
+) -> AsyncIterator[ServerSentEvent]:
+    if last_id is None:
+        # The id first: the snapshot read after it may already show newer changes, which then
+        # come again as events (each carries the whole state, so applying one twice is harmless).
+        last_id = await asyncio.to_thread(catalog.last_event_id, experiment_id=experiment_id)
+        experiment = await asyncio.to_thread(catalog.get_experiment, experiment_id)
+        assert experiment is not None
+        view = await asyncio.to_thread(experiment_view, catalog, experiment)
+        yield ServerSentEvent(id=str(last_id), event="experiment", data=view.model_dump(mode="json"))
+    while True:
+        # The statuses before the events: a run seen ended here has logged its last event already.
+        runs = await asyncio.to_thread(catalog.list_runs, experiment_id)
+        events = await asyncio.to_thread(catalog.events_after, last_id, experiment_id=experiment_id, limit=BATCH)
+        for event in events:
+            yield _sse(event)
+            last_id = event.id
+        if len(events) == BATCH:
+            continue
+        if all(r.status in TERMINAL for r in runs):
+            yield ServerSentEvent(event="end", data={"status": experiment_status(runs)})
+            return
+        await asyncio.sleep(POLL_SECONDS)
+
+
+async def run_stream(catalog: Catalog, run_id: str, last_id: int | None) -> AsyncIterator[ServerSentEvent]:
+    """One ``progress`` event (the run as ``GET /runs/{id}`` shows it) per logged change, with
+    the id of the change, then ``end``; after ``Last-Event-ID: N`` the first one comes only if
+    the run changed since N."""
+    seen = last_id
+    while True:
+        # The id before the state: a change between the two reads comes again with its own id.
+        newest = await asyncio.to_thread(catalog.last_event_id, run_id=run_id)
+        current = await asyncio.to_thread(catalog.get_run, run_id)
+        assert current is not None
+        if newest != seen:
+            seen = newest
+            yield ServerSentEvent(id=str(newest), event="progress", data=run_view(current).model_dump(mode="json"))
+        if current.status in TERMINAL:
+            yield ServerSentEvent(event="end", data={"status": current.status})
+            return
+        await asyncio.sleep(POLL_SECONDS)
