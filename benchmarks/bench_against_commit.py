@@ -34,7 +34,7 @@ def child(tree: str, variant: str, steps: int, history_path: str) -> None:
     sys.path.insert(0, tree)
     from benchmarks.bench_decision_step import measure_steps, setup
 
-    strategy, config, history, _, _ = setup(variant, "fast-lean", history_path, 50, 20, 1)
+    strategy, config, history, *_ = setup(variant, "fast-lean", history_path, 50, 20, 1)  # its extras vary
     row = measure_steps(strategy, config, history, steps, WARMUP, 0.0)
     print(json.dumps({k: row[k] for k in ("decide", "physics", "actions")}))
 

@@ -15,13 +15,14 @@ fills every variant's windows with the baseline's run instead, the setting of th
 figures: it flatters pca's KDE, whose bound then leaves out more of the window, and
 burdens its physics, the search driving the arm into limits the baseline never reached.)
 Each configuration then runs in a fresh process
-(its peak RSS is its own): it hears one episode end on that history (the engine fits PCA /
-trains the autoencoder, encodes its KDE window and prepares the KDE on it; the naive
-reference only trains the autoencoder; a throwaway instance hears one on two episodes first,
-so that the process's one-time costs are not counted as fitting), then takes ``--warmup``
-unmeasured and ``--steps`` measured decision steps in
-PyBullet from the initial configuration: by default a whole episode (M = 200), since the
-physics of a step grows as the arm drives joints into their limits later in an episode. The
+(its peak RSS is its own): it hears one episode end on that history (the autoencoder trains;
+the engine sums its PCA window afresh, or encodes the autoencoder's KDE window once for
+``search: lean``; a throwaway instance hears one on two episodes first, so that the process's
+one-time costs are not counted as fitting), then takes ``--warmup`` unmeasured and ``--steps``
+measured decision steps in PyBullet from the initial configuration: by default a whole episode
+(M = 200), since the physics of a step grows as the arm drives joints into their limits later
+in an episode. Each step's pair joins the history, as in a run, so the windows slide: at every
+step the KDE window is the last K x M pairs and pca's PCA is refitted on the last L x M. The
 main table runs ``--rounds`` times (default 3), round r measuring the episode of seed + r, and
 shows each configuration's mean, with the total ratio of every round: a VM's speed drifts
 within minutes, and physics depends on the trajectory, so one episode per configuration is a
@@ -29,9 +30,11 @@ noisy sample.
 
 Split of a decision step (ms):
   physics  env.step: 20 control steps x 12 substeps
-  fit      PCA / KDE fits inside the step (naive) + the episode-end fit amortised over M steps
-           (engine: the PCA fit or the autoencoder's training, then prepare_window: the
-           window's codes and the GaussianKDE on them, once per episode)
+  fit      the fits inside the step (naive: sklearn's PCA and KDE fitted afresh; engine:
+           prepare_window, i.e. the PCA refitted from the window's slid sums, the KDE window's
+           codes and the GaussianKDE refitted on them) + the episode-end fit amortised over M
+           steps (the autoencoder's training; engine: the PCA window's sums afresh, the lean
+           autoencoder's window codes)
   encode   codes of the candidates (and, naive, of the KDE window every step)
   density  the KDE evaluation (engine: engine.density.GaussianKDE.near, once per search,
            and log_density on the prepared window; naive: sklearn's KernelDensity.score_samples)
@@ -178,14 +181,15 @@ def measure_steps(
     the KDE are timed wrappers, which the objective cannot compile, and the search runs the same
     steps from Python (the same actions: tests/test_engine.py)."""
     naive = hasattr(strategy, "timings")
-    density = encode = kde = None
+    density = encode = kde = prepare = None
     views: list[GaussianKDE] = []
     if is_engine_novelty(strategy):
-        # The window (and its KDE) was prepared at the episode end; no episode ends here, so
-        # the one prepared GaussianKDE serves every measured search: each one orders it about
-        # its candidates (GaussianKDE.near) and scores them on that copy. Both count as
-        # density, timed on the instance, as is each decision step's candidate encoder (made
-        # once per search, called per population).
+        # Each decision step prepares its window (prepare_window: the in-step fit, timed) and
+        # refits the strategy's one GaussianKDE in place; each search orders it about its
+        # candidates (GaussianKDE.near) and scores them on that copy. Both count as density,
+        # timed on the instance, as is each decision step's candidate encoder (made once per
+        # search, called per population).
+        prepare = strategy.prepare_window = Timer(strategy.prepare_window, count_rows=False)
         kde = strategy.kde
         if not isinstance(kde, GaussianKDE):
             raise RuntimeError(f"{type(strategy).__name__} has no prepared GaussianKDE (kde = {kde!r})")
@@ -215,12 +219,13 @@ def measure_steps(
                 if naive:
                     strategy.timings.clear()
                     strategy.queries = 0
-                for t in (density, ordering, encode) if kde is not None else ():
+                for t in (density, ordering, encode, prepare) if kde is not None else ():
                     t.seconds, t.rows = 0.0, 0
                 views.clear()
             t0 = time.perf_counter()
             choice = strategy.choose_action(state, history)
             t1 = time.perf_counter()
+            history.append(np.concatenate([state, choice.action]))  # it joins R, as in engine.runner
             state = env.step(choice.action).next_state
             t2 = time.perf_counter()
             decide, physics = decide + t1 - t0, physics + t2 - t1
@@ -229,18 +234,18 @@ def measure_steps(
     finally:
         env.close()
         if kde is not None:  # unwrap: the class' methods again
-            del kde.near
+            del kde.near, strategy.prepare_window
             if split:
                 del strategy.candidate_encoder
     if kde is not None and strategy.kde is not kde:
-        raise RuntimeError("the KDE was re-prepared during the measurement: its calls were not all timed")
+        raise RuntimeError("the KDE was replaced during the measurement: its calls were not all timed")
     if naive:
         fit_in_step, enc, dens = (strategy.timings.get(k, 0.0) for k in ("fit", "encode", "density"))
         queries = strategy.queries
         window = strategy.window_codes
         kernels = queries * (len(window) if window is not None else 0)  # every query against the whole window
     else:
-        fit_in_step = 0.0
+        fit_in_step = prepare.seconds if prepare is not None else 0.0
         enc, dens = (encode.seconds, density.seconds + ordering.seconds) if kde is not None else (0.0, 0.0)
         if kde is not None and not split:
             enc = dens = math.nan
@@ -272,26 +277,24 @@ def setup(
 ):
     """A strategy that has just heard the end of episode ``episodes - 1`` of the cached history.
 
-    Returns (strategy, config, history, seconds of the episode end, seconds of it in
-    prepare_window: the engine's window codes + GaussianKDE; 0 for the naive reference)."""
+    Returns (strategy, config, history, seconds of the episode end)."""
     configure_determinism()
     config = ExperimentConfig(seed=seed, kde_window_episodes=kde_window)
     recorded = np.load(history_path)
-    # Warm-up on another instance: a process's first episode end pays once what a run pays
-    # once (imports, numba's cache, torch's first calls), not at every episode end.
-    make(variant, impl, config, kde_refit).end_episode(History(tiled(recorded, 2)))
+    # Warm-up on another instance: a process's first episode end and window pay once what a
+    # run pays once (imports, numba's cache, torch's first calls), not every time.
+    warm, warm_history = make(variant, impl, config, kde_refit), History(np.concatenate(tiled(recorded, 2)))
+    warm.end_episode(warm_history)
+    if isinstance(warm, novelty.NoveltyStrategy):
+        warm.prepare_window(warm_history)
     strategy = make(variant, impl, config, kde_refit)
-    history = History(tiled(recorded, episodes))
-    prepare = None
-    if is_engine_novelty(strategy):
-        prepare = strategy.prepare_window = Timer(strategy.prepare_window, count_rows=False)
+    history = History(np.concatenate(tiled(recorded, episodes)))
     start = time.perf_counter()
-    try:
-        strategy.end_episode(history)  # includes prepare_window
-    finally:
-        if prepare is not None:
-            del strategy.prepare_window
-    return strategy, config, history, time.perf_counter() - start, prepare.seconds if prepare else 0.0
+    strategy.end_episode(history)
+    fit_s = time.perf_counter() - start
+    if is_engine_novelty(strategy):
+        strategy.prepare_window(history)  # its GaussianKDE, which measure_steps times (the first step redoes it)
+    return strategy, config, history, fit_s
 
 
 def task_row(
@@ -307,16 +310,14 @@ def task_row(
     """One configuration; ``kde_refit`` "call" refits the naive reference's KDE per call,
     "split" measures the engine's split (measure_steps)."""
     split = kde_refit == "split"
-    strategy, config, history, fit_s, prepare_s = setup(
-        variant, impl, history_path, episodes, 20, seed, "step" if split else kde_refit
-    )
+    refit = "step" if split else kde_refit
+    strategy, config, history, fit_s = setup(variant, impl, history_path, episodes, 20, seed, refit)
     row = measure_steps(strategy, config, history, steps, warmup, fit_s, split=split)
     row.update(
         variant=variant,
         impl=impl if kde_refit == "step" else f"{impl} ({SUFFIX[kde_refit]})",
         kde_refit=kde_refit,
-        window_points=len(history.window(config.kde_window_episodes)),
-        window_prepare_s=prepare_s,
+        window_points=config.kde_window_pairs,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     )
     return row
@@ -328,10 +329,10 @@ def task_window_sweep(
     rows = []
     for k in windows:
         for impl in IMPLS:
-            strategy, config, history, fit_s, prepare_s = setup(variant, impl, history_path, episodes, k, seed)
+            strategy, config, history, fit_s = setup(variant, impl, history_path, episodes, k, seed)
             row = measure_steps(strategy, config, history, steps, warmup, fit_s)
             row.pop("actions")
-            rows.append({"variant": variant, "impl": impl, "K": k, "window_prepare_s": prepare_s, **row})
+            rows.append({"variant": variant, "impl": impl, "K": k, **row})
     return rows
 
 
@@ -342,7 +343,7 @@ def task_autoencoder_episodes(history_path: str, seed: int, steps: int, warmup: 
     rows = []
     for e in indices:
         for impl in IMPLS:
-            strategy, config, history, train_s, _ = setup("autoencoder", impl, history_path, e, 20, seed)
+            strategy, config, history, train_s = setup("autoencoder", impl, history_path, e, 20, seed)
             m = config.steps_per_episode
             row = measure_steps(strategy, config, history, steps, warmup, 0.0)
             rows.append(
@@ -395,7 +396,6 @@ def mean_row(rounds: list[dict]) -> dict:
         "queries",
         "kernels",
         "episode_end_fit_s",
-        "window_prepare_s",
     ):
         row[key] = statistics.fmean(r[key] for r in rounds)
     row["peak_rss_mb"] = max(r["peak_rss_mb"] for r in rounds)
@@ -574,8 +574,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
     print(
-        "  fit = in-step fits + episode-end fit / 200 (engine: the PCA fit or the autoencoder's training on the"
-        " history, + window encoding and GaussianKDE preparation; naive: the autoencoder's training only)"
+        "  fit = in-step fits (naive: sklearn's PCA and KDE; engine: prepare_window, the PCA refit from the"
+        " window's sums, the window's codes, the GaussianKDE refit) + episode-end fit / 200 (the autoencoder's"
+        " training; engine: the PCA window's sums, the lean autoencoder's window codes)"
     )
     print(
         "  density: engine GaussianKDE.near + log_density (prepared window, ordered per search), naive sklearn"

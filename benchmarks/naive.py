@@ -3,13 +3,17 @@
 Thesis lines cited as ``thesis.txt:N``: lines of the thesis' plain text (Overlöper 2020, see
 docs/fidelity.md):
 
+- Algorithm 3, line 9 / Algorithm 4, line 10 (thesis.txt:430, 455): "Add (s_i, a_i) to R"
+  right after the action is chosen: the pair joins the replay buffer at once, so the windows
+  of the next decision step hold it.
 - Algorithm 3, line 6 / Algorithm 4, line 6 (thesis.txt:426, 451): "Perform density
   estimation on all K previous data points" at *every* decision step; done here with a fresh
   sklearn ``KernelDensity(kernel="gaussian", bandwidth=0.5)`` (A.7, Table A.6,
-  thesis.txt:731-737) fitted on the window's codes.
+  thesis.txt:731-737) fitted on the codes of the last K x M pairs of R, encoded afresh.
 - Algorithm 4, line 7 (thesis.txt:452, 442): "at the beginning of each decision step, PCA is
   performed on all L previous data points": a fresh sklearn ``PCA(5, whiten=True)`` (A.5,
-  thesis.txt:718-725) at every decision step, and sklearn's ``transform`` for the codes.
+  thesis.txt:718-725) on the last L x M pairs of R at every decision step, and sklearn's
+  ``transform`` for the codes.
 - Algorithm 3/4, lines 7-9 and A.3 (thesis.txt:674-698): pycma, initialised at every
   decision step with the current joint velocity and sigma 0.25, popsize 16, 50 iterations,
   asked and told one population at a time; the objective (Eq. A.1) scores a population's
@@ -21,8 +25,8 @@ docs/fidelity.md):
   where the engine runs the same kernels by hand: the weights are the engine's, bit for bit.
 
 The naive strategies subclass the engine's (``engine.strategies.novelty``) and replace only
-what the naive tools do slowly: the per-step refits and sklearn's KDE. Everything else -- the
-random stream (one ``rng.integers(1, 2**31 - 1)`` seed per search, the autoencoder's init seed
+what the naive tools do slowly: the per-step refits from scratch and sklearn's KDE. Everything
+else -- the random stream (one ``rng.integers(1, 2**31 - 1)`` seed per search, the autoencoder's init seed
 at construction and a training seed per episode end, the baseline's draws while no encoder
 can be fitted), Eq. A.1's penalty, the environment (``engine.env.KukaEnv``) and the pair
 semantics of ``engine/runner.py`` -- is the engine's. Hence, for one config and seed, the
@@ -77,7 +81,6 @@ class NaiveNovelty(NoveltyStrategy):
         self.kde_refit = kde_refit
         self.timings: dict[str, float] = defaultdict(float)
         self.queries = 0  # candidates scored by score_samples
-        self.ready = False  # an encoder can be fitted (the engine's window_codes is not None)
         self.kde: KernelDensity | None = None
 
     @contextmanager
@@ -88,17 +91,29 @@ class NaiveNovelty(NoveltyStrategy):
         finally:
             self.timings[what] += time.perf_counter() - start
 
-    # The engine encodes the window once per episode; the naive reference does it per step.
-    def prepare_window(self, history: History) -> None:
-        self.ready = True
+    def can_fit(self, history: History) -> bool:
+        """Whether an encoder can be fitted on R as it stands (the engine's rule)."""
+        raise NotImplementedError
 
-    def fit_step(self, history: History) -> None:
-        """Algorithm 3/4, line 6 (and line 7 for PCA): what the thesis redoes every decision step."""
+    def prepare_window(self, history: History) -> bool:
+        """Algorithm 3/4, line 6 (and line 7 for PCA), literally, at every decision step: the
+        encoder refitted on its window of R as it stands, the KDE window encoded, sklearn's KDE
+        fitted on it."""
+        if not self.can_fit(history):
+            return False
+        self.fit_encoder(history)
         with self.timed("encode"):
-            self.window_codes = self.encode(history.window(self.config.kde_window_episodes))
+            self.window_codes = self.encode(history.window(self.config.kde_window_pairs))
         if self.kde_refit == "step":
             with self.timed("fit"):
                 self.kde = self.fit_kde()
+        return True
+
+    def fit_encoder(self, history: History) -> None:
+        """The encoder's refit inside a decision step (none for the autoencoder)."""
+
+    def rebuild(self, history: History) -> None:
+        """Nothing is kept between decision steps."""
 
     def fit_kde(self) -> KernelDensity:
         return KernelDensity(kernel="gaussian", bandwidth=self.config.kde_bandwidth).fit(self.window_codes)
@@ -123,23 +138,16 @@ class NaiveNovelty(NoveltyStrategy):
             self.queries += len(codes)
         return values
 
-    def choose_action(self, state: np.ndarray, history: History) -> Choice:
-        if self.ready:
-            self.fit_step(history)
-        return super().choose_action(state, history)  # baseline while not ready, else pycma
-
 
 class NaivePCANovelty(NaiveNovelty, PCANovelty):
-    """Variant II, refitting sklearn's PCA on the last L episodes at every decision step."""
+    """Variant II, refitting sklearn's PCA on the last L x M pairs of R at every decision step."""
 
-    def refit(self, history: History) -> bool:
-        # At an episode end: only whether PCA can be fitted; the fit itself is per step.
-        return len(history.window(self.config.pca_window_episodes)) > self.config.latent_dim
+    def can_fit(self, history: History) -> bool:
+        return len(history.window(self.config.pca_window_pairs)) > self.config.latent_dim
 
-    def fit_step(self, history: History) -> None:
+    def fit_encoder(self, history: History) -> None:
         with self.timed("fit"):
-            self.encoder.fit(history.window(self.config.pca_window_episodes))  # Algorithm 4, line 7
-        super().fit_step(history)
+            self.encoder.fit(history.window(self.config.pca_window_pairs))  # Algorithm 4, line 7
 
     def encode(self, pairs: np.ndarray) -> np.ndarray:
         encoder = self.encoder
@@ -167,6 +175,9 @@ class NaiveAutoencoderNovelty(NaiveNovelty, AutoencoderNovelty):
     """Variant I: the autoencoder trained by autograd, the window re-encoded at every decision step."""
 
     encoder_class = AutogradAutoencoder
+
+    def can_fit(self, history: History) -> bool:
+        return self.encoder.trained
 
 
 def make_naive_strategy(
@@ -198,8 +209,8 @@ def run_strategy(
     strategy: Strategy, config: ExperimentConfig, history: History | None = None, env: KukaEnv | None = None
 ) -> Iterator[Episode]:
     """Episodes of ``strategy`` in the order of ``engine.runner._run_episode``: reset, then per
-    decision step choose, record (s_m, a_m, ee(s_m)), step; at the end append the episode's
-    pairs to the history and call ``end_episode``."""
+    decision step choose, record (s_m, a_m, ee(s_m)), append the pair to the history, step; at
+    the end call ``end_episode``."""
     configure_determinism()
     history = History() if history is None else history
     own_env = env is None
@@ -219,10 +230,10 @@ def run_strategy(
                     env.end_effector_position(),
                 )
                 record.choices.append(choice)
+                history.append(np.concatenate([state, choice.action]))  # joins R at once, as in the runner
                 state = env.step(choice.action).next_state
                 record.decide_seconds += t1 - t0
                 record.physics_seconds += time.perf_counter() - t1
-            history.append(np.hstack([record.states, record.actions]))
             t2 = time.perf_counter()
             strategy.end_episode(history)
             record.fit_seconds = time.perf_counter() - t2

@@ -98,6 +98,16 @@ class ExperimentConfig(BaseModel):
     standardize: bool = False
 
     @property
+    def kde_window_pairs(self) -> int:
+        """K x M: the KDE's window, the last K episodes' worth of pairs of the replay buffer."""
+        return self.kde_window_episodes * self.steps_per_episode
+
+    @property
+    def pca_window_pairs(self) -> int:
+        """L x M: Variant II's PCA window, the last L episodes' worth of pairs of the replay buffer."""
+        return self.pca_window_episodes * self.steps_per_episode
+
+    @property
     def velocity_limit(self) -> float:
         """a_c of Eq. A.1 in rad/s."""
         return math.radians(self.velocity_limit_deg_s)

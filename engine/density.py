@@ -4,9 +4,9 @@ Exact: every query is scored against every window point that can matter; the res
 definition up to floating-point rounding (tests/test_density.py checks it against a
 brute-force log-sum-exp). sklearn's ``KernelDensity(kernel="gaussian").score_samples`` agrees
 within about 1e-8 in the log at 4,000 points, except for queries whose kernels all underflow,
-where its tree is far off. The window side is prepared once (``GaussianKDE``): the novelty
-search scores 50 populations per decision step against a window that changes only at episode
-ends.
+where its tree is far off. The window side is prepared once per window (``GaussianKDE``, or
+``fit`` in place): the novelty search scores 50 populations per decision step against the
+window of that step.
 
 The log kernels -|x - y|^2 / 2h^2 come out of one matrix product of augmented vectors,
 |x - y|^2 = |x|^2 + |y|^2 - 2 x.y, after centring both sets on the window's mean so that the
@@ -47,38 +47,57 @@ class GaussianKDE:
     """f_h(x) = 1/n sum_i N(x; x_i, h^2 I) on the rows of ``points`` (n, d), sklearn's normalisation."""
 
     def __init__(self, points: np.ndarray, bandwidth: float) -> None:
+        self.bandwidth = bandwidth
+        self._s = 0.5 / (bandwidth * bandwidth)
+        self._buffer = np.empty(0)  # the reused kernel-matrix storage (see log_density)
+        # The window side's storage (see fit), and that of the copies made by ``near`` (the
+        # ordered columns, the kernels' scratch), shared by them and reused: fresh arrays each
+        # decision step would cost page faults. A copy is valid until the next near() or fit():
+        # the generation counts them.
+        self._storage: dict[str, np.ndarray] = {}
+        self._near_generation, self._generation = [0], 0
+        self.kernel_evaluations = 0  # query x point kernels computed so far (the cost of the calls)
+        self.queries = 0  # queries scored so far
+        self.fit(points)
+
+    def fit(self, points: np.ndarray) -> None:
+        """The KDE on ``points`` (n, d) from now on, in this instance's storage: the novelty
+        search's window slides, and its KDE is refitted at every decision step. Supersedes the
+        copies made by ``near`` before."""
         points = np.atleast_2d(np.asarray(points, dtype=np.float64))
         n, d = points.shape
         if n == 0:
             raise ValueError("a KDE needs at least one point")
-        self.n, self.bandwidth = n, bandwidth
+        self.n, s = n, self._s
         self.centre = points.mean(axis=0)
-        self._points = p = points - self.centre
-        self._s = s = 0.5 / (bandwidth * bandwidth)
+        self._points = p = np.subtract(points, self.centre, out=self._stored("points", (n, d)))
         # [q, |q|^2, 1] . [2s p, -s, -s |p|^2] = -s |q - p|^2
-        self._augmented_t = np.ascontiguousarray(
-            np.hstack([2 * s * p, np.full((n, 1), -s), -s * np.einsum("nd,nd->n", p, p)[:, None]]).T
-        )
-        self._log_norm = np.log(n) + 0.5 * d * np.log(2.0 * np.pi * bandwidth * bandwidth)
+        self._augmented_t = augmented = self._stored("augmented", (d + 2, n))
+        np.multiply(p.T, 2 * s, out=augmented[:d])
+        augmented[d] = -s
+        np.multiply(np.einsum("nd,nd->n", p, p), -s, out=augmented[d + 1])
+        self._log_norm = np.log(n) + 0.5 * d * np.log(2.0 * np.pi * self.bandwidth * self.bandwidth)
         # A row's log kernels are >= -s (|q - c| + max |p - c|)^2, so none can fall below the floor
         # while |q - c|^2 <= _floor_norm2 (-1: some always may).
-        reach = np.sqrt(-LOG_KERNEL_FLOOR / s) - np.sqrt(np.min(self._augmented_t[-1]) / -s)
+        reach = np.sqrt(-LOG_KERNEL_FLOOR / s) - np.sqrt(np.min(augmented[-1]) / -s)
         self._floor_norm2 = reach * reach if reach > 0 else -1.0
-        self._ones = np.ones(n)  # row sums as one matrix-vector product
-        self._buffer = np.empty(0)  # the reused kernel-matrix storage (see log_density)
+        self._ones = self._stored("ones", (n,))  # row sums as one matrix-vector product
+        self._ones.fill(1.0)
         # Set on the copies made by ``near``: the reference (centred), the points' distances
         # from it in ascending order (the columns of _augmented_t in that order), and the
         # squared-distance margin log(n / RTOL) / s of the bound.
         self._reference = np.zeros(d)
         self._distance: np.ndarray | None = None
         self._margin2 = (math.log(n) - math.log(RTOL)) / s
-        self.kernel_evaluations = 0  # query x point kernels computed so far (the cost of the calls)
-        self.queries = 0  # queries scored so far
-        # The storage of the copies made by ``near`` (the ordered columns, the kernels' scratch),
-        # shared by them and reused: fresh arrays each decision step would cost page faults.
-        # A copy is valid until the next near(): the generation counts them.
-        self._near_storage: tuple[np.ndarray, np.ndarray] | None = None
-        self._near_generation, self._generation = [0], 0
+        self._near_generation[0] += 1
+
+    def _stored(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A C-contiguous array of ``shape`` in the storage ``name``, grown by doubling."""
+        size = math.prod(shape)
+        flat = self._storage.get(name)
+        if flat is None or flat.size < size:
+            flat = self._storage[name] = np.empty(max(size, 2 * flat.size if flat is not None else 0))
+        return flat[:size].reshape(shape)
 
     def near(self, reference: np.ndarray) -> GaussianKDE:
         """This KDE for queries close to ``reference`` (d,): its points in order of distance
@@ -89,16 +108,16 @@ class GaussianKDE:
         reference has a kernel below RTOL / n times that: all of them together change the
         query's sum by less than RTOL of it. Any reference is correct; a close one leaves more
         out. Costs one sort of the window per search, far less than the kernels it saves. The
-        copy is valid until the next ``near`` of this instance
-        (their storage is reused); it raises after that."""
-        if self._near_storage is None:
-            self._near_storage = (np.empty_like(self._augmented_t), np.empty((2, self.n)))
+        copy is valid until the next ``near`` or ``fit`` of this instance (their storage is
+        reused); it raises after that."""
+        columns = self._stored("near columns", self._augmented_t.shape)
+        work = self._stored("near work", (2, self.n))  # near_log_density's scratch
         view = copy.copy(self)
         view._reference = r = np.asarray(reference, dtype=np.float64) - self.centre
         distance = distances(self._points, r)
         order = np.argsort(distance)
         view._distance = distance[order]
-        columns, view._work = self._near_storage  # _work: near_log_density's scratch
+        view._work = work
         view._augmented_t = np.take(self._augmented_t, order, axis=1, out=columns)
         self._near_generation[0] += 1
         view._generation = self._near_generation[0]
@@ -111,7 +130,7 @@ class GaussianKDE:
         if self._distance is None:
             raise ValueError("only a copy made by near() sums over a prefix")
         if self._generation != self._near_generation[0]:
-            raise RuntimeError("this near() copy was superseded by a later near() of its KDE")
+            raise RuntimeError("this near() copy was superseded by a later near() or fit() of its KDE")
         return (
             self.centre,
             self._reference,

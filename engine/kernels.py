@@ -1,9 +1,10 @@
 """The compiled kernels of a novelty decision step (numba), in one module.
 
-Eq. A.1's penalty, the candidates' codes under either encoder, the autoencoder's training for
-the lean search, the KDE's sum over the window points that can matter, the lean CMA-ES's ask
-and tell, and the whole lean search over them (``lean_novelty_search``: 50 iterations in one
-call, without the Python calls a loop would make in every iteration). They share a
+Eq. A.1's penalty, the candidates' codes under either encoder, the PCA window's sums sliding
+pair by pair, the autoencoder's training for the lean search, the KDE's sum over the window
+points that can matter, the lean CMA-ES's ask and tell, and the whole lean search over them
+(``lean_novelty_search``: 50 iterations in one call, without the Python calls a loop would
+make in every iteration). They share a
 module because numba's on-disk cache of a function holds the functions it calls, but is
 invalidated only by a change of its own file.
 
@@ -126,6 +127,28 @@ def _encode_candidates(encoder_args, actions, out):
     if len(encoder_args) == 2:
         return lambda encoder_args, actions, out: pca_candidates(*encoder_args, actions, out)
     return lambda encoder_args, actions, out: autoencoder_candidates(*encoder_args, actions, out)
+
+
+# -- Variant II's PCA window ------------------------------------------------------------------
+@numba.njit(cache=True)
+def slide_moments(pairs, start, end, size, shift, total, gram):
+    """Slide a window's sums about ``shift`` (engine.encoders.WindowMoments) from the last ``size``
+    rows of pairs[:start] to those of pairs[:end]: for each row t in [start, end) add row t, then,
+    once the window is full, remove row t - size. total = sum (x - shift), gram = sum (x - shift)
+    (x - shift)^T (both triangles), in place."""
+    d = shift.size
+    x = np.empty(d)
+    for t in range(start, end):
+        for row, sign in ((t, 1.0), (t - size, -1.0)):
+            if row < 0:
+                continue
+            for i in range(d):
+                x[i] = pairs[row, i] - shift[i]
+                total[i] += sign * x[i]
+            for i in range(d):
+                for j in range(i + 1):
+                    gram[i, j] += sign * x[i] * x[j]
+                    gram[j, i] = gram[i, j]
 
 
 # -- the autoencoder's training (search: lean) -----------------------------------------------

@@ -77,8 +77,9 @@ def run_job(
     history = History()
     first = 0
     if resume is not None and resume.next_episode > 0:
-        pairs = pairs_from_table(resume.pairs)
-        history = History(list(pairs.reshape(resume.next_episode, config.steps_per_episode, -1)))
+        history = History(pairs_from_table(resume.pairs))  # R rebuilt from the stored pairs, in order
+        if len(history) != resume.next_episode * config.steps_per_episode:
+            raise ValueError(f"a resume after {resume.next_episode} episodes needs their pairs, got {len(history)}")
         strategy.load_state_dict(pickle.loads(resume.checkpoint), history)
         first = resume.next_episode
     env = KukaEnv(config)
@@ -108,6 +109,7 @@ def _run_episode(
         choice = strategy.choose_action(state, history)
         t1 = time.perf_counter()
         states[step], actions[step], ee[step] = state, choice.action, env.end_effector_position()
+        history.append(np.concatenate([state, choice.action]))  # Algorithms 3/4, line 9/10: (s_j, a_j) joins R
         log_density[step], iterations[step] = choice.log_density, choice.iterations
         stop_reasons.append(choice.stop_reason)
         result = env.step(choice.action)
@@ -119,7 +121,6 @@ def _run_episode(
         state = result.next_state
         decide += t1 - t0
         physics += time.perf_counter() - t1
-    history.append(np.hstack([states, actions]))
     update = strategy.end_episode(history)
     t_episode = episode * m * decision_seconds
     return EpisodeResult(

@@ -9,7 +9,7 @@ import pytest
 
 from benchmarks.bench_decision_step import PARTS, mean_row, ratio, without_nan
 
-EXTRA = ("fit_in_step", "fit_episode_end_amortised", "queries", "kernels", "episode_end_fit_s", "window_prepare_s")
+EXTRA = ("fit_in_step", "fit_episode_end_amortised", "queries", "kernels", "episode_end_fit_s")
 
 
 def measured(physics, fit, decide, actions, rss=500.0, load=(0.5, 1.0)):

@@ -129,3 +129,31 @@ def test_a_near_copy_is_valid_until_the_next_near():
     with pytest.raises(RuntimeError, match="superseded"):
         first.log_density(queries)
     np.testing.assert_allclose(second.log_density(queries), expected, rtol=1e-12, atol=2 * density.RTOL)
+
+
+def test_a_kde_refitted_in_place_as_its_window_slides_equals_the_definition():
+    """The novelty search's KDE is refitted in place at every decision step on a window that
+    grows, then slides (GaussianKDE.fit, its storage reused): at every step it equals a fresh
+    instance on the same window bit for bit, and the brute-force definition; its near() copies
+    too; and a copy made before a fit is superseded by it."""
+    rng = np.random.default_rng(7)
+    stream = rng.normal(size=(320, 5)) * 2.0 + np.linspace(0, 3, 320)[:, None]  # the window drifts
+    size = 120
+    kde = GaussianKDE(stream[:1], bandwidth=0.5)
+    for t in (1, 2, 3, 40, 119, 120, 121, 122, 200, 320, 37):  # grows, slides, then shrinks
+        window = stream[max(0, t - size) : t]
+        stale = kde.near(window[0])
+        kde.fit(window)
+        with pytest.raises(RuntimeError, match="superseded"):
+            stale.log_density(window[:1])
+        fresh = GaussianKDE(window, bandwidth=0.5)
+        queries = np.vstack([window[-3:] + 0.05, rng.normal(size=(4, 5)) * 3 + 1.5, np.full((1, 5), 80.0)])
+        expected = reference_log_density(queries, window, 0.5)
+        np.testing.assert_array_equal(kde.log_density(queries), fresh.log_density(queries))
+        np.testing.assert_allclose(kde.log_density(queries), expected, rtol=1e-12, atol=0)
+        cluster = window[-1] + rng.uniform(-0.02, 0.02, size=(16, 5))
+        view, fresh_view = kde.near(window[-1]), fresh.near(window[-1])
+        got = view.log_density(cluster)
+        np.testing.assert_array_equal(got, fresh_view.log_density(cluster))
+        np.testing.assert_allclose(got, reference_log_density(cluster, window, 0.5), rtol=1e-15, atol=2 * density.RTOL)
+        assert kde.n == len(window) and view.kernel_evaluations <= 16 * len(window)

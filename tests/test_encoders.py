@@ -1,5 +1,6 @@
 """The autoencoder's training: the engine's kernels by hand = torch's autograd and Adam.step;
-the compiled training of ``search: lean`` = the same to float32 rounding."""
+the compiled training of ``search: lean`` = the same to float32 rounding. Variant II's PCA
+refitted per step from a sliding window's sums = sklearn's refit on the window."""
 
 import pickle
 
@@ -9,7 +10,7 @@ import torch
 
 from benchmarks.naive import AutogradAutoencoder
 from engine.config import ExperimentConfig
-from engine.encoders import AutoencoderEncoder
+from engine.encoders import AutoencoderEncoder, PCAEncoder, WindowMoments
 from engine.runner import configure_determinism
 
 
@@ -120,3 +121,66 @@ def test_compiled_training_gives_the_same_bits_again():
     assert first.train(data, seed=4, torch_exact=False)[0] == again.train(data, seed=4, torch_exact=False)[0]
     assert_same_tensors(first.net.state_dict(), again.net.state_dict())
     assert_same_tensors(first.optimizer.state_dict()["state"], again.optimizer.state_dict()["state"])
+
+
+def pair_stream(rows: int, seed: int) -> np.ndarray:
+    """Pairs shaped like a run's: joint positions wandering over radians, velocities and actions
+    of a tenth of a radian per second, some columns correlated."""
+    rng = np.random.default_rng(seed)
+    q = np.cumsum(rng.normal(0.0, 0.05, (rows, 7)), axis=0) + rng.normal(0.0, 1.0, 7)
+    dq = rng.normal(0.0, 0.08, (rows, 7)) * rng.uniform(0.3, 1.5, 7)
+    a = dq + rng.normal(0.0, 0.03, (rows, 7))
+    return np.hstack([q, dq, a])
+
+
+def components_of(encoder: PCAEncoder) -> tuple[np.ndarray, np.ndarray]:
+    """(components (k, 21), variances (k,)) of a fitted map W = components.T / sqrt(variance)."""
+    projection = encoder._projection
+    variance = 1.0 / np.sum(projection * projection, axis=0)
+    return (projection * np.sqrt(variance)).T, variance
+
+
+@pytest.mark.parametrize("standardize", [False, True])
+def test_the_per_step_pca_from_sliding_sums_is_sklearns_refit(standardize):
+    """WindowMoments slid pair by pair (rebuilt afresh now and then, as at an episode end) and
+    PCAEncoder.fit_moments, against sklearn's PCA refitted on the window (PCAEncoder.fit): at
+    step after step, while the window grows and once it slides, below 210 pairs (sklearn's
+    "auto" decomposes the pairs by SVD) and above (it decomposes the covariance), the components
+    agree within 1e-9 with sklearn's sign convention (no alignment needed), the variances within
+    1e-9 relative, the mean and the codes of the window within 1e-9."""
+    config = ExperimentConfig(standardize=standardize)
+    stream, size = pair_stream(900, seed=4), 400
+    moments = WindowMoments(size)
+    fast, reference = PCAEncoder(config), PCAEncoder(config)
+    for t in range(config.latent_dim + 1, len(stream) + 1, 11):
+        if t in (182, 589):
+            moments.rebuild(stream[:t])
+        moments.advance(stream[:t])
+        window = stream[max(0, t - size) : t]
+        assert moments.count == len(window)
+        fast.fit_moments(moments)
+        reference.fit(window)
+        components, variance = components_of(fast)
+        np.testing.assert_allclose(components, reference.pca.components_, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(variance, reference.pca.explained_variance_, rtol=1e-9)
+        np.testing.assert_allclose(fast.standardizer.mean, reference.standardizer.mean, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.standardizer.scale, reference.standardizer.scale, rtol=1e-12)
+        np.testing.assert_allclose(fast.encode(window), reference.encode(window), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            fast.encode(window), reference.pca.transform(reference.standardizer(window)), rtol=0, atol=1e-9
+        )
+
+
+def test_window_moments_slide_as_they_would_be_summed_afresh():
+    """The sums slid over 1,000 pairs (every pair in, every pair 300 back out) equal the sums of
+    the window afresh, to rounding; a buffer that shrank is refused."""
+    stream = pair_stream(1_000, seed=5)
+    slid, afresh = WindowMoments(300), WindowMoments(300)
+    for t in range(1, 1_001, 37):
+        slid.advance(stream[:t])
+    slid.advance(stream)
+    afresh.rebuild(stream)
+    for a, b in zip(slid.mean_and_covariance(), afresh.mean_and_covariance(), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13)
+    with pytest.raises(ValueError, match="only grows"):
+        slid.advance(stream[:10])

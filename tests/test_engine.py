@@ -2,6 +2,7 @@
 
 import ast
 import copy
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ import torch
 from engine.config import ExperimentConfig
 from engine.encoders import AutoencoderEncoder, PCAEncoder
 from engine.env import KukaEnv
+from engine.records import pairs_from_table
 from engine.runner import JobSpec, ResumeState, run_job
 from engine.strategies import STRATEGY_CLASSES, History, make_strategy, strategy_class
 from engine.strategies.baseline import sample_baseline_action
@@ -139,7 +141,7 @@ def _history_of_baseline(config, episodes=2):
                 ]
             )
         )
-    return History(pairs[:episodes]), rng
+    return History(np.concatenate(pairs[:episodes])), rng
 
 
 @pytest.mark.parametrize("variant", ["pca", "autoencoder"])
@@ -205,15 +207,82 @@ def test_pairs_are_identical_in_another_process():
     assert out == pairs_hash(run_pairs("autoencoder", episodes=3, steps_per_episode=8, seed=7))
 
 
-@pytest.mark.parametrize("variant", ["pca", "autoencoder", "uniform"])
-def test_resuming_from_a_checkpoint_continues_exactly(variant):
-    config = ExperimentConfig(episodes=4, steps_per_episode=8, seed=4)
+@pytest.mark.parametrize(
+    "variant, search, windows",
+    [
+        ("pca", "cma", 20),
+        ("autoencoder", "cma", 20),
+        ("uniform", "cma", 20),
+        # windows of 1 (K) and 2 (L) episodes: they slide within and across the resumed episodes
+        ("pca", "cma", 1),
+        ("pca", "lean", 1),
+        ("autoencoder", "cma", 1),
+        ("autoencoder", "lean", 1),
+    ],
+)
+def test_resuming_from_a_checkpoint_continues_exactly(variant, search, windows):
+    config = ExperimentConfig(
+        episodes=4,
+        steps_per_episode=8,
+        seed=4,
+        search=search,
+        kde_window_episodes=windows,
+        pca_window_episodes=2 * windows,
+    )
     full = list(run_job(JobSpec("r", variant, config)))
     resume = ResumeState(2, pa.concat_tables([r.pairs for r in full[:2]]), full[1].checkpoint)
     rest = list(run_job(JobSpec("r", variant, config), resume))
     assert [r.episode for r in rest] == [2, 3]
     for a, b in zip(full[2:], rest, strict=False):
         assert a.pairs.equals(b.pairs) and a.control_steps.equals(b.control_steps)
+        assert pickle.loads(a.checkpoint).keys() == pickle.loads(b.checkpoint).keys()
+
+
+@pytest.mark.parametrize("variant, search", [("pca", "cma"), ("pca", "lean"), ("autoencoder", "cma")])
+def test_the_density_at_step_j_holds_the_current_episodes_pairs_0_to_j_minus_1(variant, search):
+    """The replay buffer as Algorithms 3/4 have it: each pair joins R once its action is chosen,
+    and at step j the KDE window is the last K x M pairs of R (here K = 1 episode of M = 6:
+    the last 6 - j pairs of the episode before and pairs 0..j-1 of the current one), Variant
+    II's PCA refitted on the last L x M (L = 2). The log density the run recorded for each chosen
+    pair is recomputed from the stored pairs alone: sklearn's PCA on its window (pca), the
+    encoder of the checkpoint before the episode (autoencoder), and the definition of the KDE
+    on the window's codes. Before R holds latent_dim + 1 = 6 pairs pca draws the baseline; the
+    autoencoder does until its first training, at the end of episode 0."""
+    config = ExperimentConfig(
+        episodes=3, steps_per_episode=6, seed=2, search=search, kde_window_episodes=1, pca_window_episodes=2
+    )
+    results = list(run_job(JobSpec("r", variant, config)))
+    table = pa.concat_tables([r.pairs for r in results])
+    pairs = pairs_from_table(table)
+    logged = table.column("log_density").to_numpy(zero_copy_only=False)
+    k, m = config.kde_window_pairs, config.steps_per_episode
+    for t in range(len(pairs)):
+        episode, step = divmod(t, m)
+        if variant == "pca":
+            if t <= config.latent_dim:
+                assert np.isnan(logged[t])
+                continue
+            encoder = PCAEncoder(config)
+            encoder.fit(pairs[max(0, t - config.pca_window_pairs) : t])  # sklearn's PCA
+            encode = encoder.encode
+        else:
+            if episode == 0:
+                assert np.isnan(logged[t])
+                continue
+            encoder = AutoencoderEncoder(config, seed=1)
+            encoder.load_state_dict(pickle.loads(results[episode - 1].checkpoint)["encoder"])
+            encode = encoder.encode
+        window = pairs[max(0, t - k) : t]
+        if episode > 0:  # the episode before's last pairs, then the current one's 0..step-1
+            np.testing.assert_array_equal(window, np.vstack([pairs[t - k : episode * m], pairs[episode * m : t]]))
+            assert len(window) == k and len(pairs[episode * m : t]) == step
+        codes, query = encode(window), encode(pairs[t : t + 1])
+        d2 = np.sum((codes - query) ** 2, axis=1)
+        h2 = config.kde_bandwidth**2
+        by_definition = np.log(np.mean(np.exp(-d2 / (2 * h2)))) - 0.5 * config.latent_dim * np.log(2 * np.pi * h2)
+        # the search's codes of the chosen pair are the encoder's to float64 (pca) or float32 rounding
+        tolerance = 1e-8 if variant == "pca" else 1e-5
+        assert logged[t] == pytest.approx(by_definition, abs=tolerance), (t, logged[t], by_definition)
 
 
 @pytest.mark.slow

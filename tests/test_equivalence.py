@@ -1,8 +1,9 @@
 """The fast engine (search="cma") and the naive reference (benchmarks/naive.py) choose the same actions.
 
 The naive reference computes the novelty variants as the thesis' tools would (sklearn's
-KernelDensity and PCA refitted at every decision step, one ``score_samples`` per population);
-the engine computes the same objective in numpy, with the windows encoded once per episode.
+KernelDensity and PCA refitted from scratch at every decision step on the sliding windows of
+the replay buffer, one ``score_samples`` per population); the engine computes the same
+objective compiled, its PCA refitted from the window's sums slid pair by pair.
 With one config and seed both must ask pycma the same candidates, get the same objective
 values (log densities within 1e-9 absolute, i.e. densities within 1e-9 relative; penalties
 exactly), keep the same best candidate and so execute identical actions.
@@ -41,15 +42,34 @@ def recorded(strategy):
     return calls
 
 
-@pytest.mark.parametrize("variant, kde_refit", [("pca", "step"), ("autoencoder", "step"), ("pca", "call")])
-def test_fast_engine_and_naive_reference_choose_the_same_actions(variant, kde_refit):
-    config = ExperimentConfig(episodes=3, steps_per_episode=6, seed=3, cma_popsize=16, cma_maxiter=50)
+@pytest.mark.parametrize(
+    "variant, kde_refit, windows",
+    [
+        ("pca", "step", 20),
+        ("autoencoder", "step", 20),
+        ("pca", "call", 20),
+        # K = 1, L = 2 episodes: the windows slide, pairs leave them
+        ("pca", "step", 1),
+        ("autoencoder", "step", 1),
+    ],
+)
+def test_fast_engine_and_naive_reference_choose_the_same_actions(variant, kde_refit, windows):
+    config = ExperimentConfig(
+        episodes=3,
+        steps_per_episode=6,
+        seed=3,
+        cma_popsize=16,
+        cma_maxiter=50,
+        kde_window_episodes=windows,
+        pca_window_episodes=2 * windows,
+    )
     fast = make_strategy(variant, config, np.random.default_rng(config.seed))
     naive = make_naive_strategy(variant, config, np.random.default_rng(config.seed), kde_refit)
     fast_calls, naive_calls = recorded(fast), recorded(naive)
     fast_run, naive_run = list(run_strategy(fast, config)), list(run_strategy(naive, config))
 
-    # Episode 0 draws the baseline; episodes 1-2 search at 6 steps x 50 iterations each.
+    # Episode 0 draws the baseline (pca: R holds at most latent_dim pairs before each of its
+    # 6 steps; the autoencoder: untrained); episodes 1-2 search at 6 steps x 50 iterations each.
     assert len(fast_calls) == len(naive_calls) == 2 * 6 * 50
     for (fast_x, fast_f), (naive_x, naive_f) in zip(fast_calls, naive_calls, strict=False):
         np.testing.assert_array_equal(fast_x, naive_x)  # same candidates, bit for bit

@@ -24,10 +24,12 @@ PAIRS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{
 def baseline_history():
     config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7)
     return History(
-        [
-            np.column_stack([r.pairs.column(c).to_numpy() for c in PAIRS])
-            for r in run_job(JobSpec("h", "baseline", config))
-        ]
+        np.concatenate(
+            [
+                np.column_stack([r.pairs.column(c).to_numpy() for c in PAIRS])
+                for r in run_job(JobSpec("h", "baseline", config))
+            ]
+        )
     )
 
 
@@ -35,6 +37,7 @@ def fitted(variant, history, standardize=False, search="lean"):
     config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7, search=search, standardize=standardize)
     strategy = make_strategy(variant, config, np.random.default_rng(3))
     strategy.end_episode(history)
+    assert strategy.prepare_window(history)  # the KDE window of the next decision step
     return strategy, config
 
 

@@ -151,11 +151,12 @@ def test_the_config_chooses_the_search():
         )
         for s in ("cma", "lean")
     }
-    lean, cma = runs["lean"].slice(8), runs["cma"].slice(8)  # episode 1 searches
+    first = ExperimentConfig().latent_dim + 1  # pca searches once R holds latent_dim + 1 pairs
+    lean, cma = runs["lean"].slice(first), runs["cma"].slice(first)  # the searches, from episode 0's step 6
     assert set(lean.column("stop_reason").to_pylist()) == {"maxiter"}
     assert set(lean.column("search_iterations").to_pylist()) == {50}
     assert lean.column("a1").to_pylist() != cma.column("a1").to_pylist()
-    assert runs["lean"].slice(0, 8).equals(runs["cma"].slice(0, 8))  # episode 0: the same baseline draws
+    assert runs["lean"].slice(0, first).equals(runs["cma"].slice(0, first))  # before: the same baseline draws
 
 
 # -- (b) the exploration it produces ---------------------------------------------------------
@@ -187,7 +188,8 @@ def exploration_statistics(variant, search, seed):
         "joint_grid_cells": metrics.joint_grid_cells(q, lower, upper),
         "workspace_voxels": metrics.workspace_voxels(columns("ee_x", "ee_y", "ee_z")),
         "knn_entropy": metrics.knn_entropy(pairs),
-        # Over the searched episodes: episode 0 draws the baseline in every run.
+        # Over episodes 1-3, which search in every run (episode 0 draws the baseline's actions:
+        # the autoencoder's all of it, pca's until R holds latent_dim + 1 pairs).
         "mean_abs_action_deg": float(np.degrees(np.abs(pairs[STEPS:, 14:])).mean()),
         # Eq. 5.2 on the run's pairs under a PCA (Table A.5) fitted on them, and the density the
         # search itself reached: the log density of each chosen pair under its KDE window.

@@ -13,30 +13,42 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from engine.config import ExperimentConfig
+from engine.config import PAIR_DIM, ExperimentConfig
 
 
 class History:
-    """The replay buffer R: the (state, action) pairs of every completed episode, in order.
+    """The replay buffer R of Algorithms 3 and 4: every (state, action) pair so far, in the order
+    the actions were chosen. A pair joins as soon as its action is chosen (Algorithm 3, line 9;
+    Algorithm 4, line 10), so the windows of the next decision step hold it.
 
-    A window of the last k episodes holds all of the history while it is shorter than k.
+    A window of the last n pairs holds all of R while R is shorter than n.
     """
 
-    def __init__(self, episodes: list[np.ndarray] | None = None) -> None:
-        self._episodes: list[np.ndarray] = list(episodes or [])
+    def __init__(self, pairs: np.ndarray | None = None) -> None:
+        rows = np.empty((0, PAIR_DIM)) if pairs is None else np.asarray(pairs, dtype=np.float64).reshape(-1, PAIR_DIM)
+        self._pairs = np.array(rows)  # the storage; rows past len(self) are free (grown by doubling)
+        self._n = len(rows)
 
-    def append(self, pairs: np.ndarray) -> None:
-        self._episodes.append(pairs)
+    def append(self, pair: np.ndarray) -> None:
+        """Add one (state, action) pair (21,) at the end."""
+        if self._n == len(self._pairs):
+            grown = np.empty((max(2 * self._n, 64), PAIR_DIM))
+            grown[: self._n] = self._pairs[: self._n]
+            self._pairs = grown
+        self._pairs[self._n] = pair
+        self._n += 1
 
     def __len__(self) -> int:
-        return len(self._episodes)
+        return self._n
 
-    def window(self, episodes: int) -> np.ndarray:
-        """Pairs of the last ``episodes`` completed episodes, stacked (n, 21)."""
-        return np.concatenate(self._episodes[-episodes:]) if self._episodes else np.empty((0, 0))
+    def window(self, pairs: int) -> np.ndarray:
+        """The last ``pairs`` pairs (fewer while R is shorter), oldest first: a read-only view (n, 21)."""
+        view = self._pairs[max(0, self._n - pairs) : self._n]
+        view.flags.writeable = False
+        return view
 
     def all(self) -> np.ndarray:
-        return self.window(len(self._episodes))
+        return self.window(self._n)
 
 
 @dataclass(frozen=True)
@@ -71,11 +83,12 @@ class Strategy(ABC):
         """The action for one decision step in ``state`` (14,), |a_i| <= the velocity limit."""
 
     def end_episode(self, history: History) -> EpisodeUpdate:
-        """Called once an episode's pairs are in ``history``."""
+        """Called at the end of an episode (its pairs are in ``history``)."""
         return EpisodeUpdate()
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue exactly after the last completed episode."""
+        """Everything needed to continue exactly after the last completed episode, besides the
+        pairs of ``history`` (which load_state_dict is given)."""
         return {"rng": self.rng.bit_generator.state}
 
     def load_state_dict(self, state: dict[str, Any], history: History) -> None:

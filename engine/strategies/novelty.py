@@ -2,14 +2,24 @@
 and Variant II (PCA, Algorithm 4).
 
 At every decision step CMA-ES searches for the action whose compressed (state, action) pair
-has the lowest Gaussian kernel density under the compressed pairs of the last K episodes.
+has the lowest Gaussian kernel density under the compressed pairs of the KDE window.
+
+The windows are the thesis' (Algorithms 3/4, lines 6-7 and 9-10; "at the beginning of each
+decision step, PCA is performed on all L previous data points"): each pair joins the replay
+buffer R as soon as its action is chosen (the runner appends it), and at every decision step
+- the KDE window is the last K x M pairs of R (K episodes' worth, sliding: at step j it holds
+  the current episode's pairs 0..j-1);
+- Variant II refits its PCA on the last L x M pairs of R, then encodes the KDE window by it;
+- Variant I encodes the KDE window by the autoencoder, trained at every episode end on all
+  pairs of R (Algorithm 3, line 12).
+Exactly, and quickly: the PCA from the window's sums, slid pair by pair (WindowMoments,
+PCAEncoder.fit_moments); the KDE refitted in place on the window's codes (GaussianKDE.fit);
+with ``search: lean`` each pair's autoencoder code computed once per training.
 
 Choices where the thesis is ambiguous (see docs/fidelity.md):
-- Windows hold *completed* episodes: the KDE (K) and PCA (L) windows, and the autoencoder,
-  change only at episode ends, so they are fitted once per episode, not per decision step.
-- Before the first encoder is fitted there is nothing to be novel against: the variant draws
-  the baseline's action. The autoencoder is first trained at the end of episode 0; PCA is first
-  fitted at the first episode end whose L-window holds more than latent_dim pairs.
+- Before an encoder can be fitted (Variant II: fewer pairs in R than latent_dim + 1; Variant I:
+  until its first training, at the end of episode 0) there is nothing to be novel against: the
+  variant draws the baseline's action.
 - Eq. A.1's penalty when some joints exceed the limit: B + sum_i max(|a_i| - a_c, 0).
 - The search minimises the log density: the same order as the density wherever the density
   is representable, without ties where it underflows to 0. The best candidate of all
@@ -25,7 +35,7 @@ import numpy as np
 
 from engine.config import N_JOINTS, ExperimentConfig
 from engine.density import GaussianKDE
-from engine.encoders import AutoencoderEncoder, CandidateEncoder, PCAEncoder
+from engine.encoders import AutoencoderEncoder, CandidateEncoder, PCAEncoder, WindowMoments
 from engine.kernels import constraint_penalty, lean_novelty_search, novelty_values
 from engine.search import CompiledLoop, SearchResult, cma_search, lean_search
 from engine.strategies.base import Choice, EpisodeUpdate, History, Strategy
@@ -78,26 +88,40 @@ class NoveltyObjective:
 
 
 class NoveltyStrategy(Strategy):
-    """The search shared by both variants; a subclass says how the encoder is refitted."""
+    """The search shared by both variants; a subclass says how the KDE window is encoded."""
 
     def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
         super().__init__(config, rng)
-        self.window_codes: np.ndarray | None = None  # compressed pairs of the last K episodes
-        self.kde: GaussianKDE | None = None  # the KDE on them, prepared once per episode
+        self.window_codes: np.ndarray | None = None  # compressed pairs of the KDE window
+        self.kde: GaussianKDE | None = None  # the KDE on them, refitted at every decision step
 
     # -- the encoder, per variant --------------------------------------------------------
     def encode(self, pairs: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
-    def refit(self, history: History) -> bool:
-        """Refit the encoder on ``history``; False while it cannot be fitted yet."""
+    def kde_window_codes(self, history: History) -> np.ndarray | None:
+        """The codes of the KDE window, the last K x M pairs of ``history`` (R as it stands now),
+        under the encoder for this decision step; None while no encoder can be fitted."""
         raise NotImplementedError
 
+    def rebuild(self, history: History) -> None:
+        """What the variant keeps between decision steps, afresh from the pairs of ``history``:
+        at every episode end and on a resume, so that a resumed run continues with the bits of
+        an uninterrupted one."""
+
     # -- Algorithms 3/4, lines 6-9 -----------------------------------------------------
-    def prepare_window(self, history: History) -> None:
-        """Compress the KDE window once per episode (the window changes only at episode ends)."""
-        self.window_codes = self.encode(history.window(self.config.kde_window_episodes))
-        self.kde = GaussianKDE(self.window_codes, self.config.kde_bandwidth)
+    def prepare_window(self, history: History) -> bool:
+        """Algorithms 3/4, line 6 (and 4, line 7): the KDE on the codes of the last K x M pairs
+        of R as it stands now. False while no encoder can be fitted."""
+        codes = self.kde_window_codes(history)
+        if codes is None:
+            return False
+        self.window_codes = codes
+        if self.kde is None:
+            self.kde = GaussianKDE(codes, self.config.kde_bandwidth)
+        else:
+            self.kde.fit(codes)
+        return True
 
     def search_objective(self, state: np.ndarray) -> NoveltyObjective:
         """Eq. A.1 in ``state``, for whole populations. The state is fixed during one search, so
@@ -121,7 +145,7 @@ class NoveltyStrategy(Strategy):
 
     def choose_action(self, state: np.ndarray, history: History) -> Choice:
         cfg = self.config
-        if self.window_codes is None:
+        if not self.prepare_window(history):
             return Choice(sample_baseline_action(self.rng, cfg.velocity_limit))
         # Algorithms 3/4, line 8: the action of least density, by CMA-ES (A.3).
         result = self.search(self.search_objective(state), state, seed=int(self.rng.integers(1, SEED_BOUND)))
@@ -144,8 +168,7 @@ class NoveltyStrategy(Strategy):
     def end_episode(self, history: History) -> EpisodeUpdate:
         start = time.perf_counter()
         update = self._update_encoder(history)
-        if self.refit(history):
-            self.prepare_window(history)
+        self.rebuild(history)
         update.fit_seconds = time.perf_counter() - start
         return update
 
@@ -154,33 +177,37 @@ class NoveltyStrategy(Strategy):
 
     def load_state_dict(self, state: dict[str, Any], history: History) -> None:
         super().load_state_dict(state, history)
-        if len(history) and self.refit(history):
-            self.prepare_window(history)
+        self.rebuild(history)
 
 
 class PCANovelty(NoveltyStrategy):
-    """Variant II: PCA fitted on the pairs of the last L episodes (Algorithm 4, line 7)."""
+    """Variant II: PCA refitted at every decision step on the last L x M pairs of R (Algorithm 4,
+    line 7), from the window's sums slid pair by pair; the KDE window encoded by it."""
 
     name = "pca"
 
     def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
         super().__init__(config, rng)
         self.encoder = PCAEncoder(config)
+        self.moments = WindowMoments(config.pca_window_pairs)
 
     def encode(self, pairs: np.ndarray) -> np.ndarray:
         return self.encoder.encode(pairs)
 
-    def refit(self, history: History) -> bool:
-        window = history.window(self.config.pca_window_episodes)
-        if len(window) <= self.config.latent_dim:
-            return False
-        self.encoder.fit(window)
-        return True
+    def kde_window_codes(self, history: History) -> np.ndarray | None:
+        self.moments.advance(history.all())
+        if self.moments.count <= self.config.latent_dim:
+            return None
+        self.encoder.fit_moments(self.moments)
+        return self.encode(history.window(self.config.kde_window_pairs))
+
+    def rebuild(self, history: History) -> None:
+        self.moments.rebuild(history.all())
 
 
 class AutoencoderNovelty(NoveltyStrategy):
     """Variant I: the autoencoder, trained at every episode end for 20 epochs on all pairs
-    collected so far (Algorithm 3, line 12)."""
+    collected so far (Algorithm 3, line 12); the KDE window encoded by it."""
 
     name = "autoencoder"
     uses_torch = True
@@ -189,6 +216,9 @@ class AutoencoderNovelty(NoveltyStrategy):
     def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
         super().__init__(config, rng)
         self.encoder = self.encoder_class(config, seed=int(rng.integers(1, SEED_BOUND)))
+        # search: lean: the codes of R[:_coded] under the current weights (from the KDE window's
+        # first pair on), each computed once per training
+        self._codes, self._coded = np.empty((0, config.latent_dim)), 0
 
     def encode(self, pairs: np.ndarray) -> np.ndarray:
         return self.encoder.encode(pairs)
@@ -199,8 +229,30 @@ class AutoencoderNovelty(NoveltyStrategy):
         )
         return EpisodeUpdate(train_losses=losses)
 
-    def refit(self, history: History) -> bool:
-        return self.encoder.trained  # trained in _update_encoder, or restored from a checkpoint
+    def kde_window_codes(self, history: History) -> np.ndarray | None:
+        if not self.encoder.trained:  # trained in _update_encoder, or restored from a checkpoint
+            return None
+        window = history.window(self.config.kde_window_pairs)
+        if self.torch_exact:  # the whole window in one call, as the naive reference: torch's bits
+            return self.encode(window)
+        self._encode_new(history)
+        return self._codes[len(history) - len(window) : len(history)]
+
+    def rebuild(self, history: History) -> None:
+        if self.encoder.trained and not self.torch_exact:  # new weights: the window's codes afresh
+            self._coded = max(0, len(history) - self.config.kde_window_pairs)
+            self._encode_new(history)
+
+    def _encode_new(self, history: History) -> None:
+        """The codes of the pairs that joined R since the last call, in one call."""
+        n = len(history)
+        if n > len(self._codes):
+            grown = np.empty((max(n, 2 * len(self._codes)), self.config.latent_dim))
+            grown[: len(self._codes)] = self._codes
+            self._codes = grown
+        if n > self._coded:
+            self._codes[self._coded : n] = self.encode(history.all()[self._coded : n])
+            self._coded = n
 
     @property
     def torch_exact(self) -> bool:
