@@ -80,9 +80,10 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from benchmarks.naive import AutogradAutoencoder, make_naive_strategy  # noqa: E402
+from engine.autoencoder import AutoencoderEncoder  # noqa: E402
 from engine.config import ExperimentConfig  # noqa: E402
 from engine.density import GaussianKDE  # noqa: E402
-from engine.encoders import AutoencoderEncoder, CandidateEncoder  # noqa: E402
+from engine.encoders import CandidateEncoder  # noqa: E402
 from engine.env import KukaEnv  # noqa: E402
 from engine.runner import JobSpec, configure_determinism, run_job  # noqa: E402
 from engine.strategies import (  # noqa: E402

@@ -20,7 +20,7 @@ docs/fidelity.md):
   feasible candidates with one ``score_samples`` call. The best candidate of all iterations
   is chosen (thesis.txt:418, 253).
 - Variant I's autoencoder (A.4, thesis.txt:700-716) in torch, trained at every episode end on
-  all pairs (Algorithm 3, line 12, thesis.txt:433): ``engine.encoders.AutoencoderEncoder`` with
+  all pairs (Algorithm 3, line 12, thesis.txt:433): ``engine.autoencoder.AutoencoderEncoder`` with
   each minibatch stepped by torch's autograd and ``optimizer.step()`` (``AutogradAutoencoder``),
   where the engine runs the same kernels by hand: the weights are the engine's, bit for bit.
 
@@ -53,14 +53,16 @@ import torch
 from sklearn.neighbors import KernelDensity
 from torch import nn
 
+from engine.autoencoder import AutoencoderEncoder
 from engine.config import N_JOINTS, ExperimentConfig
-from engine.encoders import AutoencoderEncoder
 from engine.env import KukaEnv
 from engine.runner import configure_determinism
 from engine.search import Objective
 from engine.strategies import Choice, History, Strategy
+from engine.strategies.autoencoder import AutoencoderNovelty
 from engine.strategies.baseline import Baseline
-from engine.strategies.novelty import AutoencoderNovelty, NoveltyStrategy, PCANovelty, constraint_penalty
+from engine.strategies.novelty import NoveltyStrategy, constraint_penalty
+from engine.strategies.pca import PCANovelty
 
 KdeRefit = Literal["step", "call"]
 
@@ -155,7 +157,18 @@ class NaivePCANovelty(NaiveNovelty, PCANovelty):
 
 
 class AutogradAutoencoder(AutoencoderEncoder):
-    """The engine's autoencoder, each minibatch stepped as torch's tutorials do."""
+    """The engine's autoencoder, each minibatch stepped as torch's tutorials do, by torch's own
+    fused Adam (the engine's FusedAdam is its step written out)."""
+
+    def __init__(self, config: ExperimentConfig, seed: int) -> None:
+        super().__init__(config, seed)
+        self.optimizer = torch.optim.Adam(
+            self.net.parameters(),
+            lr=config.ae_learning_rate,
+            betas=(config.ae_beta1, config.ae_beta2),
+            eps=config.ae_eps,
+            fused=True,
+        )
 
     @contextmanager
     def _minibatch_steps(self) -> Iterator[Callable[[torch.Tensor], torch.Tensor]]:

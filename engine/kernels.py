@@ -8,7 +8,8 @@ make in every iteration). They share a
 module because numba's on-disk cache of a function holds the functions it calls, but is
 invalidated only by a change of its own file.
 
-The Python around them: ``engine.density`` (the KDE), ``engine.encoders`` (the encoders),
+The Python around them: ``engine.density`` (the KDE), ``engine.encoders`` and
+``engine.autoencoder`` (the encoders),
 ``engine.search`` (the searches), ``engine.strategies.novelty`` (the objective).
 """
 
@@ -18,10 +19,8 @@ import math
 
 import numba
 import numpy as np
-import torch
 from numba import types
 from numba.core.extending import intrinsic, overload
-from torch.nn import functional as F
 
 LOG_KERNEL_FLOOR = -700.0  # see engine.density: exp of a subnormal result takes a slow path
 TINY = 1e-280  # below this a kernel sum has lost digits to underflow: redo it shifted
@@ -106,7 +105,11 @@ def autoencoder_candidates_torch(
     2-D input is ``addmm(bias, x, weight.t())`` (ATen's ``linear``), ``nn.PReLU`` is ``prelu``;
     the rows are standardised in float64, then float32, as in ``encode``. The weights are plain
     tensors, so no graph is recorded without an ``inference_mode`` block, whose entry and exit
-    alone cost more than the three kernels."""
+    alone cost more than the three kernels. torch is imported here, not with this module: only
+    an autoencoder run calls this, and it has imported torch already."""
+    import torch
+    from torch.nn import functional as F
+
     a = (actions - action_mean) / action_scale if standardize else actions
     x = np.empty((len(actions), w_in.shape[1]), dtype=np.float32)
     x[:, : state_row.size], x[:, state_row.size :] = state_row, a

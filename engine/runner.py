@@ -57,13 +57,18 @@ def configure_determinism(uses_torch: bool = True) -> None:
     two workers on two cores only wait on each other. For a strategy that uses torch, one
     intra-op thread too (torch's reductions then add in one order, process after process) and
     torch's deterministic algorithms. torch, and what its deterministic mode pulls in, is
-    imported only then: a run that never uses it does not pay for its import."""
+    imported only then: a run that never uses it does not pay for its import.
+
+    The deterministic mode is set on torch's core, as ``torch.use_deterministic_algorithms(True)``
+    sets it, without the line before that which imports torch._inductor (and torch._dynamo with
+    it) to set the compiler's flag: sanex never compiles with torch, and that import is most of
+    a run's start-up."""
     threadpool_limits(1)
     if uses_torch:
         import torch
 
         torch.set_num_threads(1)
-        torch.use_deterministic_algorithms(True)
+        torch._C._set_deterministic_algorithms(True, warn_only=False)
 
 
 def run_job(

@@ -9,8 +9,9 @@ from collections.abc import Iterable, Iterator, Sequence
 import numpy as np
 import torch
 
+from engine.autoencoder import AutoencoderEncoder
 from engine.config import ExperimentConfig
-from engine.encoders import AutoencoderEncoder, PCAEncoder
+from engine.encoders import PCAEncoder
 from engine.variants import ENCODER_KINDS
 from evaluation.data import RunData, check_compatible, check_run_checkpoints, check_runs_checkpoints, run_order
 

@@ -1,6 +1,7 @@
 """Exploration, reconstruction and smoothness metrics (thesis sections 5.1 and 5.3).
 
-Pure numpy (plus ``scipy.spatial.cKDTree`` / ``scipy.special`` for the k-NN entropy).
+Pure numpy (plus ``scipy.spatial.cKDTree`` / ``scipy.special`` for the k-NN entropy, imported
+there: the coverage counts of every stored episode's event need numpy alone).
 
 Thesis measures:
 
@@ -21,8 +22,6 @@ blending of section 4 / Figure 4.2 is meant to remove) and the peak jerk.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
-from scipy.special import digamma, gammaln
 
 from engine.density import gaussian_kde_log_density
 
@@ -222,6 +221,9 @@ def knn_entropy(samples: np.ndarray, k: int = KNN_K) -> float:
     if n <= k:
         raise ValueError(f"need more than k={k} distinct samples, got {n}")
     # k + 1 neighbours: the nearest is the point itself (distance 0, no duplicates left).
+    from scipy.spatial import cKDTree
+    from scipy.special import digamma, gammaln
+
     distances, _ = cKDTree(x).query(x, k=k + 1)
     eps = distances[:, k]
     log_unit_ball = 0.5 * d * np.log(np.pi) - gammaln(0.5 * d + 1.0)

@@ -6,7 +6,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import pyarrow as pa
 
+from engine.records import EE, A, Q
 from evaluation.data import default_joint_limits
 from evaluation.metrics import joint_grid_cells, workspace_voxels
 
@@ -30,3 +32,14 @@ def episode_progress(
     if len(train_losses):
         out["autoencoder_loss"] = float(train_losses[-1])
     return out
+
+
+def episode_summary(stored: pa.Table, pairs: pa.Table, train_losses: Sequence[float]) -> dict[str, float | int]:
+    """``episode_progress`` of a stored episode, the numbers its event carries: ``stored`` holds
+    the run's pairs before this episode, ``pairs`` the episode's own."""
+    both = pa.concat_tables([stored.select(Q + EE), pairs.select(Q + EE)])
+    return episode_progress(_columns(both, Q), _columns(both, EE), _columns(pairs, A), train_losses)
+
+
+def _columns(table: pa.Table, names: list[str]) -> np.ndarray:
+    return np.column_stack([table.column(n).to_numpy() for n in names])

@@ -18,12 +18,8 @@ import asyncio
 from collections.abc import AsyncIterator
 from typing import Any
 
-import numpy as np
-import pyarrow as pa
 from fastapi.sse import ServerSentEvent
 
-from engine.records import EE, A, Q
-from evaluation.progress import episode_progress
 from service.views import experiment_status, experiment_view, run_view
 from storage.catalog import Catalog
 from storage.events import Event
@@ -31,17 +27,6 @@ from storage.states import TERMINAL
 
 POLL_SECONDS = 0.25  # how often a stream looks for new events
 BATCH = 1000  # events read at once
-
-
-def _columns(table: pa.Table, names: list[str]) -> np.ndarray:
-    return np.column_stack([table.column(n).to_numpy() for n in names])
-
-
-def episode_summary(stored: pa.Table, pairs: pa.Table, train_losses: list[float]) -> dict[str, Any]:
-    """The per-episode metrics an episode's event carries: ``stored`` holds the run's pairs
-    before this episode, ``pairs`` the episode's own."""
-    both = pa.concat_tables([stored.select(Q + EE), pairs.select(Q + EE)])
-    return episode_progress(_columns(both, Q), _columns(both, EE), _columns(pairs, A), train_losses)
 
 
 def event_data(event: Event) -> dict[str, Any]:

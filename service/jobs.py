@@ -20,7 +20,7 @@ import pyarrow as pa
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, ResumeState
-from service.events import episode_summary
+from evaluation.progress import episode_summary
 from storage.catalog import Catalog, Claim, RunRecord, StaleAttempt
 from storage.states import TERMINAL, Outcome
 from workers.executors import Episode, Executor, Failed, Finished, JobHandle
@@ -166,7 +166,7 @@ class JobManager:
         train_losses: list[float],
     ) -> bool:
         """Store one episode (for embedded and standalone workers alike); True: the job should stop.
-        Its event carries the per-episode metrics of ``service.events.episode_summary``."""
+        Its event carries the per-episode metrics of ``evaluation.progress.episode_summary``."""
         summary = episode_summary(self.catalog.pairs_table(run_id), pairs, train_losses)
         stop = self.catalog.store_episode(
             run_id,

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from benchmarks.naive import AutogradAutoencoder
+from engine.autoencoder import AutoencoderEncoder
 from engine.config import ExperimentConfig
-from engine.encoders import AutoencoderEncoder, PCAEncoder, WindowMoments
+from engine.encoders import PCAEncoder, WindowMoments
 from engine.runner import configure_determinism
 
 
@@ -36,6 +37,21 @@ def assert_same_tensors(a: dict, b: dict, rtol: float = 0.0) -> None:
             assert a[key] == b[key], key
 
 
+def test_a_checkpoint_of_torchs_adam_trains_on_bit_for_bit():
+    """The engine's FusedAdam loads a checkpoint of torch.optim.Adam (the naive reference's, as
+    runs stored before it checkpointed) and trains on to the weights of torch's optimiser."""
+    configure_determinism()
+    config = ExperimentConfig(ae_epochs=2)
+    naive, engine = AutogradAutoencoder(config, seed=3), AutoencoderEncoder(config, seed=99)
+    naive.train(pairs(600, seed=1), seed=5)
+    assert isinstance(naive.optimizer, torch.optim.Adam)
+    engine.load_state_dict(pickle.loads(pickle.dumps(naive.state_dict())))
+    for encoder in (naive, engine):
+        encoder.train(pairs(900, seed=2), seed=6)
+    assert_same_tensors(naive.net.state_dict(), engine.net.state_dict())
+    assert_same_tensors(naive.optimizer.state_dict()["state"], engine.optimizer.state_dict()["state"])
+
+
 @pytest.mark.parametrize(
     "overrides",
     [
@@ -59,7 +75,8 @@ def test_hand_written_training_is_autograd_and_adam_bit_for_bit(overrides):
         assert engine_losses[-1] < engine_losses[0]  # it does learn
         assert_same_tensors(engine.net.state_dict(), naive.net.state_dict())
         engine_opt, naive_opt = engine.optimizer.state_dict(), naive.optimizer.state_dict()
-        assert engine_opt["param_groups"] == naive_opt["param_groups"]
+        (engine_group,), (naive_group,) = engine_opt["param_groups"], naive_opt["param_groups"]
+        assert engine_group == {key: naive_group[key] for key in engine_group}  # torch's settings
         assert_same_tensors(engine_opt["state"], naive_opt["state"])
         steps += config.ae_epochs * -(-rows // config.ae_batch_size)  # minibatches so far
         assert [float(s["step"]) for s in engine_opt["state"].values()] == [steps] * 10

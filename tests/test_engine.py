@@ -13,8 +13,9 @@ import pybullet
 import pytest
 import torch
 
+from engine.autoencoder import AutoencoderEncoder
 from engine.config import ExperimentConfig
-from engine.encoders import AutoencoderEncoder, PCAEncoder
+from engine.encoders import PCAEncoder
 from engine.env import KukaEnv
 from engine.records import pairs_from_table
 from engine.runner import JobSpec, ResumeState, run_job
@@ -330,19 +331,26 @@ def test_every_variant_has_its_strategy():
     "variant,search,unused",
     [
         ("baseline", "cma", {"torch", "cma", "sklearn", "numba"}),
-        ("pca", "lean", {"cma"}),
+        ("pca", "lean", {"cma", "torch", "sklearn"}),
+        ("pca", "cma", {"torch", "sklearn"}),
+        ("autoencoder", "lean", {"cma", "sklearn", "torch._dynamo", "torch._inductor"}),
+        ("autoencoder", "cma", {"sklearn", "torch._dynamo", "torch._inductor"}),
         ("max_speed", "lean", {"torch"}),
     ],
 )
 def test_a_run_imports_only_what_its_strategy_uses(variant, search, unused):
-    """A process starts its first episode quickly: what a run never uses is never imported."""
+    """A process starts its first episode quickly: what a run never uses is never imported
+    (torch's compiler stack included: the autoencoder sets torch's deterministic mode without
+    it, and trains without torch.optim), and torch's deterministic mode is on where torch runs."""
     code = (
         "import sys; from engine.config import ExperimentConfig; from engine.runner import JobSpec, run_job; "
         f"config = ExperimentConfig(episodes=2, steps_per_episode=3, search={search!r}); "
         f"results = list(run_job(JobSpec('r', {variant!r}, config))); "
-        "print(len(results), sorted(m for m in sys.modules if '.' not in m))"
+        "torch = sys.modules.get('torch'); "
+        "print(len(results), torch is not None and torch.are_deterministic_algorithms_enabled(), sorted(sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
-    count, modules = out.strip().splitlines()[-1].split(" ", 1)
+    count, deterministic, modules = out.strip().splitlines()[-1].split(" ", 2)
     assert count == "2"
     assert not unused & set(ast.literal_eval(modules))
+    assert deterministic == str(variant == "autoencoder")

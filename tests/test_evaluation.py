@@ -10,8 +10,9 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from engine.autoencoder import AutoencoderEncoder
 from engine.config import ExperimentConfig
-from engine.encoders import AutoencoderEncoder, PCAEncoder
+from engine.encoders import PCAEncoder
 from engine.env import KukaEnv
 from engine.records import CMD, EE, PAIR_COLUMNS
 from engine.runner import JobSpec, run_job

@@ -10,8 +10,9 @@ and the encoders are checked against their definitions in test_density.py and te
 import numpy as np
 import pytest
 
+from engine.autoencoder import AutoencoderEncoder
 from engine.config import N_JOINTS, ExperimentConfig
-from engine.encoders import AutoencoderEncoder, CandidateEncoder
+from engine.encoders import CandidateEncoder
 from engine.runner import JobSpec, run_job
 from engine.search import lean_search
 from engine.strategies import History, make_strategy
@@ -102,7 +103,7 @@ def test_the_check_of_the_compiled_encoder_sees_another_summation_order(baseline
     """compiled_matches_torch compares against torch on random rows: an encoder that sums in
     another order (here: the first layer's bias added first) is found out, and the check says
     what a comparison on other random rows says."""
-    from engine import encoders, kernels
+    from engine import autoencoder, kernels
 
     strategy, _ = fitted("autoencoder", baseline_history)
     original = kernels.autoencoder_candidates
@@ -113,10 +114,10 @@ def test_the_check_of_the_compiled_encoder_sees_another_summation_order(baseline
         hidden = np.where(hidden > 0, hidden, slope * hidden)
         out[:] = hidden @ w_out.T + b_out
 
-    monkeypatch.setattr(encoders, "autoencoder_candidates", bias_first)
+    monkeypatch.setattr(autoencoder, "autoencoder_candidates", bias_first)
     strategy.encoder._compiled_checked = None
     assert not strategy.encoder.compiled_matches_torch()
-    monkeypatch.setattr(encoders, "autoencoder_candidates", original)
+    monkeypatch.setattr(autoencoder, "autoencoder_candidates", original)
     strategy.encoder._compiled_checked = None
     rng = np.random.default_rng(42)
     agree = True

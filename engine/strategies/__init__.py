@@ -17,8 +17,8 @@ from engine.variants import VARIANTS
 # variant -> (module, class); every name of engine.variants.VARIANTS has one (tests/test_engine.py)
 STRATEGY_CLASSES: dict[str, tuple[str, str]] = {
     "baseline": ("engine.strategies.baseline", "Baseline"),
-    "pca": ("engine.strategies.novelty", "PCANovelty"),
-    "autoencoder": ("engine.strategies.novelty", "AutoencoderNovelty"),
+    "pca": ("engine.strategies.pca", "PCANovelty"),
+    "autoencoder": ("engine.strategies.autoencoder", "AutoencoderNovelty"),
     "uniform": ("engine.strategies.controls", "Uniform"),
     "max_speed": ("engine.strategies.controls", "MaxSpeed"),
 }

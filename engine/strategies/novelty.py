@@ -1,5 +1,5 @@
-"""Exploration via state-action novelty (section 4.2): Variant I (autoencoder, Algorithm 3)
-and Variant II (PCA, Algorithm 4).
+"""Exploration via state-action novelty (section 4.2): what Variant I (autoencoder, Algorithm 3,
+engine.strategies.autoencoder) and Variant II (PCA, Algorithm 4, engine.strategies.pca) share.
 
 At every decision step CMA-ES searches for the action whose compressed (state, action) pair
 has the lowest Gaussian kernel density under the compressed pairs of the KDE window.
@@ -35,7 +35,7 @@ import numpy as np
 
 from engine.config import N_JOINTS, ExperimentConfig
 from engine.density import GaussianKDE
-from engine.encoders import AutoencoderEncoder, CandidateEncoder, PCAEncoder, WindowMoments
+from engine.encoders import CandidateEncoder
 from engine.kernels import constraint_penalty, lean_novelty_search, novelty_values
 from engine.search import CompiledLoop, SearchResult, cma_search, lean_search
 from engine.strategies.base import Choice, EpisodeUpdate, History, Strategy
@@ -178,95 +178,3 @@ class NoveltyStrategy(Strategy):
     def load_state_dict(self, state: dict[str, Any], history: History) -> None:
         super().load_state_dict(state, history)
         self.rebuild(history)
-
-
-class PCANovelty(NoveltyStrategy):
-    """Variant II: PCA refitted at every decision step on the last L x M pairs of R (Algorithm 4,
-    line 7), from the window's sums slid pair by pair; the KDE window encoded by it."""
-
-    name = "pca"
-
-    def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
-        super().__init__(config, rng)
-        self.encoder = PCAEncoder(config)
-        self.moments = WindowMoments(config.pca_window_pairs)
-
-    def encode(self, pairs: np.ndarray) -> np.ndarray:
-        return self.encoder.encode(pairs)
-
-    def kde_window_codes(self, history: History) -> np.ndarray | None:
-        self.moments.advance(history.all())
-        if self.moments.count <= self.config.latent_dim:
-            return None
-        self.encoder.fit_moments(self.moments)
-        return self.encode(history.window(self.config.kde_window_pairs))
-
-    def rebuild(self, history: History) -> None:
-        self.moments.rebuild(history.all())
-
-
-class AutoencoderNovelty(NoveltyStrategy):
-    """Variant I: the autoencoder, trained at every episode end for 20 epochs on all pairs
-    collected so far (Algorithm 3, line 12); the KDE window encoded by it."""
-
-    name = "autoencoder"
-    uses_torch = True
-    encoder_class = AutoencoderEncoder
-
-    def __init__(self, config: ExperimentConfig, rng: np.random.Generator) -> None:
-        super().__init__(config, rng)
-        self.encoder = self.encoder_class(config, seed=int(rng.integers(1, SEED_BOUND)))
-        # search: lean: the codes of R[:_coded] under the current weights (from the KDE window's
-        # first pair on), each computed once per training
-        self._codes, self._coded = np.empty((0, config.latent_dim)), 0
-
-    def encode(self, pairs: np.ndarray) -> np.ndarray:
-        return self.encoder.encode(pairs)
-
-    def _update_encoder(self, history: History) -> EpisodeUpdate:
-        losses, _ = self.encoder.train(
-            history.all(), seed=int(self.rng.integers(1, SEED_BOUND)), torch_exact=self.torch_exact
-        )
-        return EpisodeUpdate(train_losses=losses)
-
-    def kde_window_codes(self, history: History) -> np.ndarray | None:
-        if not self.encoder.trained:  # trained in _update_encoder, or restored from a checkpoint
-            return None
-        window = history.window(self.config.kde_window_pairs)
-        if self.torch_exact:  # the whole window in one call, as the naive reference: torch's bits
-            return self.encode(window)
-        self._encode_new(history)
-        return self._codes[len(history) - len(window) : len(history)]
-
-    def rebuild(self, history: History) -> None:
-        if self.encoder.trained and not self.torch_exact:  # new weights: the window's codes afresh
-            self._coded = max(0, len(history) - self.config.kde_window_pairs)
-            self._encode_new(history)
-
-    def _encode_new(self, history: History) -> None:
-        """The codes of the pairs that joined R since the last call, in one call."""
-        n = len(history)
-        if n > len(self._codes):
-            grown = np.empty((max(n, 2 * len(self._codes)), self.config.latent_dim))
-            grown[: len(self._codes)] = self._codes
-            self._codes = grown
-        if n > self._coded:
-            self._codes[self._coded : n] = self.encode(history.all()[self._coded : n])
-            self._coded = n
-
-    @property
-    def torch_exact(self) -> bool:
-        """pycma must choose the naive reference's actions, so its training and codes are
-        torch's bit for bit; the lean search takes the compiled training and forward pass on
-        any machine (AutoencoderEncoder.train, .candidate_encoder)."""
-        return self.config.search == "cma"
-
-    def candidate_encoder(self, state: np.ndarray) -> CandidateEncoder:
-        return self.encoder.candidate_encoder(state, torch_codes=self.torch_exact)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "encoder": self.encoder.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any], history: History) -> None:
-        self.encoder.load_state_dict(state["encoder"])
-        super().load_state_dict(state, history)
