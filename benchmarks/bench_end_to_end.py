@@ -18,8 +18,11 @@ loads and torch's first calls count as a user waits for them:
 
 The ``engine`` and ``naive`` children also report their own seconds from their first line to
 their last import (``imports``; what a run imports lazily counts in ``run``) and in the run
-(``run``); the rest of the wall time is the interpreter's start and exit. The ratio is naive /
-fast, on wall time. Each round runs every configuration once, one after the other.
+(``run``), and of the run the seconds of physics, deciding and episode-end fits; the rest of the
+wall time is the interpreter's start and exit. The ratio is naive / fast, on wall time; the
+ceiling is the ratio the engine would reach had its decisions cost nothing (naive wall /
+(engine wall - engine decide)): physics, which both pay, bounds it. Each round runs every
+configuration once, one after the other.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 IMPLS = ("sanex run", "engine", "naive")
+PARTS = ("physics", "decide", "fit")  # seconds of a run, summed over its episodes
 
 
 def child(impl: str, variant: str, config_json: str) -> None:
@@ -56,8 +60,17 @@ def child(impl: str, variant: str, config_json: str) -> None:
 
         runs = run_naive(variant, config)
     imported = time.perf_counter()
-    episodes = sum(1 for _ in runs)
-    print(json.dumps({"imports": imported - started, "run": time.perf_counter() - imported, "episodes": episodes}))
+    parts, episodes = dict.fromkeys(PARTS, 0.0), 0
+    for result in runs:
+        episodes += 1
+        if impl == "engine":
+            spent = {part: result.timings[part] for part in PARTS}
+        else:
+            spent = {"physics": result.physics_seconds, "decide": result.decide_seconds, "fit": result.fit_seconds}
+        for part, seconds in spent.items():
+            parts[part] += seconds
+    run = time.perf_counter() - imported
+    print(json.dumps({"imports": imported - started, "run": run, "episodes": episodes, **parts}))
 
 
 def timed(command: list[str], tmp: Path) -> dict:
@@ -128,8 +141,11 @@ def main(argv: list[str] | None = None) -> int:
         f"fresh process, the mean of {args.rounds} round(s); {os.cpu_count()} cores"
     )
     print()
-    print("| variant | implementation | wall (s) | imports (s) | run (s) | naive / this | 1-min load |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| variant | implementation | wall (s) | imports (s) | run (s) | physics (s) | decide (s) | fit (s) "
+        "| naive / this | ceiling | 1-min load |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for (variant, impl), rounds in measured.items():
         wall = statistics.fmean(r["wall"] for r in rounds)
@@ -140,11 +156,14 @@ def main(argv: list[str] | None = None) -> int:
             values = [r[key] for r in rounds if key in r]
             return f"{statistics.fmean(values):.1f}" if values else "—"
 
-        ratio = "" if impl == "naive" else f"**{naive / wall:.1f}×**"
-        print(
-            f"| {variant} | {impl} | {wall:.1f} | {part('imports')} | {part('run')} | {ratio} | "
-            f"{min(loads):.1f}-{max(loads):.1f} |"
-        )
+        ratio = ceiling = ""
+        if impl != "naive":
+            ratio = f"**{naive / wall:.1f}×**"
+        if impl == "engine":
+            ceiling = f"{naive / (wall - statistics.fmean(r['decide'] for r in rounds)):.1f}×"
+        parts = " | ".join(part(key) for key in ("imports", "run", *PARTS))
+        load = f"{min(loads):.1f}-{max(loads):.1f}"
+        print(f"| {variant} | {impl} | {wall:.1f} | {parts} | {ratio} | {ceiling} | {load} |")
         rows.append({"variant": variant, "impl": impl, "wall": wall, "ratio": naive / wall, "rounds": rounds})
     elapsed = time.perf_counter() - started
     print(f"\n(benchmark took {elapsed:.0f} s)")
