@@ -1,5 +1,7 @@
 # sanex on one host: the API (the only DuckDB writer) and standalone worker replicas that take
-# jobs from it over HTTP. Scale the workers with `docker compose up --scale worker=4`.
+# jobs from it over HTTP. Scale the workers with `docker compose up --scale worker=4`. The API
+# binds beyond loopback inside the compose network, so it needs a token, which every worker sends:
+#   export SANEX_TOKEN=$(python3 -c 'import secrets; print(secrets.token_hex(32))')
 #
 # Profile "ray": the same API with its jobs on a Ray cluster (`--executor ray`): a Ray head, Ray
 # worker replicas, and api-ray, which joins the cluster as a node without CPUs (Ray's streaming
@@ -15,6 +17,8 @@ services:
     build: .
     image: sanex:latest
     command: ["sanex", "serve", "--host", "0.0.0.0", "--port", "8000", "--data-dir", "/data", "--workers", "0"]
+    environment:
+      SANEX_TOKEN: ${SANEX_TOKEN:?export SANEX_TOKEN (see the top of compose.yaml)}
     ports:
       - "127.0.0.1:8000:8000"
     volumes:
@@ -28,6 +32,8 @@ services:
   worker:
     image: sanex:latest
     command: ["sanex", "worker", "--url", "http://api:8000"]
+    environment:
+      SANEX_TOKEN: ${SANEX_TOKEN:?export SANEX_TOKEN (see the top of compose.yaml)}
     depends_on:
       api:
         condition: service_healthy
@@ -86,6 +92,7 @@ services:
               "--executor", "ray", "--ray-address", "ray-head:6379"]
     environment:
       RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:-}
+      SANEX_TOKEN: ${SANEX_TOKEN:?export SANEX_TOKEN (see the top of compose.yaml)}
     ports:
       - "127.0.0.1:8001:8000"
     volumes:

@@ -24,6 +24,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.dashboard import WebViewerFiles
 from service.jobs import JobManager
 from service.routers import dashboard, evaluation, experiments, health, recordings, runs, workers
+from service.security import Guard
 from service.settings import Settings
 from service.visualise import LiveHub
 from storage.catalog import Catalog
@@ -69,6 +70,8 @@ def create_app(settings: Settings) -> FastAPI:
     app.mount("/ui/static", StaticFiles(directory=dashboard.STATIC_DIR), name="dashboard-static")
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    token = settings.token.get_secret_value() if settings.token is not None else None
+    app.add_middleware(Guard, token=token, max_body_bytes=settings.max_body_bytes)
     return app
 
 

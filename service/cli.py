@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -15,8 +16,21 @@ from pydantic import ValidationError
 from storage.states import RunStatus
 
 T = TypeVar("T")
-USAGE_ERROR = 2
-DEFAULT_URL = "http://127.0.0.1:8000"  # argparse's own exit code for bad input
+USAGE_ERROR = 2  # argparse's own exit code for bad input
+DEFAULT_URL = "http://127.0.0.1:8000"
+# Every command that talks to a service reads these (a token on the command line would show
+# in the process list).
+URL_ENV, TOKEN_ENV = "SANEX_URL", "SANEX_TOKEN"
+
+
+def service_url() -> str:
+    return os.environ.get(URL_ENV) or DEFAULT_URL
+
+
+def auth_headers() -> dict[str, str]:
+    """The bearer token of ``SANEX_TOKEN``, for a service that needs one (service.security)."""
+    token = os.environ.get(TOKEN_ENV)
+    return {"Authorization": f"Bearer {token}"} if token else {}
 
 
 def _fail(message: str) -> None:
@@ -36,7 +50,7 @@ def with_service(url: str, timeout: float | None, call: Callable[[Any], T]) -> T
     from service.client import ServiceError
 
     try:
-        with httpx.Client(base_url=url, timeout=timeout) as client:
+        with httpx.Client(base_url=url, timeout=timeout, headers=auth_headers()) as client:
             return call(client)
     except ServiceError as exc:
         if exc.status in (404, 422):
@@ -123,6 +137,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.app import create_app
+    from service.security import is_loopback
     from service.settings import Settings
 
     overrides = {
@@ -142,6 +157,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         settings = Settings(**overrides)
     except ValidationError as exc:
         _fail(_validation_message(exc))
+    if settings.token is None and not is_loopback(settings.host):
+        _fail(
+            f"--host {settings.host} is beyond loopback: anyone who reaches the port could submit, delete and "
+            f"post episodes. Set {TOKEN_ENV} to a secret (every request then needs Authorization: Bearer <token>)"
+        )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     print(
         f"sanex: serving on http://{settings.host}:{settings.port} (docs at /docs), "
@@ -159,7 +179,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from workers.remote import RemoteWorker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    worker = RemoteWorker(args.url, args.name)
+    worker = RemoteWorker(args.url, args.name, headers=auth_headers())
     signal.signal(signal.SIGTERM, lambda *_: worker.stop())
     print(f"sanex worker {worker.name}: taking jobs from {args.url}", flush=True)
     worker.serve_forever(max_jobs=args.max_jobs)
@@ -298,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.set_defaults(func=cmd_serve)
 
     worker = sub.add_parser("worker", help="a standalone worker taking jobs from a running service over HTTP")
-    worker.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")
+    worker.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
     worker.add_argument("--name", help="how the worker shows in runs (default host:pid)")
     worker.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: run until stopped)")
     worker.set_defaults(func=cmd_worker)
@@ -315,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     submit.add_argument("--name", help="the experiment's name")
     submit.add_argument("--force", action="store_true", help="a new experiment even if the same one exists")
-    submit.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")
+    submit.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
     submit.add_argument("--no-wait", action="store_true", help="return once submitted")
     submit.add_argument("--quiet", action="store_true", help="no progress bars")
     submit.set_defaults(func=cmd_submit)
@@ -326,13 +346,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoints", help="comma-separated episode counts (default: quarters of the stored episodes)"
     )
     report.add_argument("--format", choices=["markdown", "json", "html"], default="markdown")
-    report.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")
+    report.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
     report.set_defaults(func=cmd_report)
 
     record = sub.add_parser("record", help="write a run's Rerun recording (.rrd)")
     record.add_argument("run_id")
     record.add_argument("-o", "--output", help="the .rrd file to write (default RUN_ID.rrd)")
-    record.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")
+    record.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
     record.add_argument("--db", help="read a DuckDB file directly instead (no service may hold it)")
     record.add_argument("--control-stride", type=int, default=1, help="keep every n-th control step")
     record.set_defaults(func=cmd_record)

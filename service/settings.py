@@ -7,7 +7,7 @@ import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 _UNITS = {
@@ -26,6 +26,11 @@ _SIZE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*(" + "|".join(_UNITS) + r")$")  # 
 # memory of an episode's bulk insert only trades speed for out-of-memory errors. The tests run
 # an experiment at this floor.
 MIN_DUCKDB_MEMORY = 64 * 2**20
+# An episode's upload from a standalone worker is the largest legitimate body: the thesis' 200
+# decision steps x 20 control steps take about 1 MB as base64 Arrow (docs/design.md); the cap
+# leaves room for episodes some 60 times that, and refuses what no episode needs.
+DEFAULT_MAX_BODY_BYTES = 64 * 2**20
+MIN_TOKEN_CHARS = 16  # a shorter secret is guessable over the network
 
 
 class Settings(BaseSettings):
@@ -46,6 +51,13 @@ class Settings(BaseSettings):
     max_decision_steps: int = Field(
         2_000_000, ge=1, description="cap on variants x seeds x episodes x steps of one experiment"
     )
+    token: SecretStr | None = Field(
+        None,
+        description="the bearer token every route but /health then needs; required to bind beyond loopback",
+    )
+    max_body_bytes: int = Field(
+        DEFAULT_MAX_BODY_BYTES, ge=1024, description="a request body above this many bytes is refused (413)"
+    )
     duckdb_memory_limit: str | None = Field(
         None,
         description="cap on DuckDB's buffer pool for the catalog, e.g. '1GiB' (default: DuckDB's, 80 % of the RAM)."
@@ -63,6 +75,15 @@ class Settings(BaseSettings):
         if float(match[1]) * _UNITS[match[2]] < MIN_DUCKDB_MEMORY:
             raise ValueError(f"at least 64MiB (the catalog's bulk inserts need working memory), not {value}")
         return value.strip()
+
+    @field_validator("token")
+    @classmethod
+    def _a_token_worth_the_name(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is not None and len(value.get_secret_value().strip()) < MIN_TOKEN_CHARS:
+            raise ValueError(
+                f"at least {MIN_TOKEN_CHARS} characters (e.g. python -c 'import secrets; print(secrets.token_hex(32))')"
+            )
+        return value
 
     @property
     def database(self) -> Path:

@@ -71,3 +71,20 @@ def test_every_image_copies_every_package_the_project_installs():
     for name, text in dockerfiles.items():
         copied = {line.split()[1] for line in text.splitlines() if line.strip().startswith("COPY ")}
         assert top_level <= copied, (name, top_level - copied)
+
+
+def test_every_service_bound_beyond_loopback_and_every_worker_has_the_token():
+    """`sanex serve --host 0.0.0.0` refuses to start without SANEX_TOKEN, and a worker without
+    it is refused by the API: compose passes it from the environment to both."""
+    services = yaml.safe_load((ROOT / "compose.yaml").read_text())["services"]
+    needing = []
+    for name, service in services.items():
+        command = service.get("command", [])
+        if command[:1] != ["sanex"]:
+            continue
+        args = build_parser().parse_args(command[1:])
+        if args.func.__name__ == "cmd_worker" or (args.func.__name__ == "cmd_serve" and args.host != "127.0.0.1"):
+            needing.append(name)
+    assert {"api", "worker", "api-ray"} <= set(needing)
+    for name in needing:
+        assert services[name]["environment"]["SANEX_TOKEN"].startswith("${SANEX_TOKEN:?"), name

@@ -42,9 +42,12 @@ def worker_name() -> str:
 
 
 class RemoteWorker:
-    def __init__(self, url: str, name: str | None = None, timeout: float = 60.0) -> None:
+    def __init__(
+        self, url: str, name: str | None = None, timeout: float = 60.0, headers: dict[str, str] | None = None
+    ) -> None:
+        """``headers``: sent with every request (the service's bearer token, if it has one)."""
         self.name = name or worker_name()
-        self.client = httpx.Client(base_url=url, timeout=timeout)
+        self.client = httpx.Client(base_url=url, timeout=timeout, headers=headers)
         self._stop = threading.Event()
 
     def stop(self) -> None:

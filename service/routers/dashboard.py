@@ -13,7 +13,7 @@ from __future__ import annotations
 import datetime as dt
 from pathlib import Path
 from typing import Annotated, Literal
-from urllib.parse import urlsplit
+from urllib.parse import parse_qs, urlsplit
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
@@ -25,6 +25,7 @@ from service.client import PRESETS
 from service.deps import CatalogDep, ExperimentDep, RunDep
 from service.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION
 from service.reports import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, format_number
+from service.security import COOKIE, LOGIN_PATH, token_matches
 from service.views import experiment_view, run_detail
 from storage.events import EPISODE
 from storage.states import TERMINAL
@@ -205,3 +206,34 @@ def redoc(request: Request) -> HTMLResponse:
 @router.get("/favicon.ico")
 def favicon() -> FileResponse:
     return FileResponse(STATIC_DIR / "favicon.svg", media_type="image/svg+xml")
+
+
+def _safe_next(target: str) -> str:
+    """Where a login returns to: a path of this service, never another origin."""
+    parts = urlsplit(target)
+    return target if target.startswith("/") and not target.startswith("//") and not parts.netloc else "/"
+
+
+@router.get(LOGIN_PATH, response_class=HTMLResponse)
+def login_page(next: Annotated[str, Query(max_length=2000)] = "/") -> HTMLResponse:
+    """The dashboard's login, for a service with a token (service.security)."""
+    return _page("login.html", next=_safe_next(next), failed=False)
+
+
+@router.post(LOGIN_PATH, response_class=HTMLResponse, response_model=None)
+async def login(request: Request) -> Response:
+    """The token typed into the login form: right, a cookie that carries it on every later
+    request of this browser (HttpOnly, SameSite=Strict), and back to the page asked for; wrong,
+    the form again with a 401."""
+    form = parse_qs((await request.body()).decode("utf-8", "replace"))
+    given, target = form.get("token", [""])[0], _safe_next(form.get("next", ["/"])[0])
+    token = request.app.state.settings.token
+    if token is None:
+        return RedirectResponse(target, status_code=303)
+    if not token_matches(given.encode(), token.get_secret_value()):
+        response = _page("login.html", next=target, failed=True)
+        response.status_code = 401
+        return response
+    response = RedirectResponse(target, status_code=303)
+    response.set_cookie(COOKIE, given, httponly=True, samesite="strict", path="/")
+    return response

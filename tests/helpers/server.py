@@ -108,7 +108,10 @@ class Server:
         return self.proc.returncode
 
     def client(self) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=30.0)
+        """A client of this service, with its token if it was started with one."""
+        token = self.env.get("SANEX_TOKEN")
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url, timeout=30.0, headers=headers)
 
 
 def wait_experiment(client: httpx.Client, exp_id: str, timeout: float = 180.0) -> dict:
