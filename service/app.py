@@ -19,11 +19,13 @@ from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
+from prometheus_client import CollectorRegistry
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.dashboard import WebViewerFiles
 from service.jobs import JobManager
-from service.routers import dashboard, evaluation, experiments, health, recordings, runs, workers
+from service.observability import CatalogCollector, RequestTimer, request_histogram
+from service.routers import dashboard, evaluation, experiments, health, metrics, recordings, runs, workers
 from service.security import Guard
 from service.settings import Settings
 from service.visualise import LiveHub
@@ -47,6 +49,7 @@ def create_app(settings: Settings) -> FastAPI:
         jobs = JobManager(catalog, make_executor(settings), settings.lease_seconds, listeners=[live])
         app.state.settings, app.state.catalog, app.state.jobs, app.state.live = settings, catalog, jobs, live
         app.state.web_viewer = WebViewerFiles(settings.data_dir)
+        registry.register(CatalogCollector(catalog, jobs.executor.workers))
         jobs.start()
         try:
             yield
@@ -65,13 +68,15 @@ def create_app(settings: Settings) -> FastAPI:
         lifespan=lifespan,
         description="State-action novelty exploration of a simulated KUKA iiwa: experiments, runs, pairs.",
     )
-    for module in (health, experiments, runs, evaluation, recordings, workers, dashboard):
+    for module in (health, metrics, experiments, runs, evaluation, recordings, workers, dashboard):
         app.include_router(module.router)
     app.mount("/ui/static", StaticFiles(directory=dashboard.STATIC_DIR), name="dashboard-static")
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     token = settings.token.get_secret_value() if settings.token is not None else None
     app.add_middleware(Guard, token=token, max_body_bytes=settings.max_body_bytes)
+    registry = app.state.registry = CollectorRegistry()  # GET /metrics; the catalog's share joins at start-up
+    app.add_middleware(RequestTimer, histogram=request_histogram(registry))
     return app
 
 

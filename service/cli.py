@@ -137,6 +137,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.app import create_app
+    from service.observability import configure_logging
     from service.security import is_loopback
     from service.settings import Settings
 
@@ -150,6 +151,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             ("executor", args.executor),
             ("ray_address", args.ray_address),
             ("duckdb_memory_limit", args.duckdb_memory_limit),
+            ("log_format", args.log_format),
         )
         if v is not None
     }
@@ -162,13 +164,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"--host {settings.host} is beyond loopback: anyone who reaches the port could submit, delete and "
             f"post episodes. Set {TOKEN_ENV} to a secret (every request then needs Authorization: Bearer <token>)"
         )
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    print(
-        f"sanex: serving on http://{settings.host}:{settings.port} (docs at /docs), "
-        f"{settings.workers} {settings.executor} workers, catalog {settings.database}",
-        flush=True,
+    log_config = configure_logging(settings.log_format)
+    logging.getLogger("sanex.serve").info(
+        "serving on http://%s:%s (docs at /docs), %s %s workers, catalog %s",
+        settings.host,
+        settings.port,
+        settings.workers,
+        settings.executor,
+        settings.database,
     )
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=log_config)
     return 0
 
 
@@ -315,6 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 1GiB (default: 80 %% of the RAM)"
     )
+    serve.add_argument("--log-format", choices=["text", "json"], help="json: one JSON object per log line")
     serve.set_defaults(func=cmd_serve)
 
     worker = sub.add_parser("worker", help="a standalone worker taking jobs from a running service over HTTP")

@@ -45,6 +45,7 @@ class Settings(BaseSettings):
         description="embedded worker processes (0: only standalone `sanex worker`s run jobs)",
     )
     executor: Literal["local", "ray"] = "local"
+    log_format: Literal["text", "json"] = Field("text", description="json: one JSON object per log line")
     ray_address: str | None = None
     max_attempts: int = Field(3, ge=1, description="failed or lost attempts before a run is failed")
     lease_seconds: float = Field(120.0, gt=0, description="a worker that stays silent this long has lost its job")

@@ -214,6 +214,11 @@ class RunQueue(Database):
         row = first(self._cursor().execute(f"SELECT {RUN_COLUMNS} FROM runs WHERE id = ?", [run_id]).fetchall())
         return _run(row) if row else None
 
+    def run_status_counts(self) -> dict[str, int]:
+        """How many runs are in each state (the states with none left out)."""
+        rows = self._cursor().execute("SELECT status, count(*) FROM runs GROUP BY status").fetchall()
+        return {status: count for status, count in rows}
+
     def list_runs(self, experiment_id: str | None = None) -> list[RunRecord]:
         if experiment_id is None:
             rows = self._cursor().execute(f"SELECT {RUN_COLUMNS} FROM runs ORDER BY queue_order").fetchall()

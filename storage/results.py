@@ -88,6 +88,14 @@ class Results(Database):
             .to_arrow_table()
         )
 
+    def episode_durations(self, bounds: tuple[float, ...]) -> tuple[list[int], int, float]:
+        """Every stored episode's duration as a histogram: the count at or below each bound
+        (cumulative), the count and the sum of all."""
+        columns = ", ".join("count(*) FILTER (WHERE seconds <= ?)" for _ in bounds)
+        sql = f"SELECT {columns}, count(*), coalesce(sum(seconds), 0) FROM episodes"
+        row = first(self._cursor().execute(sql, [float(b) for b in bounds]).fetchall())
+        return list(row[: len(bounds)]), row[len(bounds)], row[len(bounds) + 1]
+
     def count_pairs(self, run_id: str) -> int:
         return first(self._cursor().execute("SELECT count(*) FROM pairs WHERE run_id = ?", [run_id]).fetchall())[0]
 
