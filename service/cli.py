@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -17,20 +16,7 @@ from storage.states import RunStatus
 
 T = TypeVar("T")
 USAGE_ERROR = 2  # argparse's own exit code for bad input
-DEFAULT_URL = "http://127.0.0.1:8000"
-# Every command that talks to a service reads these (a token on the command line would show
-# in the process list).
-URL_ENV, TOKEN_ENV = "SANEX_URL", "SANEX_TOKEN"
-
-
-def service_url() -> str:
-    return os.environ.get(URL_ENV) or DEFAULT_URL
-
-
-def auth_headers() -> dict[str, str]:
-    """The bearer token of ``SANEX_TOKEN``, for a service that needs one (service.security)."""
-    token = os.environ.get(TOKEN_ENV)
-    return {"Authorization": f"Bearer {token}"} if token else {}
+URL_HELP = "the service (default $SANEX_URL, else http://127.0.0.1:8000; the token of $SANEX_TOKEN)"
 
 
 def _fail(message: str) -> None:
@@ -42,22 +28,24 @@ def _validation_message(error: ValidationError) -> str:
     return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'config'}: {e['msg']}" for e in error.errors())
 
 
-def with_service(url: str, timeout: float | None, call: Callable[[Any], T]) -> T:
-    """``call(client)`` against the service at ``url``: its 404 and 422 answers (bad input)
-    exit 2 with the service's message, anything else that fails exits 1."""
+def with_service(url: str | None, timeout: float | None, call: Callable[[Any], T]) -> T:
+    """``call(client)`` with a ``service.client.Client`` of the service at ``url`` (default
+    ``$SANEX_URL``; the token of ``$SANEX_TOKEN``): its 404 and 422 answers (bad input) exit 2
+    with the service's message, anything else that fails exits 1."""
     import httpx
 
-    from service.client import ServiceError
+    from service.client import Client, ServiceError
 
+    client = Client(url, timeout=timeout)
     try:
-        with httpx.Client(base_url=url, timeout=timeout, headers=auth_headers()) as client:
+        with client:
             return call(client)
     except ServiceError as exc:
         if exc.status in (404, 422):
             _fail(str(exc))
         print(f"sanex: the service answered {exc.status}: {exc}", file=sys.stderr)
     except httpx.HTTPError as exc:
-        print(f"sanex: cannot reach the service at {url}: {exc}", file=sys.stderr)
+        print(f"sanex: cannot reach the service at {client.url}: {exc}", file=sys.stderr)
     raise SystemExit(1)
 
 
@@ -162,7 +150,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if settings.token is None and not is_loopback(settings.host):
         _fail(
             f"--host {settings.host} is beyond loopback: anyone who reaches the port could submit, delete and "
-            f"post episodes. Set {TOKEN_ENV} to a secret (every request then needs Authorization: Bearer <token>)"
+            f"post episodes. Set SANEX_TOKEN to a secret (every request then needs Authorization: Bearer <token>)"
         )
     log_config = configure_logging(settings.log_format)
     logging.getLogger("sanex.serve").info(
@@ -184,9 +172,12 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from workers.remote import RemoteWorker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    worker = RemoteWorker(args.url, args.name, headers=auth_headers())
+    from service.client import auth_headers, service_url
+
+    url = service_url(args.url)
+    worker = RemoteWorker(url, args.name, headers=auth_headers())
     signal.signal(signal.SIGTERM, lambda *_: worker.stop())
-    print(f"sanex worker {worker.name}: taking jobs from {args.url}", flush=True)
+    print(f"sanex worker {worker.name}: taking jobs from {url}", flush=True)
     worker.serve_forever(max_jobs=args.max_jobs)
     return 0
 
@@ -212,15 +203,16 @@ def cmd_submit(args: argparse.Namespace) -> int:
     body["force"] = args.force
 
     def submit_and_follow(client):
-        experiment, created = submit(client, body)
+        experiment, created = submit(client.http, body)
         print(
             f"experiment {experiment['id']} ({'submitted' if created else 'already submitted'}): "
             f"{len(experiment['runs'])} runs",
             flush=True,
         )
-        return None if args.no_wait else follow(client, experiment["id"], show_progress=not args.quiet)
+        url = client.url
+        return url, None if args.no_wait else follow(client.http, experiment["id"], show_progress=not args.quiet)
 
-    experiment = with_service(args.url, 30.0, submit_and_follow)
+    url, experiment = with_service(args.url, 30.0, submit_and_follow)
     if experiment is None:
         return 0
     print(f"experiment {experiment['id']}: {experiment['status']}")
@@ -228,10 +220,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
         if run["error"]:
             print(f"  {run['variant']} seed {run['seed']}: {run['error'].strip().splitlines()[-1]}")
     print(
-        f"  status: {args.url}/experiments/{experiment['id']}\n"
-        f"  pairs:  {args.url}/runs/<run id>/pairs?format=csv"
-        f"   (run ids: {args.url}/runs?experiment_id={experiment['id']})\n"
-        f"  docs:   {args.url}/docs"
+        f"  status: {url}/experiments/{experiment['id']}\n"
+        f"  pairs:  {url}/runs/<run id>/pairs?format=csv"
+        f"   (run ids: {url}/runs?experiment_id={experiment['id']})\n"
+        f"  docs:   {url}/docs"
     )
     return 0 if experiment["status"] == RunStatus.SUCCEEDED else 1
 
@@ -246,7 +238,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         with_service(
             args.url,
             None,
-            lambda client: request(client, "GET", f"/experiments/{args.experiment_id}/report", params=params).text,
+            lambda client: request(client.http, "GET", f"/experiments/{args.experiment_id}/report", params=params).text,
         )
     )
     return 0
@@ -279,12 +271,57 @@ def cmd_record(args: argparse.Namespace) -> int:
             None,
             lambda client: (
                 request(
-                    client, "GET", f"/runs/{args.run_id}/recording.rrd", params={"control_stride": args.control_stride}
+                    client.http,
+                    "GET",
+                    f"/runs/{args.run_id}/recording.rrd",
+                    params={"control_stride": args.control_stride},
                 ).content
             ),
         )
     out.write_bytes(body)
     print(f"wrote {out} ({len(body) / 1e6:.1f} MB): open it with `rerun {out}`")
+    return 0
+
+
+def cmd_ls(args: argparse.Namespace) -> int:
+    """The experiments, newest first: id, status, progress, variants x seeds, name."""
+    filters = {"status": args.status, "name": args.name, "limit": args.limit}
+    experiments = with_service(args.url, 30.0, lambda client: client.experiments(**filters))
+    for e in experiments:
+        runs = e["runs"]
+        done, total = sum(r["episodes_done"] for r in runs), sum(r["episodes_total"] for r in runs)
+        variants, seeds = sorted({r["variant"] for r in runs}), sorted({r["seed"] for r in runs})
+        print(
+            f"{e['id']}  {e['status']:<9}  {done:>6}/{total:<6} episodes  "
+            f"{len(variants)} variants x {len(seeds)} seeds  {e.get('name') or ''}"
+        )
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    """An experiment's or a run's status as JSON."""
+    print(json.dumps(with_service(args.url, 30.0, lambda client: client.status(args.id)), indent=2))
+    return 0
+
+
+def cmd_cancel(args: argparse.Namespace) -> int:
+    print(json.dumps(with_service(args.url, 30.0, lambda client: client.cancel(args.id)), indent=2))
+    return 0
+
+
+def cmd_rm(args: argparse.Namespace) -> int:
+    with_service(args.url, 30.0, lambda client: client.delete(args.experiment_id))
+    print(f"deleted {args.experiment_id}")
+    return 0
+
+
+def cmd_pairs(args: argparse.Namespace) -> int:
+    import pyarrow.parquet as pq
+
+    out = Path(args.output)
+    table = with_service(args.url, None, lambda client: client.pairs(args.run_id, args.episode_from, args.episode_to))
+    pq.write_table(table, out)
+    print(f"wrote {out}: {table.num_rows} pairs")
     return 0
 
 
@@ -297,6 +334,7 @@ def search_choices() -> tuple[str, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sanex", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"sanex {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run one experiment in this process, without the service")
@@ -324,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.set_defaults(func=cmd_serve)
 
     worker = sub.add_parser("worker", help="a standalone worker taking jobs from a running service over HTTP")
-    worker.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
+    worker.add_argument("--url", help=URL_HELP)
     worker.add_argument("--name", help="how the worker shows in runs (default host:pid)")
     worker.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: run until stopped)")
     worker.set_defaults(func=cmd_worker)
@@ -341,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     submit.add_argument("--name", help="the experiment's name")
     submit.add_argument("--force", action="store_true", help="a new experiment even if the same one exists")
-    submit.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
+    submit.add_argument("--url", help=URL_HELP)
     submit.add_argument("--no-wait", action="store_true", help="return once submitted")
     submit.add_argument("--quiet", action="store_true", help="no progress bars")
     submit.set_defaults(func=cmd_submit)
@@ -352,17 +390,56 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoints", help="comma-separated episode counts (default: quarters of the stored episodes)"
     )
     report.add_argument("--format", choices=["markdown", "json", "html"], default="markdown")
-    report.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
+    report.add_argument("--url", help=URL_HELP)
     report.set_defaults(func=cmd_report)
 
     record = sub.add_parser("record", help="write a run's Rerun recording (.rrd)")
     record.add_argument("run_id")
     record.add_argument("-o", "--output", help="the .rrd file to write (default RUN_ID.rrd)")
-    record.add_argument("--url", default=service_url(), help=f"the service (default ${URL_ENV}, else {DEFAULT_URL})")
+    record.add_argument("--url", help=URL_HELP)
     record.add_argument("--db", help="read a DuckDB file directly instead (no service may hold it)")
     record.add_argument("--control-stride", type=int, default=1, help="keep every n-th control step")
     record.set_defaults(func=cmd_record)
+
+    ls = sub.add_parser("ls", help="list a service's experiments, newest first")
+    ls.add_argument("--status", help="only experiments with this status")
+    ls.add_argument("--name", help="only experiments whose name contains this")
+    ls.add_argument("--limit", type=int, help="at most this many")
+    ls.add_argument("--url", help=URL_HELP)
+    ls.set_defaults(func=cmd_ls)
+
+    status = sub.add_parser("status", help="an experiment's or a run's status (JSON)")
+    status.add_argument("id", help="an experiment id, or a run id (run_...)")
+    status.add_argument("--url", help=URL_HELP)
+    status.set_defaults(func=cmd_status)
+
+    cancel = sub.add_parser("cancel", help="cancel an experiment's queued and running runs, or one run")
+    cancel.add_argument("id", help="an experiment id, or a run id (run_...)")
+    cancel.add_argument("--url", help=URL_HELP)
+    cancel.set_defaults(func=cmd_cancel)
+
+    rm = sub.add_parser("rm", help="delete an experiment that has ended, with everything its runs stored")
+    rm.add_argument("experiment_id")
+    rm.add_argument("--url", help=URL_HELP)
+    rm.set_defaults(func=cmd_rm)
+
+    pairs = sub.add_parser("pairs", help="write a run's pairs to a Parquet file")
+    pairs.add_argument("run_id")
+    pairs.add_argument("-o", "--output", required=True, help="the .parquet file to write")
+    pairs.add_argument("--episode-from", type=int, help="the first episode (default 0)")
+    pairs.add_argument("--episode-to", type=int, help="the last episode (default the last stored)")
+    pairs.add_argument("--url", help=URL_HELP)
+    pairs.set_defaults(func=cmd_pairs)
     return parser
+
+
+def version() -> str:
+    """The installed distribution's version and the code's (git) version."""
+    from importlib.metadata import version as installed
+
+    from engine.provenance import code_version
+
+    return f"{installed('sanex')} ({code_version()})"
 
 
 def main(argv: list[str] | None = None) -> int:

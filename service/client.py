@@ -1,13 +1,19 @@
-"""The HTTP client side of the CLI: submit an experiment and follow it with progress bars."""
+"""The HTTP client side: ``Client`` for Python, and what the CLI builds on (submit an
+experiment and follow its events with progress bars)."""
 
 from __future__ import annotations
 
+import io
 import json
+import os
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 # Presets of `sanex submit --preset`: the thesis' protocol, and small ones for a first look.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -30,8 +36,22 @@ PRESETS: dict[str, dict[str, Any]] = {
         "config": {"episodes": 5, "steps_per_episode": 30},
     },
 }
+DEFAULT_URL = "http://127.0.0.1:8000"
+# Every client reads these (a token on the command line would show in the process list).
+URL_ENV, TOKEN_ENV = "SANEX_URL", "SANEX_TOKEN"
 RECONNECT_SECONDS = 60.0  # how long a follower keeps reconnecting to a stream that broke off
 RETRY_SECONDS = 1.0  # the pause before each reconnection
+
+
+def service_url(url: str | None = None) -> str:
+    """``url``, else ``$SANEX_URL``, else the local service."""
+    return url or os.environ.get(URL_ENV) or DEFAULT_URL
+
+
+def auth_headers(token: str | None = None) -> dict[str, str]:
+    """The bearer token ``token``, else ``$SANEX_TOKEN``'s, as a header (none without one)."""
+    token = token if token is not None else os.environ.get(TOKEN_ENV)
+    return {"Authorization": f"Bearer {token}"} if token else {}
 
 
 class ServiceError(Exception):
@@ -147,3 +167,92 @@ def follow(client: httpx.Client, experiment_id: str, show_progress: bool = True)
     finally:
         for bar in bars.values():
             bar.close()
+
+
+class Client:
+    """The service from Python. ``url`` defaults to ``$SANEX_URL`` (else the local service),
+    ``token`` to ``$SANEX_TOKEN`` (sent as the bearer token when set). Every call raises
+    ``ServiceError`` (the status and the service's detail) when the service refuses it, and
+    ``httpx.HTTPError`` when it cannot be reached. Ids starting ``run_`` name runs, others
+    experiments (where a call takes either)."""
+
+    def __init__(self, url: str | None = None, token: str | None = None, timeout: float | None = 60.0) -> None:
+        self.url = service_url(url)
+        self.http = httpx.Client(base_url=self.url, timeout=timeout, headers=auth_headers(token))
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.http.close()
+
+    def _get(self, path: str, **params: Any) -> Any:
+        return request(self.http, "GET", path, params={k: v for k, v in params.items() if v is not None}).json()
+
+    def submit(self, body: dict[str, Any]) -> dict:
+        """The experiment of ``body`` (POST /experiments' fields): created, or the existing one
+        with the same specification."""
+        return submit(self.http, body)[0]
+
+    def wait(self, experiment_id: str, progress: bool = True) -> dict:
+        """Follow the experiment's events until every run has ended (progress bars on stderr)."""
+        return follow(self.http, experiment_id, show_progress=progress)
+
+    def experiments(self, **filters: Any) -> list[dict]:
+        return self._get("/experiments", **filters)
+
+    def experiment(self, experiment_id: str) -> dict:
+        return self._get(f"/experiments/{experiment_id}")
+
+    def runs(self, **filters: Any) -> list[dict]:
+        return self._get("/runs", **filters)
+
+    def run(self, run_id: str) -> dict:
+        return self._get(f"/runs/{run_id}")
+
+    def status(self, some_id: str) -> dict:
+        return self.run(some_id) if _is_run(some_id) else self.experiment(some_id)
+
+    def pairs(self, run_id: str, episode_from: int | None = None, episode_to: int | None = None) -> pa.Table:
+        params = {"format": "parquet", "episode_from": episode_from, "episode_to": episode_to}
+        response = request(
+            self.http, "GET", f"/runs/{run_id}/pairs", params={k: v for k, v in params.items() if v is not None}
+        )
+        return pq.read_table(io.BytesIO(response.content))
+
+    def report(self, experiment_id: str, checkpoints: list[int] | None = None, format: str = "json") -> Any:
+        params = {"format": format, "checkpoints": ",".join(map(str, checkpoints)) if checkpoints else None}
+        response = request(
+            self.http,
+            "GET",
+            f"/experiments/{experiment_id}/report",
+            params={k: v for k, v in params.items() if v is not None},
+        )
+        return response.json() if format == "json" else response.text
+
+    def recording(self, some_id: str, path: str | Path) -> Path:
+        """The .rrd of a run or an experiment, streamed into ``path``."""
+        kind = "runs" if _is_run(some_id) else "experiments"
+        path = Path(path)
+        with self.http.stream("GET", f"/{kind}/{some_id}/recording.rrd") as response:
+            if response.status_code >= 400:
+                response.read()
+                raise ServiceError(response.status_code, _detail(response))
+            with path.open("wb") as out:
+                for chunk in response.iter_bytes():
+                    out.write(chunk)
+        return path
+
+    def cancel(self, some_id: str) -> dict:
+        kind = "runs" if _is_run(some_id) else "experiments"
+        return request(self.http, "POST", f"/{kind}/{some_id}/cancel").json()
+
+    def delete(self, experiment_id: str) -> None:
+        request(self.http, "DELETE", f"/experiments/{experiment_id}")
+
+
+def _is_run(some_id: str) -> bool:
+    return some_id.startswith("run_")

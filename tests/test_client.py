@@ -1,0 +1,104 @@
+"""service.client.Client and the CLI commands on top of it, against a real `sanex serve`:
+SANEX_URL and SANEX_TOKEN as a user sets them, one error type carrying the service's status."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pyarrow.parquet as pq
+import pytest
+
+from service.client import Client, ServiceError
+from tests.helpers.server import SANEX, served_pairs
+
+TOKEN = "client-test-token-0123456789"
+SMALL = {"variants": ["baseline"], "seeds": [0, 1], "config": {"episodes": 2, "steps_per_episode": 8}}
+
+
+@pytest.fixture(scope="module")
+def server(serve):
+    return serve(workers=1, env={"SANEX_TOKEN": TOKEN})
+
+
+@pytest.fixture(scope="module")
+def idle(serve):
+    """No worker: what is submitted stays queued."""
+    return serve(workers=0)
+
+
+@pytest.fixture(scope="module")
+def finished(server):
+    with Client(server.url, token=TOKEN) as sanex:
+        exp = sanex.submit({**SMALL, "name": "client"})
+        return sanex.wait(exp["id"], progress=False)
+
+
+def cli(server, *args, token=TOKEN):
+    env = {**server.env, "SANEX_URL": server.url, "SANEX_TOKEN": token}
+    return subprocess.run([SANEX, *args], env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_the_client_submits_waits_and_reads_back_what_the_service_stored(server, finished, client, tmp_path):
+    assert finished["status"] == "succeeded"
+    with Client(server.url, token=TOKEN) as sanex:
+        assert sanex.submit({**SMALL, "name": "client"})["id"] == finished["id"]  # idempotent
+        assert finished["id"] in [e["id"] for e in sanex.experiments()]
+        run_id = finished["runs"][0]["id"]
+        assert sanex.status(run_id)["status"] == sanex.run(run_id)["status"] == "succeeded"
+        assert sanex.status(finished["id"])["id"] == finished["id"]
+        assert {r["id"] for r in finished["runs"]} <= {r["id"] for r in sanex.runs()}
+        assert sanex.pairs(run_id).equals(
+            served_pairs(client, run_id).add_column(0, "run_id", sanex.pairs(run_id)["run_id"])
+        )
+        assert sanex.pairs(run_id, episode_from=1, episode_to=1).num_rows == 8
+        report = sanex.report(finished["id"], checkpoints=[2])
+        assert report["checkpoints"] == [2]
+        assert "# " in sanex.report(finished["id"], format="markdown")
+        path = sanex.recording(run_id, tmp_path / "run.rrd")
+        assert path.read_bytes()[:3] == b"RRF"
+        with pytest.raises(ServiceError) as missing:
+            sanex.run("run_missing")
+        assert missing.value.status == 404 and "run_missing" in str(missing.value)
+
+
+def test_the_client_reads_its_url_and_token_from_the_environment(server, finished, monkeypatch):
+    monkeypatch.setenv("SANEX_URL", server.url)
+    monkeypatch.setenv("SANEX_TOKEN", TOKEN)
+    with Client() as sanex:
+        assert sanex.url == server.url and sanex.experiment(finished["id"])["status"] == "succeeded"
+    monkeypatch.setenv("SANEX_TOKEN", "not-the-token-0123456789")
+    with Client() as sanex, pytest.raises(ServiceError) as refused:
+        sanex.experiments()
+    assert refused.value.status == 401
+
+
+def test_the_client_cancels_a_queued_run_and_an_experiment(idle):
+    with Client(idle.url) as sanex:
+        exp = sanex.submit({**SMALL, "name": "to cancel"})
+        first, second = (r["id"] for r in exp["runs"])
+        assert sanex.cancel(first)["status"] == "cancelled"
+        assert sanex.cancel(exp["id"])["cancelled"] == [second]
+        assert sanex.experiment(exp["id"])["status"] == "cancelled"
+
+
+def test_the_cli_lists_shows_and_exports(server, finished, tmp_path):
+    listed = cli(server, "ls")
+    assert listed.returncode == 0 and finished["id"] in listed.stdout and "succeeded" in listed.stdout
+    shown = cli(server, "status", finished["id"])
+    assert shown.returncode == 0 and json.loads(shown.stdout)["status"] == "succeeded"
+    run_id = finished["runs"][1]["id"]
+    out = tmp_path / "pairs.parquet"
+    exported = cli(server, "pairs", run_id, "-o", str(out), "--episode-from", "0", "--episode-to", "0")
+    assert exported.returncode == 0, exported.stderr
+    with Client(server.url, token=TOKEN) as sanex:
+        assert pq.read_table(out).equals(sanex.pairs(run_id, episode_from=0, episode_to=0))
+    missing = cli(server, "status", "exp_missing")
+    assert missing.returncode == 2 and "exp_missing" in missing.stderr
+    refused = cli(server, "ls", token="not-the-token-0123456789")
+    assert refused.returncode == 1 and "401" in refused.stderr
+
+
+def test_the_cli_has_a_version():
+    out = subprocess.run([SANEX, "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("sanex ")
