@@ -51,19 +51,27 @@ JointPositions = tuple[tuple(_joint(limit) for limit in JOINT_LIMITS_DEG)]  # ty
 class ExperimentConfig(BaseModel):
     """Settings of one run: algorithm (A.8), search (A.3), encoders (A.4, A.5), KDE (A.6), robot (A.9)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     # Algorithm settings (A.8): N episodes of M decision steps; "M is set to N" read as M = N = 200.
     episodes: Count = 200
+    """N: episodes per run (A.8)."""
     steps_per_episode: Count = 200
+    """M: decision steps per episode, 1 s of simulated time each (A.8)."""
     seed: Seed = 0
+    """The run's seed: every random draw of the run (strategy, search, encoder) comes from it."""
 
     # Robot and decision step (A.2, A.9): 1 s = 20 control steps of 50 ms.
     velocity_limit_deg_s: Positive = 10.0
+    """a_c: the bound on each joint's action, in degrees per second (A.2, Eq. A.1); actions are in rad/s."""
     control_steps_per_decision: _count(1000, minimum=2) = 20
+    """Control steps per decision step, over which the action is blended in (Eq. 4.1)."""
     control_step_s: Positive = 0.05
+    """One control step, in seconds (one PyBullet stepSimulation)."""
     physics_substeps: _count(1000) = 12
+    """PyBullet substeps per control step (numSubSteps)."""
     max_joint_force: Positive = 300.0
+    """The velocity controller's maximum joint torque, in N·m."""
     initial_joint_positions: JointPositions = Field(
         default=(0.0,) * N_JOINTS,
         description="Joint positions (rad) every episode resets to, at zero velocity; within Table A.7's limits.",
@@ -71,31 +79,48 @@ class ExperimentConfig(BaseModel):
 
     # Density estimation (A.7, Table A.6).
     kde_bandwidth: Positive = 0.5
+    """h: the Gaussian kernel's bandwidth, in units of the 5-D codes (Table A.6)."""
     kde_window_episodes: Count = 20  # K
+    """K: the KDE's window, the last K × M pairs of the replay buffer, slid at every decision step."""
     pca_window_episodes: Count = 50  # L
+    """L: Variant II's PCA window, the last L × M pairs, refitted at every decision step."""
     latent_dim: _count(PAIR_DIM - 1) = 5
+    """Dimensions of the compressed (state, action) pair (the thesis: 5)."""
 
     # CMA-ES (A.3, Table A.2) and the constraint penalty (Eq. A.1).
     cma_sigma0: Positive = 0.25
+    """CMA-ES's initial step size, in rad/s (Table A.2)."""
     cma_popsize: _count(10_000, minimum=2) = 16
+    """CMA-ES's candidates per iteration (Table A.2)."""
     cma_maxiter: Count = 50
+    """CMA-ES's iterations per decision step (Table A.2)."""
     constraint_penalty: NonNegative = 10.0  # B
+    """B: the objective of an action beyond a_c is B + the excess, in log-density units (Eq. A.1)."""
     # Not in the thesis: "cma" = pycma (A.3); "lean" = engine.search.lean_search, a compact
     # CMA-ES compiled with numba (other random stream, so other but statistically equivalent actions).
     search: Literal["cma", "lean"] = "cma"
+    """The action search: `cma` is pycma (the thesis); `lean` a compiled CMA-ES (statistically equivalent actions)."""
 
     # Autoencoder (A.4, Tables A.3, A.4). Hidden width 16; batch size is not in the thesis.
     ae_hidden: _count(4096) = 16
+    """Units of the autoencoder's hidden layers (Table A.3)."""
     ae_epochs: Count = 20
+    """Epochs of training at each episode end, on all pairs (Table A.4)."""
     ae_batch_size: Count = 256
+    """Minibatch size of the training (not in the thesis)."""
     ae_learning_rate: Positive = 1e-3
+    """Adam's learning rate (Table A.4)."""
     ae_beta1: Annotated[float, Field(ge=0, lt=1), BeforeValidator(_reject_bool)] = 0.9
+    """Adam's beta1 (Table A.4)."""
     ae_beta2: Annotated[float, Field(ge=0, lt=1), BeforeValidator(_reject_bool)] = 0.999
+    """Adam's beta2 (Table A.4)."""
     ae_eps: Positive = 1e-8
+    """Adam's epsilon (Table A.4)."""
 
     # Not in the thesis: standardise the pairs (z-score on the encoder's fitting data) before
     # compression. Off by default; unscaled PCA puts > 99.99 % of its weight on joint positions.
     standardize: bool = False
+    """Not in the thesis: z-score the pairs on the encoder's fitting data before compressing them."""
 
     @property
     def kde_window_pairs(self) -> int:

@@ -19,6 +19,33 @@ EE = ["ee_x", "ee_y", "ee_z"]
 PAIR_COLUMNS = Q + DQ + A  # the 21-D (state, action) pair, in order
 CMD = [f"v{i}" for i in range(1, N_JOINTS + 1)]  # commanded (blended) velocity
 
+# What each column holds, with its unit: the Parquet exports carry it as field metadata
+# ("description"), and the API's documentation lists it.
+COLUMN_DOCS: dict[str, str] = {
+    "run_id": "the run",
+    "episode": "episode index, from 0",
+    "step": "decision step within the episode, from 0",
+    "control_step": "control step within the decision step, from 0",
+    "t": "simulated time since the episode's start, s",
+    **{q: f"joint {i} position, rad" for i, q in enumerate(Q, 1)},
+    **{dq: f"joint {i} velocity, rad/s" for i, dq in enumerate(DQ, 1)},
+    **{a: f"joint {i} action (target velocity) chosen at this step, rad/s" for i, a in enumerate(A, 1)},
+    **{v: f"joint {i} commanded (blended, Eq. 4.1) velocity, rad/s" for i, v in enumerate(CMD, 1)},
+    **{e: f"end-effector {e[-1]} position in the world frame, m" for e in EE},
+    "log_density": "the search's log density of the chosen pair's code under the KDE window (novelty variants)",
+    "search_iterations": "CMA-ES iterations the search ran",
+    "stop_reason": "why the search stopped",
+}
+
+
+def described(reader: pa.RecordBatchReader) -> pa.RecordBatchReader:
+    """``reader`` with each known column's COLUMN_DOCS entry as its field's "description"."""
+    fields = [
+        f.with_metadata({"description": COLUMN_DOCS[f.name]}) if f.name in COLUMN_DOCS else f for f in reader.schema
+    ]
+    return pa.RecordBatchReader.from_batches(pa.schema(fields, reader.schema.metadata), reader)
+
+
 PAIRS_SCHEMA = pa.schema(
     [("run_id", pa.string()), ("episode", pa.int32()), ("step", pa.int32())]
     + [(c, pa.float64()) for c in PAIR_COLUMNS + EE]

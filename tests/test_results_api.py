@@ -293,3 +293,21 @@ def test_a_running_run_is_followed_live_until_it_ends(client, tmp_path, rerun_en
     finally:
         follower.terminate()
         follower.wait(timeout=10)
+
+
+def test_every_config_field_and_pairs_column_says_what_it_holds_and_in_which_unit(client, experiment):
+    """The OpenAPI document describes every config field (with units where there are any) and
+    every pairs column, and the Parquet export carries each column's description."""
+    schema = client.get("/openapi.json").json()
+    config = schema["components"]["schemas"]["ExperimentSettings"]["properties"]
+    assert all(field.get("description") for field in config.values())
+    assert "degrees per second" in config["velocity_limit_deg_s"]["description"]
+    assert "N·m" in config["max_joint_force"]["description"]
+    pairs_doc = schema["paths"]["/runs/{run_id}/pairs"]["get"]["responses"]["200"]["description"]
+    for column in ("q1", "dq7", "a3", "ee_z", "log_density"):
+        assert f"`{column}`" in pairs_doc
+    run_id = run_of(experiment, "pca")["id"]
+    table = pq.read_table(io.BytesIO(client.get(f"/runs/{run_id}/pairs", params={"format": "parquet"}).content))
+    descriptions = {f.name: (f.metadata or {}).get(b"description", b"").decode() for f in table.schema}
+    assert descriptions["q1"] == "joint 1 position, rad" and descriptions["dq2"] == "joint 2 velocity, rad/s"
+    assert descriptions["ee_x"].endswith(", m") and all(descriptions.values())

@@ -9,6 +9,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
+from engine.records import COLUMN_DOCS, PAIRS_SCHEMA, described
 from service.deps import CatalogDep, LastEventId, RunDep
 from service.events import run_stream
 from service.models import INVALID, INVALID_JSON, NOT_FOUND, EpisodeInfo, Run, RunDetail
@@ -45,7 +46,9 @@ def cancel_run(run: RunDep, catalog: CatalogDep) -> Run:
     "/{run_id}/pairs",
     responses={
         200: {
-            "description": "The stored pairs, one row per decision step, ordered by episode and step",
+            "description": "The stored pairs, one row per decision step, ordered by episode and step. Columns: "
+            + "; ".join(f"`{name}`: {doc}" for name, doc in COLUMN_DOCS.items() if name in PAIRS_SCHEMA.names)
+            + ". Parquet carries each column's description as field metadata.",
             "content": {m: {} for m in MEDIA.values()},
         },
         **NOT_FOUND,
@@ -63,7 +66,7 @@ def get_pairs(
         raise HTTPException(
             422, [{"loc": ["query", "episode_to"], "msg": "episode_to is below episode_from", "type": "value_error"}]
         )
-    reader = catalog.pairs_reader(run.id, episode_from, episode_to)
+    reader = described(catalog.pairs_reader(run.id, episode_from, episode_to))
     return StreamingResponse(
         STREAMS[format](reader),
         media_type=MEDIA[format],
