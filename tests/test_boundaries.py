@@ -74,6 +74,16 @@ def test_ray_is_imported_only_by_its_executor():
     assert users in ([], ["workers/ray_executor.py"])
 
 
+def test_gymnasium_is_imported_only_by_the_gym_environment():
+    users = [
+        p.relative_to(ROOT).as_posix()
+        for pkg in ("engine", "evaluation", "service", "workers", "storage", "benchmarks")
+        for p in modules(pkg)
+        if "gymnasium" in imports(p)
+    ]
+    assert users == ["engine/gym_env.py"]
+
+
 QUEUE_METHODS = {
     "claim_next",
     "renew_lease",
