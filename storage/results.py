@@ -16,6 +16,8 @@ import pyarrow as pa
 
 from storage.database import Database, first, now
 
+ROW_ORDER = {"pairs": "episode, step", "control_steps": "episode, step, control_step"}  # as the engine wrote them
+
 
 class Results(Database):
     # -- what the runs stored ------------------------------------------------------------------
@@ -47,7 +49,7 @@ class Results(Database):
         return {int(e): bytes(state) for e, state in rows}
 
     def _select(
-        self, table: str, run_id: str, episode_from: int | None, episode_to: int | None, order: str
+        self, table: str, run_id: str, episode_from: int | None, episode_to: int | None
     ) -> tuple[str, list[Any]]:
         sql = f"SELECT * FROM {table} WHERE run_id = ?"
         params: list[Any] = [run_id]
@@ -57,24 +59,36 @@ class Results(Database):
         if episode_to is not None:
             sql += " AND episode <= ?"
             params.append(episode_to)
-        return sql + f" ORDER BY {order}", params
+        return sql + f" ORDER BY {ROW_ORDER[table]}", params
+
+    def _reader(
+        self, table: str, run_id: str, episode_from: int | None, episode_to: int | None, batch_rows: int
+    ) -> pa.RecordBatchReader:
+        """A run's rows of ``table`` as a stream of record batches, never the whole table in memory."""
+        sql, params = self._select(table, run_id, episode_from, episode_to)
+        return self._con.cursor().sql(sql, params=params).to_arrow_reader(batch_rows)
 
     def pairs_table(self, run_id: str, episode_from: int | None = None, episode_to: int | None = None) -> pa.Table:
-        sql, params = self._select("pairs", run_id, episode_from, episode_to, "episode, step")
+        sql, params = self._select("pairs", run_id, episode_from, episode_to)
         return self._cursor().sql(sql, params=params).to_arrow_table()
 
     def pairs_reader(
         self, run_id: str, episode_from: int | None = None, episode_to: int | None = None, batch_rows: int = 10_000
     ) -> pa.RecordBatchReader:
         """The pairs as a stream of record batches, never the whole table in memory."""
-        sql, params = self._select("pairs", run_id, episode_from, episode_to, "episode, step")
-        return self._con.cursor().sql(sql, params=params).to_arrow_reader(batch_rows)
+        return self._reader("pairs", run_id, episode_from, episode_to, batch_rows)
 
     def control_steps_table(
         self, run_id: str, episode_from: int | None = None, episode_to: int | None = None
     ) -> pa.Table:
-        sql, params = self._select("control_steps", run_id, episode_from, episode_to, "episode, step, control_step")
+        sql, params = self._select("control_steps", run_id, episode_from, episode_to)
         return self._cursor().sql(sql, params=params).to_arrow_table()
+
+    def control_steps_reader(
+        self, run_id: str, episode_from: int | None = None, episode_to: int | None = None, batch_rows: int = 10_000
+    ) -> pa.RecordBatchReader:
+        """The blended control-step trajectory as a stream of record batches, as ``pairs_reader``."""
+        return self._reader("control_steps", run_id, episode_from, episode_to, batch_rows)
 
     def commanded_velocity_table(self, run_id: str) -> pa.Table:
         """The blended velocity commands of a run at control-step resolution (for smoothness)."""

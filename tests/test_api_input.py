@@ -80,6 +80,7 @@ def test_a_malformed_body_is_a_422(client, content):
         ("POST", "/runs/run_nope/cancel"),
         ("POST", "/experiments/exp_nope/cancel"),
         ("GET", "/runs/run_nope/pairs"),
+        ("GET", "/runs/run_nope/control_steps"),
         ("GET", "/runs/run_nope/events"),
         ("GET", "/runs/run_nope/episodes"),
     ],
@@ -89,7 +90,8 @@ def test_unknown_ids_are_404(client, method, path):
     assert response.status_code == 404 and "nope" in response.json()["detail"]
 
 
-def test_bad_pairs_queries_are_422(client):
+@pytest.mark.parametrize("rows", ["pairs", "control_steps"])
+def test_bad_pairs_queries_are_422(client, rows):
     run_id = client.post("/experiments", json={**GOOD, "name": "pairs-query"}).json()["runs"][0]["id"]
     for params, field in [
         ({"format": "xml"}, "format"),
@@ -97,7 +99,7 @@ def test_bad_pairs_queries_are_422(client):
         ({"episode_from": 3, "episode_to": 1}, "episode_to"),
         ({"episode_to": "x"}, "episode_to"),
     ]:
-        response = client.get(f"/runs/{run_id}/pairs", params=params)
+        response = client.get(f"/runs/{run_id}/{rows}", params=params)
         assert response.status_code == 422 and field in str(response.json()["detail"]), (params, response.text)
 
 
@@ -176,6 +178,7 @@ def test_schemathesis_finds_no_server_error_and_no_response_contradicting_the_sc
     [
         "/runs/{run}/recording.rrd",
         "/runs/{run}/metrics",
+        "/runs/{run}/control_steps",
         "/experiments/{exp}/report",
         "/experiments/{exp}/recording.rrd",
         "/experiments/{exp}/figures/end_effector.png",

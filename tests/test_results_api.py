@@ -13,13 +13,18 @@ import subprocess
 import time
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
 from engine.config import ExperimentConfig
+from engine.runner import JobSpec, run_job
 from evaluation.data import run_data_from_tables
 from evaluation.report import run_metrics
 from service.reports import FIGURE_NAMES
+from storage.catalog import Catalog
 from tests.helpers import rrd
 from tests.helpers.server import SANEX, wait_experiment, wait_for
 
@@ -217,6 +222,33 @@ def test_the_html_report_renders_in_headless_chromium_with_every_figure_loaded(c
     assert match, proc.stderr[-2000:]
     loaded = json.loads(match.group(1).replace("&quot;", '"'))
     assert loaded == [True] * len(FIGURE_NAMES)
+
+
+def test_the_control_steps_download_in_three_formats_as_duckdb_stores_and_the_engine_produced_them(serve, tmp_path):
+    server = serve(tmp_path / "data", workers=1)
+    config = {"episodes": 3, "steps_per_episode": 4}
+    with server.client() as c:
+        exp = c.post("/experiments", json={"variants": ["uniform"], "seeds": [2], "config": config}).json()
+        run = wait_experiment(c, exp["id"])["runs"][0]
+        url = f"/runs/{run['id']}/control_steps"
+        response = c.get(url)  # parquet by default
+        assert response.status_code == 200 and response.headers["content-type"] == "application/vnd.apache.parquet"
+        served = pq.read_table(io.BytesIO(response.content))
+        csv = pacsv.read_csv(io.BytesIO(c.get(url, params={"format": "csv"}).content))
+        rows = c.get(url, params={"format": "json"}).json()
+        middle = pq.read_table(io.BytesIO(c.get(url, params={"episode_from": 1, "episode_to": 1}).content))
+        beyond = c.get(url, params={"format": "json", "episode_from": 3}).json()
+    server.stop()
+    spec = JobSpec(run["id"], "uniform", ExperimentConfig(**config, seed=2))
+    produced = pa.concat_tables([r.control_steps for r in run_job(spec)])
+    assert served.num_rows == 3 * 4 * 20 and served.equals(produced)
+    catalog = Catalog(server.data_dir / "sanex.duckdb", read_only=True)
+    try:
+        assert served.equals(catalog.control_steps_table(run["id"]))
+    finally:
+        catalog.close()
+    assert csv.cast(served.schema).equals(served) and rows == served.to_pylist()
+    assert middle.equals(served.filter(pc.equal(served["episode"], 1))) and beyond == []
 
 
 def test_a_run_recording_holds_what_duckdb_holds(client, server, experiment, tmp_path, rerun_env):

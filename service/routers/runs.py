@@ -1,4 +1,4 @@
-"""/runs: status, progress, cancel, the stored pairs, and a live event stream."""
+"""/runs: status, progress, cancel, the stored pairs and control steps, and a live event stream."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ router = APIRouter(prefix="/runs", tags=["runs"])
 MEDIA = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
 STREAMS = {"parquet": parquet_stream, "csv": csv_stream, "json": json_stream}
 Episode = Annotated[int | None, Query(ge=0, le=2**31 - 1)]
+Format = Literal["parquet", "csv", "json"]
 
 
 @router.get("", response_model=list[Run], responses=INVALID)
@@ -41,34 +42,64 @@ def cancel_run(run: RunDep, catalog: CatalogDep) -> Run:
     return run_view(after)
 
 
-@router.get(
-    "/{run_id}/pairs",
-    responses={
-        200: {
-            "description": "The stored pairs, one row per decision step, ordered by episode and step",
-            "content": {m: {} for m in MEDIA.values()},
-        },
-        **NOT_FOUND,
-        **INVALID,
-    },
-)
-def get_pairs(
-    run: RunDep,
-    catalog: CatalogDep,
-    format: Literal["parquet", "csv", "json"] = "parquet",
-    episode_from: Episode = None,
-    episode_to: Episode = None,
-) -> StreamingResponse:
+def _check_episodes(episode_from: int | None, episode_to: int | None) -> None:
     if episode_from is not None and episode_to is not None and episode_from > episode_to:
         raise HTTPException(
             422, [{"loc": ["query", "episode_to"], "msg": "episode_to is below episode_from", "type": "value_error"}]
         )
-    reader = catalog.pairs_reader(run.id, episode_from, episode_to)
+
+
+def _download(run_id: str, read, format: str, episode_from: int | None, episode_to: int | None) -> StreamingResponse:
+    """Stream the record batches of ``read(run_id, episode_from, episode_to)`` (a catalog reader) in
+    ``format``, as an attachment."""
     return StreamingResponse(
-        STREAMS[format](reader),
+        STREAMS[format](read(run_id, episode_from, episode_to)),
         media_type=MEDIA[format],
-        headers={"Content-Disposition": f'attachment; filename="{run.id}.{format}"'},
+        headers={"Content-Disposition": f'attachment; filename="{run_id}.{format}"'},
     )
+
+
+def _rows(description: str) -> dict:
+    return {200: {"description": description, "content": {m: {} for m in MEDIA.values()}}, **NOT_FOUND, **INVALID}
+
+
+@router.get(
+    "/{run_id}/pairs", responses=_rows("The stored pairs, one row per decision step, ordered by episode and step")
+)
+def get_pairs(
+    run: RunDep,
+    catalog: CatalogDep,
+    format: Format = "parquet",
+    episode_from: Episode = None,
+    episode_to: Episode = None,
+) -> StreamingResponse:
+    _check_episodes(episode_from, episode_to)
+    return _download(run.id, catalog.pairs_reader, format, episode_from, episode_to)
+
+
+@router.get(
+    "/{run_id}/control_steps",
+    responses={
+        **_rows(
+            "The stored blended trajectory, one row per control step (positions q, measured velocities dq, "
+            "commanded velocities v; t the simulated time at its end), ordered by episode, step and control step"
+        ),
+        409: {"description": "No episode stored yet", "content": {"application/json": {}}},
+    },
+)
+def get_control_steps(
+    run: RunDep,
+    catalog: CatalogDep,
+    format: Format = "parquet",
+    episode_from: Episode = None,
+    episode_to: Episode = None,
+) -> StreamingResponse:
+    """The blended trajectory Eq. 4.1 commanded and the arm followed, streamed batch by batch; a
+    run with no stored episode yet is a 409 (after bad input, a 422)."""
+    _check_episodes(episode_from, episode_to)
+    if run.episodes_done == 0:
+        raise HTTPException(409, f"run {run.id} has no stored episode yet")
+    return _download(run.id, catalog.control_steps_reader, format, episode_from, episode_to)
 
 
 @router.get("/{run_id}/events", response_class=EventSourceResponse, responses={**NOT_FOUND, **INVALID_JSON})
