@@ -5,12 +5,14 @@ Importing this module registers the environment (gymnasium 1.x has no plugin ent
 ``gymnasium.make("sanex/KukaIiwaExplore-v0")`` after ``import engine.gym_env``. Keyword
 arguments of ``make`` are the fields of ``engine.config.ExperimentConfig`` (validated by it: a
 bad one raises pydantic's ``ValidationError``, a ``ValueError`` naming the field) and
-``reward``.
+``reward``. Fields the environment does not use (``episodes``, ``seed``, the search's and the
+encoders') are accepted and kept in ``.config``, so one config describes a run and its environment.
 
 One ``step`` is one decision step of ``engine.env.KukaEnv``: the action (7 joint velocities,
 rad/s, within ±``velocity_limit``) is blended in over ``control_steps_per_decision`` control
 steps (Eq. 4.1). The observation is the state S = (7 joint positions, rad; 7 joint velocities,
-rad/s). Episodes never terminate; they are truncated after ``steps_per_episode`` steps, and every
+rad/s), in a box of the joint limits (widened by the soft limits' overshoot) and PyBullet's
+velocity clamp. Episodes never terminate; they are truncated after ``steps_per_episode`` steps, and every
 one starts from the same state (``initial_joint_positions`` at rest). The environment draws
 nothing at random, so ``reset(seed=...)`` only seeds ``np_random`` for gymnasium's conventions;
 the same actions give the same observations, bit for bit. A strategy of ``engine.strategies``
