@@ -93,6 +93,13 @@ class ExperimentConfig(BaseModel):
     ae_beta2: Annotated[float, Field(ge=0, lt=1), BeforeValidator(_reject_bool)] = 0.999
     ae_eps: Positive = 1e-8
 
+    # Not in the thesis: the correlated-noise variants (engine/strategies/noise.py). pink: the power
+    # spectrum ~ 1/f^beta over an episode's M steps (0 white, 1 pink, 2 red); ou: the mean reversion
+    # rate theta per decision step and the time step dt in decision steps (lag-1 correlation e^(-theta dt)).
+    noise_beta: Annotated[float, Field(ge=0, le=3, allow_inf_nan=False), BeforeValidator(_reject_bool)] = 1.0
+    ou_theta: Positive = 0.15
+    ou_dt: Positive = 1.0
+
     # Not in the thesis: standardise the pairs (z-score on the encoder's fitting data) before
     # compression. Off by default; unscaled PCA puts > 99.99 % of its weight on joint positions.
     standardize: bool = False

@@ -15,6 +15,7 @@ PACKAGES = (
     "torch",
     "pybullet",
     "cma",
+    "colorednoise",
     "scikit-learn",
     "pyarrow",
     "duckdb",

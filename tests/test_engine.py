@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LIMIT = np.radians(10.0)
 
 
-@pytest.mark.parametrize("variant", ["baseline", "uniform", "max_speed", "pca", "autoencoder"])
+@pytest.mark.parametrize("variant", ["baseline", "uniform", "max_speed", "pink", "ou", "pca", "autoencoder"])
 def test_every_executed_action_is_inside_the_velocity_box(variant):
     pairs = run_pairs(variant, episodes=3, steps_per_episode=12, seed=3)
     actions = np.column_stack([pairs.column(f"a{i}").to_numpy() for i in range(1, 8)])
@@ -188,7 +188,7 @@ def test_baseline_draws_are_truncated_gaussians_with_the_thesis_sigma():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["baseline", "pca", "autoencoder"])
+@pytest.mark.parametrize("variant", ["baseline", "pca", "autoencoder", "pink", "ou"])
 def test_same_seed_same_pairs_other_seed_other_pairs(variant):
     a = run_pairs(variant, episodes=3, steps_per_episode=8, seed=7)
     b = run_pairs(variant, episodes=3, steps_per_episode=8, seed=7)
@@ -214,6 +214,8 @@ def test_pairs_are_identical_in_another_process():
         ("pca", "cma", 20),
         ("autoencoder", "cma", 20),
         ("uniform", "cma", 20),
+        ("pink", "cma", 20),
+        ("ou", "cma", 20),
         # windows of 1 (K) and 2 (L) episodes: they slide within and across the resumed episodes
         ("pca", "cma", 1),
         ("pca", "lean", 1),

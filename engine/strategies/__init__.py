@@ -21,6 +21,8 @@ STRATEGY_CLASSES: dict[str, tuple[str, str]] = {
     "autoencoder": ("engine.strategies.autoencoder", "AutoencoderNovelty"),
     "uniform": ("engine.strategies.controls", "Uniform"),
     "max_speed": ("engine.strategies.controls", "MaxSpeed"),
+    "pink": ("engine.strategies.noise", "Pink"),
+    "ou": ("engine.strategies.noise", "OrnsteinUhlenbeck"),
 }
 
 
