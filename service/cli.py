@@ -275,7 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run one experiment in this process, without the service")
-    run.add_argument("--variant", required=True, help="baseline, pca, autoencoder, uniform or max_speed")
+    run.add_argument("--variant", required=True, help="baseline, pca, autoencoder, uniform, max_speed, pink or ou")
     run.add_argument("--episodes", type=int, help="N (default 200)")
     run.add_argument("--steps", type=int, help="M decision steps per episode (default 200)")
     run.add_argument("--seed", type=int, help="the run's seed (default 0)")
@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument(
         "--preset", choices=["thesis", "quick", "demo"], help="a whole protocol (see service/client.py)"
     )
-    submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed")
+    submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed,pink,ou")
     submit.add_argument("--seeds", help="comma-separated integers")
     submit.add_argument("--config", help="a JSON file of config overrides")
     submit.add_argument(

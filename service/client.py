@@ -17,13 +17,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "seeds": [0, 1, 2, 3, 4],
         "config": {},
     },
-    "quick": {  # all five strategies, 2 seeds, 20 episodes x 50 steps (docs/results.md)
+    "quick": {  # the thesis' variants and the speed controls, 2 seeds, 20 episodes x 50 steps (docs/results.md)
         "name": "quick",
         "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
         "seeds": [0, 1],
         "config": {"episodes": 20, "steps_per_episode": 50},
     },
-    "demo": {  # the README's first command: the smallest look at all five strategies
+    "demo": {  # the README's first command: the smallest look at the quick preset's strategies
         "name": "demo",
         "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
         "seeds": [0],

@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic.json_schema import SkipJsonSchema
 
 from engine.config import ExperimentConfig, Seed
-from engine.variants import Variant
+from engine.variants import VARIANTS, Variant
 from storage.states import RunStatus
 from workers.protocol import Error
 
@@ -24,7 +24,9 @@ class ExperimentCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: Annotated[str | None, Field(max_length=200)] = None
-    variants: Annotated[list[Variant], Field(min_length=1, max_length=5, json_schema_extra={"uniqueItems": True})]
+    variants: Annotated[
+        list[Variant], Field(min_length=1, max_length=len(VARIANTS), json_schema_extra={"uniqueItems": True})
+    ]
     seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000, json_schema_extra={"uniqueItems": True})]
     config: ExperimentSettings = Field(
         default_factory=ExperimentSettings,

@@ -11,6 +11,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from engine.variants import DEAREST_FIRST, VARIANTS
+
 CAP = 2000  # decision steps per experiment on this server
 
 
@@ -43,6 +45,13 @@ GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps
         ({**GOOD, "config": {"seed": True}}, ["body", "config", "seed"]),
         ({**GOOD, "config": {"seed": 3}}, ["body", "config", "seed"]),
         ({**GOOD, "config": {"cma_popsize": True}}, ["body", "config", "cma_popsize"]),
+        ({**GOOD, "config": {"noise_beta": 3.5}}, ["body", "config", "noise_beta"]),
+        ({**GOOD, "config": {"noise_beta": -0.1}}, ["body", "config", "noise_beta"]),
+        ({**GOOD, "config": {"noise_beta": "pink"}}, ["body", "config", "noise_beta"]),
+        ({**GOOD, "config": {"ou_theta": "fast"}}, ["body", "config", "ou_theta"]),
+        ({**GOOD, "config": {"ou_theta": 0}}, ["body", "config", "ou_theta"]),
+        ({**GOOD, "config": {"ou_dt": True}}, ["body", "config", "ou_dt"]),
+        ({**GOOD, "config": {"ou_dt": [1.0]}}, ["body", "config", "ou_dt"]),
         (
             {**GOOD, "config": {"initial_joint_positions": [0, 3, 0, 0, 0, 0, 0]}},
             ["body", "config", "initial_joint_positions", 1],
@@ -62,6 +71,12 @@ def test_bad_experiments_are_refused_naming_the_field_and_nothing_is_written(cli
     assert response.status_code == 422, response.text
     assert loc in [item["loc"] for item in response.json()["detail"]], response.json()
     assert count(client) == before
+
+
+def test_one_experiment_takes_every_variant_queued_dearest_first(client):
+    response = client.post("/experiments", json={**GOOD, "name": "every variant", "variants": list(VARIANTS)})
+    assert response.status_code == 201, response.text
+    assert [run["variant"] for run in response.json()["runs"]] == list(DEAREST_FIRST)
 
 
 @pytest.mark.parametrize("content", [b"{not json", b"\xff\xfe\x00garbage", b"[]", b'"text"', b""])

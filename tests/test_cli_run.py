@@ -16,7 +16,7 @@ PAIR_COLUMNS = (
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["baseline", "pca", "autoencoder", "uniform", "max_speed"])
+@pytest.mark.parametrize("variant", ["baseline", "pca", "autoencoder", "uniform", "max_speed", "pink", "ou"])
 def test_a_short_run_writes_one_row_per_decision_step(tmp_path, sanex_cmd, variant):
     db = tmp_path / "runs.duckdb"
     proc = subprocess.run(
@@ -115,6 +115,9 @@ def test_bad_input_exits_2_naming_the_field_and_writes_nothing(tmp_path, sanex_c
         ({"no_such_field": 1}, "no_such_field"),
         ({"seed": True}, "seed"),
         ({"cma_popsize": 1.5}, "cma_popsize"),
+        ({"noise_beta": 4}, "noise_beta"),
+        ({"ou_theta": "slow"}, "ou_theta"),
+        ({"ou_dt": 0}, "ou_dt"),
     ],
 )
 def test_a_bad_config_file_exits_2(tmp_path, sanex_cmd, config, field):

@@ -31,7 +31,7 @@ from evaluation.metrics import (
 from evaluation.models import Report
 from evaluation.report import METRICS_VERSION, code_metrics, coverage_metrics, experiment_report, run_metrics
 
-VARIANTS = ("baseline", "pca", "autoencoder", "uniform", "max_speed")
+VARIANTS = ("baseline", "pca", "autoencoder", "uniform", "max_speed", "pink", "ou")
 SEEDS = (0, 1)
 EPISODES, STEPS = 3, 12
 CHECKPOINTS = [1, 3]
@@ -138,7 +138,7 @@ def test_checkpoint_beyond_the_episodes_is_rejected_by_name(runs, limits):
 
 
 def test_baseline_has_no_own_encoder(runs, limits):
-    for variant in ("baseline", "uniform", "max_speed"):
+    for variant in ("baseline", "uniform", "max_speed", "pink", "ou"):
         assert own_encoder(runs[(variant, 0)], 2) is None
     with pytest.raises(ValueError, match="no own encoder"):
         run_metrics(runs[("baseline", 0)], [2], "own", None, *limits)
@@ -362,7 +362,7 @@ def test_the_report_json_has_the_served_keys_in_order_and_survives_the_cache(rep
     assert list(t53) == TABLE_KEYS + ["encoder_kinds", "data_variants", "rows"]
     assert (t53["equation"], t53["metric"], t53["higher_is_better"]) == ("5.2", "mean_density", False)
     assert t53["encoder_kinds"] == ["autoencoder", "pca"]
-    assert t53["data_variants"] == ["autoencoder", "pca", "baseline", "uniform", "max_speed"]
+    assert t53["data_variants"] == ["autoencoder", "pca", "baseline", "uniform", "max_speed", "pink", "ou"]
     header = ["data", "encoder", "label", "encoder_source", "encoder_runs"]
     assert all(list(cell) == header + STAT_KEYS for row in t53["rows"] for cell in row["cells"])
 
@@ -391,7 +391,7 @@ def test_the_report_json_has_the_served_keys_in_order_and_survives_the_cache(rep
         assert all(list(c) == COMPARISON_KEYS for comps in row["vs_baseline"].values() for c in comps.values())
         assert list(row["vs_controls"]) == ["pca", "autoencoder"]
         for controls in row["vs_controls"].values():
-            assert list(controls) == ["uniform", "max_speed"]
+            assert list(controls) == ["uniform", "max_speed", "pink", "ou"]
             for comp in controls.values():
                 assert list(comp) == ["measures", "mean_abs_action_deg_s"] and list(comp["measures"]) == MEASURES[:3]
                 assert list(comp["mean_abs_action_deg_s"]) == ["variant", "control"]

@@ -24,9 +24,9 @@ from tests.helpers import rrd
 from tests.helpers.server import SANEX, wait_experiment, wait_for
 
 CONFIG = {"episodes": 4, "steps_per_episode": 10}
-VARIANTS = ["baseline", "pca", "autoencoder", "uniform", "max_speed"]
+VARIANTS = ["baseline", "pca", "autoencoder", "uniform", "max_speed", "pink", "ou"]
 
-pytestmark = pytest.mark.slow  # nearly every test reads the one experiment of ten runs below
+pytestmark = pytest.mark.slow  # nearly every test reads the one experiment of fourteen runs below
 
 
 @pytest.fixture(scope="module")
