@@ -9,6 +9,7 @@ that prints one digest row per (variant, search) for both trees and says whether
 searches in a child process with its own packages first on ``sys.path`` (the engine lived in
 ``workers/`` before the renovation, in ``engine/`` since). Every job also runs a second time
 resumed from its first episode's checkpoint, and that resumed run must equal the whole one.
+A variant the other commit lacks is listed as new: its resume is checked, it has nothing to equal.
 A checkpoint is compared by content (arrays, tensors and scalars, walked in order), so two
 pickles of the same state from differently named modules still agree.
 """
@@ -146,11 +147,12 @@ def main(argv: list[str] | None = None) -> int:
     failures = 0
     for job, row in ours.items():
         other_row = theirs.get(job)
-        same = other_row is not None and all(row[k] == other_row[k] for k in ("pairs", "control_steps", "checkpoints"))
+        same = other_row is None or all(row[k] == other_row[k] for k in ("pairs", "control_steps", "checkpoints"))
         failures += not (same and row["resumed_equal"])
+        verdict = "new" if other_row is None else "yes" if same else "NO"
         print(
             f"{job:24} {row['pairs']:>18} {row['control_steps']:>18} {row['checkpoints']:>18}  "
-            f"{'ok' if row['resumed_equal'] else 'DIFF':6}  {'yes' if same else 'NO'}"
+            f"{'ok' if row['resumed_equal'] else 'DIFF':6}  {verdict}"
         )
     print("all identical" if not failures else f"{failures} job(s) differ")
     return 1 if failures else 0
