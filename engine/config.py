@@ -121,8 +121,11 @@ class ExperimentConfig(BaseModel):
     # spectrum ~ 1/f^beta over an episode's M steps (0 white, 1 pink, 2 red); ou: the mean reversion
     # rate theta per decision step and the time step dt in decision steps (lag-1 correlation e^(-theta dt)).
     noise_beta: Annotated[float, Field(ge=0, le=3, allow_inf_nan=False), BeforeValidator(_reject_bool)] = 1.0
+    """pink: the exponent beta of its 1/f^beta power spectrum over an episode's steps (0 white, 2 red)."""
     ou_theta: Positive = 0.15
+    """ou: the mean-reversion rate theta, per decision step of ``ou_dt``."""
     ou_dt: Positive = 1.0
+    """ou: the time step of the process, in decision steps."""
 
     # Not in the thesis: standardise the pairs (z-score on the encoder's fitting data) before
     # compression. Off by default; unscaled PCA puts > 99.99 % of its weight on joint positions.
