@@ -26,6 +26,9 @@ _SIZE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*(" + "|".join(_UNITS) + r")$")  # 
 # memory of an episode's bulk insert only trades speed for out-of-memory errors. The tests run
 # an experiment at this floor.
 MIN_DUCKDB_MEMORY = 64 * 2**20
+# The default cap: DuckDB's own default (80 % of the RAM) lets the one writer's process grow over a
+# protocol's file far beyond what serving it needs.
+DEFAULT_DUCKDB_MEMORY = "1GiB"
 # An episode's upload from a standalone worker is the largest legitimate body: the thesis' 200
 # decision steps x 20 control steps take about 1 MB as base64 Arrow (docs/design.md); the cap
 # leaves room for episodes some 60 times that, and refuses what no episode needs.
@@ -60,9 +63,8 @@ class Settings(BaseSettings):
         DEFAULT_MAX_BODY_BYTES, ge=1024, description="a request body above this many bytes is refused (413)"
     )
     duckdb_memory_limit: str | None = Field(
-        None,
-        description="cap on DuckDB's buffer pool for the catalog, e.g. '1GiB' (default: DuckDB's, 80 % of the RAM)."
-        " Over a protocol's 2 GB file the service otherwise grows to about 2.7 GiB",
+        DEFAULT_DUCKDB_MEMORY,
+        description="cap on DuckDB's buffer pool for the catalog, e.g. '2GiB'; null: DuckDB's own, 80 % of the RAM",
     )
 
     @field_validator("duckdb_memory_limit")

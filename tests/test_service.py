@@ -237,6 +237,10 @@ def test_a_sigkilled_service_loses_no_stored_episode(serve, tmp_path):
         server.stop()
 
 
+def test_the_catalogs_duckdb_memory_cap_defaults_to_one_gib_not_duckdbs_share_of_the_ram(client):
+    assert client.get("/health").json()["duckdb_memory_limit"] == "1.0 GiB"
+
+
 @pytest.mark.slow
 def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_it(serve, tmp_path):
     """SANEX_DUCKDB_MEMORY_LIMIT (or --duckdb-memory-limit) caps DuckDB's buffer pool; /health
