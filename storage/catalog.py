@@ -16,13 +16,23 @@ The records and errors its methods hand out are importable from here.
 from __future__ import annotations
 
 from storage.events import EventLog
-from storage.queue import Claim, ExperimentRecord, NewRun, RunQueue, RunRecord, StaleAttempt, new_id
+from storage.queue import (
+    Claim,
+    ExperimentActive,
+    ExperimentRecord,
+    NewRun,
+    RunQueue,
+    RunRecord,
+    StaleAttempt,
+    new_id,
+)
 from storage.results import Results
 from storage.states import IllegalTransition
 
 __all__ = [
     "Catalog",
     "Claim",
+    "ExperimentActive",
     "ExperimentRecord",
     "IllegalTransition",
     "NewRun",

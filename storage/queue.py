@@ -15,7 +15,9 @@
   do the attempts left running by a process that is gone (``requeue_orphans``).
 
 Only the job manager (service/jobs.py) claims runs, renews leases, reads resume points and ends
-attempts; ``sanex run`` stores the episodes of its own run, which no queue hands out.
+attempts; ``sanex run`` stores the episodes of its own run, which no queue hands out. The routers
+read, cancel, tag and delete experiments; ``delete_experiment`` removes one with everything stored
+for it in one transaction, and only once none of its runs is queued or running.
 """
 
 from __future__ import annotations
@@ -32,19 +34,34 @@ import pyarrow as pa
 
 from storage import events
 from storage.database import Database, first, now
-from storage.states import TERMINAL, IllegalTransition, Outcome, RunStatus, check_transition
+from storage.states import (
+    ACTIVE,
+    EXPERIMENT_STATUS,
+    TERMINAL,
+    IllegalTransition,
+    Outcome,
+    RunStatus,
+    check_transition,
+)
 
 RUN_COLUMNS = (
     "id, experiment_id, variant, seed, config, config_hash, status, episodes_done, episodes_total, attempts, "
     "max_attempts, error, partial, cancel_requested, code_version, package_versions, worker, lease_expires_at, "
     "created_at, started_at, finished_at, updated_at"
 )
-EXPERIMENT_COLUMNS = "id, name, spec_hash, spec, created_at"
+EXPERIMENT_COLUMNS = "id, name, spec_hash, spec, created_at, tags, notes"
 FAILURES = (Outcome.LOST, Outcome.ERROR)  # the outcomes that use up one of a run's attempts
+# Every table holding rows of a run, and the tables keyed by experiment, that a delete empties.
+RUN_TABLES = ("pairs", "control_steps", "checkpoints", "episodes", "attempts", "metrics")
+EXPERIMENT_TABLES = ("reports", "events")
 
 
 class StaleAttempt(Exception):
     """The caller is not (or no longer) the current attempt of a running run."""
+
+
+class ExperimentActive(Exception):
+    """An experiment with runs still queued or running cannot be deleted."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +97,8 @@ class ExperimentRecord:
     spec_hash: str
     spec: dict[str, Any]
     created_at: dt.datetime
+    tags: tuple[str, ...] = ()
+    notes: str = ""
 
 
 @dataclass(frozen=True)
@@ -110,7 +129,7 @@ def _run(row: tuple) -> RunRecord:
 
 
 def _experiment(row: tuple) -> ExperimentRecord:
-    return ExperimentRecord(row[0], row[1], row[2], json.loads(row[3]), row[4])
+    return ExperimentRecord(row[0], row[1], row[2], json.loads(row[3]), row[4], tuple(row[5] or ()), row[6] or "")
 
 
 def _marks(values: Sized) -> str:
@@ -121,6 +140,49 @@ def _marks(values: Sized) -> str:
 def _insert(cur: duckdb.DuckDBPyConnection, table: str, row: dict[str, Any]) -> None:
     """One row, by column name (the columns left out take their default: NULL, or the queue order)."""
     cur.execute(f"INSERT INTO {table} ({', '.join(row)}) VALUES ({_marks(row)})", list(row.values()))
+
+
+def _experiment_status_sql() -> str:
+    """``EXPERIMENT_STATUS`` as an aggregate over the ``status`` of an experiment's runs."""
+    aggregate = {"all": "bool_and", "any": "bool_or"}
+    cases = " ".join(
+        f"WHEN {aggregate[quantifier]}(status IN ({', '.join(repr(str(s)) for s in sorted(among))})) THEN '{status}'"
+        for status, quantifier, among in EXPERIMENT_STATUS
+    )
+    return f"CASE {cases} ELSE '{RunStatus.SUCCEEDED}' END"
+
+
+EXPERIMENT_STATUS_SQL = _experiment_status_sql()
+
+
+def _where(conditions: list[tuple[str, Any]]) -> tuple[str, list[Any]]:
+    """`` WHERE a AND b`` of the conditions whose value is given (not None), with their parameters."""
+    given = [(sql, value) for sql, value in conditions if value is not None]
+    if not given:
+        return "", []
+    return " WHERE " + " AND ".join(sql for sql, _ in given), [value for _, value in given]
+
+
+def _experiment_filter(status: str | None, name: str | None, tag: str | None) -> tuple[str, list[Any]]:
+    return _where(
+        [
+            (
+                f"id IN (SELECT experiment_id FROM runs WHERE experiment_id IS NOT NULL "
+                f"GROUP BY experiment_id HAVING {EXPERIMENT_STATUS_SQL} = ?)",
+                status,
+            ),
+            ("contains(lower(coalesce(name, '')), lower(?))", name),
+            ("list_contains(tags, ?)", tag),
+        ]
+    )
+
+
+def _run_filter(
+    experiment_id: str | None, status: str | None, variant: str | None, seed: int | None
+) -> tuple[str, list[Any]]:
+    return _where(
+        [("experiment_id = ?", experiment_id), ("status = ?", status), ("variant = ?", variant), ("seed = ?", seed)]
+    )
 
 
 class RunQueue(Database):
@@ -199,33 +261,106 @@ class RunQueue(Database):
         )
         return _experiment(row) if row else None
 
-    def list_experiments(self, limit: int = 100, offset: int = 0) -> list[ExperimentRecord]:
+    def list_experiments(
+        self,
+        limit: int = 100,
+        offset: int = 0,
+        *,
+        status: str | None = None,
+        name: str | None = None,
+        tag: str | None = None,
+    ) -> list[ExperimentRecord]:
+        """The newest first; ``status`` keeps those of that status (``EXPERIMENT_STATUS``), ``name``
+        those whose name contains it (case-insensitive), ``tag`` those carrying that tag."""
+        where, params = _experiment_filter(status, name, tag)
         rows = (
             self._cursor()
             .execute(
-                f"SELECT {EXPERIMENT_COLUMNS} FROM experiments ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-                [limit, offset],
+                f"SELECT {EXPERIMENT_COLUMNS} FROM experiments{where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                [*params, limit, offset],
             )
             .fetchall()
         )
         return [_experiment(r) for r in rows]
 
+    def count_experiments(self, *, status: str | None = None, name: str | None = None, tag: str | None = None) -> int:
+        """How many experiments ``list_experiments`` with these filters has in all pages."""
+        where, params = _experiment_filter(status, name, tag)
+        return self._cursor().execute(f"SELECT count(*) FROM experiments{where}", params).fetchall()[0][0]
+
+    def update_experiment(
+        self, experiment_id: str, *, tags: list[str] | None = None, notes: str | None = None
+    ) -> ExperimentRecord | None:
+        """Set the tags and/or the notes (None: left as they are); None if there is no such experiment."""
+        with self._transaction() as cur:
+            if tags is not None:
+                cur.execute("UPDATE experiments SET tags = ? WHERE id = ?", [list(tags), experiment_id])
+            if notes is not None:
+                cur.execute("UPDATE experiments SET notes = ? WHERE id = ?", [notes, experiment_id])
+        return self.get_experiment(experiment_id)
+
+    def delete_experiment(self, experiment_id: str) -> bool:
+        """Remove an experiment, its runs and everything stored for them (pairs, control steps,
+        episodes, attempts, checkpoints, cached metrics and reports, event-log rows) in one
+        transaction; returns whether it existed. Raises ``ExperimentActive`` while any of its
+        runs is queued or running (nothing is removed then)."""
+        runs = "SELECT id FROM runs WHERE experiment_id = ?"
+        with self._transaction() as cur:
+            if not cur.execute("SELECT count(*) FROM experiments WHERE id = ?", [experiment_id]).fetchall()[0][0]:
+                return False
+            active = cur.execute(
+                f"SELECT status, count(*) FROM runs WHERE experiment_id = ? AND status IN ({_marks(ACTIVE)}) "
+                "GROUP BY status ORDER BY status",
+                [experiment_id, *sorted(ACTIVE)],
+            ).fetchall()
+            if active:
+                counts = ", ".join(f"{n} {status}" for status, n in active)
+                raise ExperimentActive(f"experiment {experiment_id} has runs not yet ended ({counts}); cancel it first")
+            for table in RUN_TABLES:
+                cur.execute(f"DELETE FROM {table} WHERE run_id IN ({runs})", [experiment_id])
+            for table in EXPERIMENT_TABLES:
+                cur.execute(f"DELETE FROM {table} WHERE experiment_id = ?", [experiment_id])
+            cur.execute("DELETE FROM runs WHERE experiment_id = ?", [experiment_id])
+            cur.execute("DELETE FROM experiments WHERE id = ?", [experiment_id])
+            return True
+
     def get_run(self, run_id: str) -> RunRecord | None:
         row = first(self._cursor().execute(f"SELECT {RUN_COLUMNS} FROM runs WHERE id = ?", [run_id]).fetchall())
         return _run(row) if row else None
 
-    def list_runs(self, experiment_id: str | None = None) -> list[RunRecord]:
-        if experiment_id is None:
-            rows = self._cursor().execute(f"SELECT {RUN_COLUMNS} FROM runs ORDER BY queue_order").fetchall()
-        else:
-            rows = (
-                self._cursor()
-                .execute(
-                    f"SELECT {RUN_COLUMNS} FROM runs WHERE experiment_id = ? ORDER BY queue_order", [experiment_id]
-                )
-                .fetchall()
+    def list_runs(
+        self,
+        experiment_id: str | None = None,
+        *,
+        status: str | None = None,
+        variant: str | None = None,
+        seed: int | None = None,
+        limit: int | None = None,
+        offset: int = 0,
+    ) -> list[RunRecord]:
+        """In queue order, those matching every filter given; ``limit`` None: all of them."""
+        where, params = _run_filter(experiment_id, status, variant, seed)
+        rows = (
+            self._cursor()
+            .execute(
+                f"SELECT {RUN_COLUMNS} FROM runs{where} ORDER BY queue_order LIMIT ? OFFSET ?",
+                [*params, limit, offset],
             )
+            .fetchall()
+        )
         return [_run(r) for r in rows]
+
+    def count_runs(
+        self,
+        experiment_id: str | None = None,
+        *,
+        status: str | None = None,
+        variant: str | None = None,
+        seed: int | None = None,
+    ) -> int:
+        """How many runs ``list_runs`` with these filters has in all pages."""
+        where, params = _run_filter(experiment_id, status, variant, seed)
+        return self._cursor().execute(f"SELECT count(*) FROM runs{where}", params).fetchall()[0][0]
 
     def create_run(
         self,

@@ -4,8 +4,12 @@ CREATE TABLE IF NOT EXISTS experiments (
     name        VARCHAR,
     spec_hash   VARCHAR NOT NULL,
     spec        JSON NOT NULL,
-    created_at  TIMESTAMPTZ NOT NULL
+    created_at  TIMESTAMPTZ NOT NULL,
+    tags        VARCHAR[] DEFAULT [],   -- set by PATCH /experiments/{id}, not part of the spec
+    notes       VARCHAR DEFAULT ''
 );
+ALTER TABLE experiments ADD COLUMN IF NOT EXISTS tags VARCHAR[] DEFAULT [];  -- files written before they existed
+ALTER TABLE experiments ADD COLUMN IF NOT EXISTS notes VARCHAR DEFAULT '';
 CREATE SEQUENCE IF NOT EXISTS run_order;
 CREATE TABLE IF NOT EXISTS runs (
     id                VARCHAR PRIMARY KEY,

@@ -14,12 +14,13 @@ in ``TRANSITIONS`` happen, each made by one method of the queue (storage/queue.p
 * running -> failed: the same, once ``max_attempts`` attempts were lost or raised.
 
 succeeded, failed and cancelled are final (``TERMINAL``). The strings are what SQL stores and
-what the API shows.
+what the API shows. An experiment's status is derived from its runs' (``EXPERIMENT_STATUS``),
+in Python for a view and in SQL for a filter, from the one table.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from enum import StrEnum
 
 
@@ -47,6 +48,27 @@ TRANSITIONS: Mapping[RunStatus, frozenset[RunStatus]] = {
     RunStatus.RUNNING: frozenset({RunStatus.QUEUED, RunStatus.SUCCEEDED, RunStatus.FAILED, RunStatus.CANCELLED}),
     **{status: frozenset() for status in TERMINAL},
 }
+
+
+# An experiment's status from its runs' statuses: the first rule that holds, else succeeded.
+# ``all``: every run's status is among them (queued: nothing started yet); ``any``: some run's is.
+EXPERIMENT_STATUS: tuple[tuple[RunStatus, str, frozenset[RunStatus]], ...] = (
+    (RunStatus.QUEUED, "all", frozenset({RunStatus.QUEUED})),
+    (RunStatus.RUNNING, "any", frozenset({RunStatus.QUEUED, RunStatus.RUNNING})),
+    (RunStatus.FAILED, "any", frozenset({RunStatus.FAILED})),
+    (RunStatus.CANCELLED, "any", frozenset({RunStatus.CANCELLED})),
+)
+ACTIVE = frozenset({RunStatus.QUEUED, RunStatus.RUNNING})  # not yet ended
+
+
+def experiment_status(statuses: Iterable[RunStatus]) -> RunStatus:
+    """The status of an experiment whose runs have ``statuses`` (see ``EXPERIMENT_STATUS``)."""
+    statuses = set(statuses)
+    quantifiers = {"all": all, "any": any}
+    for status, quantifier, among in EXPERIMENT_STATUS:
+        if quantifiers[quantifier](s in among for s in statuses):
+            return status
+    return RunStatus.SUCCEEDED
 
 
 class IllegalTransition(Exception):

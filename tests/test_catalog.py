@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import itertools
 
+import duckdb
 import pyarrow as pa
 import pytest
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
-from storage.catalog import Catalog, IllegalTransition, NewRun, StaleAttempt
-from storage.states import TERMINAL, TRANSITIONS, RunStatus, check_transition
+from storage.catalog import Catalog, ExperimentActive, IllegalTransition, NewRun, StaleAttempt
+from storage.queue import EXPERIMENT_STATUS_SQL, EXPERIMENT_TABLES, RUN_TABLES
+from storage.states import TERMINAL, TRANSITIONS, RunStatus, check_transition, experiment_status
 
 CONFIG = ExperimentConfig(episodes=2, steps_per_episode=3)
 
@@ -31,13 +33,19 @@ def catalog(tmp_path):
     c.close()
 
 
-def new_experiment(catalog: Catalog, n_runs: int = 1, max_attempts: int = 2) -> list[str]:
+def new_experiment(catalog: Catalog, n_runs: int = 1, max_attempts: int = 2, name: str = "e") -> list[str]:
     runs = [
         NewRun("baseline", i, CONFIG.model_dump(mode="json"), CONFIG.config_hash(), CONFIG.episodes)
         for i in range(n_runs)
     ]
     exp, created = catalog.create_experiment(
-        "e", {"k": n_runs}, f"hash{n_runs}", runs, code_version="test", package_versions={}, max_attempts=max_attempts
+        name,
+        {"k": n_runs},
+        f"hash{n_runs}{name}",
+        runs,
+        code_version="test",
+        package_versions={},
+        max_attempts=max_attempts,
     )
     assert created
     return [r.id for r in catalog.list_runs(exp.id)]
@@ -223,3 +231,122 @@ def test_idempotent_experiments_and_forced_copies(catalog):
     )
     assert (created, created_again, created_forced) == (True, False, True)
     assert again.id == first.id != forced.id and len(catalog.list_runs()) == 2
+
+
+# -- organising experiments ---------------------------------------------------------------------------
+def test_the_sql_status_of_an_experiment_is_the_python_one_for_every_mix_of_run_statuses():
+    con = duckdb.connect()
+    for n in (1, 2, 3):
+        for mix in itertools.combinations_with_replacement(RunStatus, n):
+            values = ", ".join(f"('{s}')" for s in mix)
+            (sql,) = con.execute(f"SELECT {EXPERIMENT_STATUS_SQL} FROM (VALUES {values}) runs(status)").fetchall()[0]
+            assert sql == experiment_status(mix), mix
+
+
+def _run_to_the_end(catalog, run_id, episodes):
+    claim = catalog.claim_next("w", 60)
+    assert claim.run.id == run_id
+    for i in range(2):
+        store(catalog, run_id, claim.attempt, episodes, i)
+    catalog.finish_attempt(run_id, claim.attempt, "succeeded")
+
+
+def _rows(catalog: Catalog, experiment_id: str, run_ids: list[str]) -> dict[str, int]:
+    """Rows per table that belong to the experiment or its runs."""
+    cur = catalog._cursor()
+    marks = ", ".join("?" * len(run_ids))
+    counts = {
+        t: cur.execute(f"SELECT count(*) FROM {t} WHERE run_id IN ({marks})", run_ids).fetchall()[0][0]
+        for t in RUN_TABLES
+    }
+    for table in EXPERIMENT_TABLES:
+        counts[table] = cur.execute(
+            f"SELECT count(*) FROM {table} WHERE experiment_id = ?", [experiment_id]
+        ).fetchall()[0][0]
+    counts["runs"] = cur.execute(f"SELECT count(*) FROM runs WHERE id IN ({marks})", run_ids).fetchall()[0][0]
+    counts["experiments"] = cur.execute("SELECT count(*) FROM experiments WHERE id = ?", [experiment_id]).fetchall()[0][
+        0
+    ]
+    return counts
+
+
+def test_deleting_an_experiment_removes_all_it_stored_and_nothing_else(catalog, episodes):
+    gone, kept = (new_experiment(catalog, name=name) for name in ("gone", "kept"))
+    gone_id, kept_id = (catalog.get_run(ids[0]).experiment_id for ids in (gone, kept))
+    _run_to_the_end(catalog, gone[0], episodes)
+    with pytest.raises(ExperimentActive, match="1 queued"):
+        catalog.delete_experiment(kept_id)  # a run still queued: nothing is removed
+    _run_to_the_end(catalog, kept[0], episodes)
+    for run_id, experiment_id in ((gone[0], gone_id), (kept[0], kept_id)):
+        catalog.put_metrics(run_id, 2, "pca", "v", "k", {"x": 1})
+        catalog.put_report(experiment_id, "report:2", "v", "k", b"{}")
+    kept_before = _rows(catalog, kept_id, kept)
+    assert all(kept_before.values()) and all(_rows(catalog, gone_id, gone).values())
+
+    assert catalog.delete_experiment(gone_id) is True
+    assert not any(_rows(catalog, gone_id, gone).values())
+    assert _rows(catalog, kept_id, kept) == kept_before
+    assert catalog.get_experiment(gone_id) is None and catalog.get_run(gone[0]) is None
+    assert catalog.delete_experiment(gone_id) is False  # unknown now
+
+
+def test_a_running_experiment_is_not_deleted(catalog, episodes):
+    (run_id,) = new_experiment(catalog)
+    experiment_id = catalog.get_run(run_id).experiment_id
+    catalog.claim_next("w", 60)
+    store(catalog, run_id, 1, episodes, 0)
+    before = _rows(catalog, experiment_id, [run_id])
+    with pytest.raises(ExperimentActive, match="1 running"):
+        catalog.delete_experiment(experiment_id)
+    assert _rows(catalog, experiment_id, [run_id]) == before
+
+
+def test_experiments_are_tagged_filtered_counted_and_paged(catalog):
+    ids = {}
+    for name in ("Alpha one", "alpha two", "beta"):
+        (run_id,) = new_experiment(catalog, name=name)
+        ids[name] = catalog.get_run(run_id).experiment_id
+    catalog.update_experiment(ids["Alpha one"], tags=["x", "y"], notes="first")
+    catalog.update_experiment(ids["alpha two"], tags=["y"])
+    catalog.update_experiment(ids["alpha two"], notes="second")  # the tags stay
+    catalog.request_cancel(catalog.list_runs(ids["beta"])[0].id)
+    assert catalog.get_experiment(ids["alpha two"]).tags == ("y",)
+    assert catalog.get_experiment(ids["alpha two"]).notes == "second"
+    assert catalog.update_experiment("exp_nope", tags=["z"]) is None
+
+    def names(**filters):
+        found = [e.name for e in catalog.list_experiments(**filters)]
+        assert catalog.count_experiments(**filters) == len(found)
+        return found
+
+    assert names(name="ALPHA") == ["alpha two", "Alpha one"]  # newest first, any case
+    assert names(tag="y") == ["alpha two", "Alpha one"] and names(tag="x") == ["Alpha one"]
+    assert names(status="cancelled") == ["beta"] and names(status="queued", tag="x") == ["Alpha one"]
+    assert names(name="gamma") == [] and names(tag="nope") == []
+    assert [e.name for e in catalog.list_experiments(1, 1)] == ["alpha two"]
+    assert catalog.count_experiments() == 3
+
+    runs = catalog.list_runs(status="queued")
+    assert {r.experiment_id for r in runs} == {ids["Alpha one"], ids["alpha two"]}
+    assert catalog.count_runs(status="queued") == 2 and catalog.count_runs(variant="pca") == 0
+    assert [r.id for r in catalog.list_runs(limit=1, offset=1)] == [catalog.list_runs()[1].id]
+    assert catalog.count_runs(ids["beta"], status="cancelled", variant="baseline", seed=0) == 1
+
+
+def test_a_file_written_before_tags_existed_gains_them(tmp_path):
+    path = tmp_path / "old.duckdb"
+    con = duckdb.connect(str(path))
+    con.execute(
+        "CREATE TABLE experiments (id VARCHAR PRIMARY KEY, name VARCHAR, spec_hash VARCHAR NOT NULL, "
+        "spec JSON NOT NULL, created_at TIMESTAMPTZ NOT NULL)"
+    )
+    con.execute("INSERT INTO experiments VALUES ('exp_old', 'old', 'h', '{}', now())")
+    con.close()
+    catalog = Catalog(path)
+    try:
+        (old,) = catalog.list_experiments()
+        assert (old.id, old.tags, old.notes) == ("exp_old", (), "")
+        catalog.update_experiment("exp_old", tags=["kept"], notes="n")
+        assert catalog.list_experiments(tag="kept")[0].notes == "n"
+    finally:
+        catalog.close()
