@@ -35,7 +35,8 @@ def _count(maximum: int = MAX_COUNT, minimum: int = 1):
 
 
 Count = _count()
-Seed = Annotated[int, Field(ge=0, le=2**32 - 1), BeforeValidator(_reject_bool)]
+SEED_MAX = 2**32 - 1  # numpy's seeds are 32-bit
+Seed = Annotated[int, Field(ge=0, le=SEED_MAX), BeforeValidator(_reject_bool)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False), BeforeValidator(_reject_bool)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False), BeforeValidator(_reject_bool)]
 

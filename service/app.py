@@ -11,7 +11,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, Request, Response
+from fastapi import Depends, FastAPI, Request, Response
 from fastapi.encoders import jsonable_encoder
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
@@ -22,6 +22,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.dashboard import WebViewerFiles
+from service.deps import reject_unknown_query
 from service.jobs import JobManager
 from service.routers import dashboard, evaluation, experiments, health, recordings, runs, workers
 from service.settings import Settings
@@ -65,7 +66,7 @@ def create_app(settings: Settings) -> FastAPI:
         description="State-action novelty exploration of a simulated KUKA iiwa: experiments, runs, pairs.",
     )
     for module in (health, experiments, runs, evaluation, recordings, workers, dashboard):
-        app.include_router(module.router)
+        app.include_router(module.router, dependencies=[Depends(reject_unknown_query)])
     app.mount("/ui/static", StaticFiles(directory=dashboard.STATIC_DIR), name="dashboard-static")
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)

@@ -26,9 +26,8 @@ LISTED = 1000  # the newest experiments the list and the comparison choose from
 def experiments(catalog: Catalog, status: str | None = None, name: str | None = None) -> list[Experiment]:
     """The newest experiments first; ``status`` keeps one status, ``name`` the names that contain it
     (case-insensitive)."""
-    views = [experiment_view(catalog, e) for e in catalog.list_experiments(LISTED)]
-    needle = (name or "").strip().lower()
-    return [v for v in views if (not status or v.status == status) and (not needle or needle in (v.name or "").lower())]
+    found = catalog.list_experiments(LISTED, status=status or None, name=(name or "").strip() or None)
+    return [experiment_view(catalog, e) for e in found]
 
 
 # ----------------------------------------------------------------------------- the form

@@ -4,11 +4,46 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Header, HTTPException, Request
+from fastapi import Depends, Header, HTTPException, Query, Request
+from fastapi.dependencies.models import Dependant
+from fastapi.exceptions import RequestValidationError
+from fastapi.routing import APIRoute
 
 from service.jobs import JobManager
 from service.settings import Settings
 from storage.catalog import Catalog, ExperimentRecord, RunRecord
+
+
+def _query_names(dependant: Dependant) -> set[str]:
+    names = {param.alias for param in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _query_names(sub)
+    return names
+
+
+def declared_query(route: APIRoute) -> set[str]:
+    """The query parameters a route (with its dependencies) declares."""
+    return _query_names(route.dependant)
+
+
+def reject_unknown_query(request: Request) -> None:
+    """A query parameter the route does not declare is a 422 naming it, not silently ignored
+    (a misspelt filter would otherwise return everything). Every router includes it."""
+    known = declared_query(request.scope["route"])
+    unknown = [name for name in dict.fromkeys(request.query_params) if name not in known]
+    if unknown:
+        expected = ", ".join(sorted(known)) or "none"
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("query", name),
+                    "msg": f"unknown query parameter; this route takes: {expected}",
+                    "type": "extra_forbidden",
+                    "input": request.query_params.getlist(name),
+                }
+                for name in unknown
+            ]
+        )
 
 
 def get_catalog(request: Request) -> Catalog:
@@ -44,6 +79,10 @@ def get_experiment(experiment_id: str, catalog: CatalogDep) -> ExperimentRecord:
 
 RunDep = Annotated[RunRecord, Depends(get_run)]
 ExperimentDep = Annotated[ExperimentRecord, Depends(get_experiment)]
+
+# A page of a list: at most ``limit`` items after the first ``offset``.
+Offset = Annotated[int, Query(ge=0, le=2**31 - 1, description="items to skip")]
+
 
 # The id of the last server-sent event a reconnecting client saw (EventSource sends it itself).
 LastEventId = Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=2**63 - 1)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 from pydantic.json_schema import SkipJsonSchema
 
 from engine.config import ExperimentConfig, Seed
@@ -13,36 +13,74 @@ from engine.variants import Variant
 from storage.states import RunStatus
 from workers.protocol import Error
 
+# An experiment's labels (PATCH /experiments/{id}): at most MAX_TAGS distinct tags of 1..TAG_CHARS
+# characters, and notes of at most NOTES_CHARS.
+MAX_TAGS = 20
+TAG_CHARS = 40
+NOTES_CHARS = 10_000
+Tag = Annotated[str, Field(min_length=1, max_length=TAG_CHARS)]
+
+
+def _distinct(values: list) -> list:
+    if len(set(values)) != len(values):
+        raise ValueError("values must be unique")
+    return values
+
+
+def distinct_list(item: Any, min_length: int, max_length: int) -> Any:
+    """A list of ``item`` without repeats, of ``min_length``..``max_length`` items (and a schema that says so)."""
+    return Annotated[
+        list[item],
+        Field(min_length=min_length, max_length=max_length, json_schema_extra={"uniqueItems": True}),
+        AfterValidator(_distinct),
+    ]
+
 
 class ExperimentSettings(ExperimentConfig):
-    """The experiment config without its seed: each run's seed comes from ``seeds``."""
+    """The experiment config without its seed: each run's seed comes from ``seeds``.
+
+    Strict, as every request body: a string is never a number, a number never a boolean. What
+    JSON cannot say otherwise is taken as JSON says it: an array for the joint positions' tuple."""
+
+    model_config = ConfigDict(strict=True)
 
     seed: SkipJsonSchema[None] = Field(None, exclude=True)  # type: ignore[assignment]
 
+    @field_validator("initial_joint_positions", mode="before")
+    @classmethod
+    def _array_as_tuple(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value
+
 
 class ExperimentCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     name: Annotated[str | None, Field(max_length=200)] = None
-    variants: Annotated[list[Variant], Field(min_length=1, max_length=5, json_schema_extra={"uniqueItems": True})]
-    seeds: Annotated[list[Seed], Field(min_length=1, max_length=1000, json_schema_extra={"uniqueItems": True})]
+    variants: distinct_list(Variant, 1, 5)
+    seeds: distinct_list(Seed, 1, 1000)
     config: ExperimentSettings = Field(
         default_factory=ExperimentSettings,
         description="Overrides of the experiment config; the seed comes from `seeds`.",
     )
     force: bool = Field(False, description="Create a new experiment even if the same specification exists.")
 
-    @field_validator("variants", "seeds")
-    @classmethod
-    def _unique(cls, values: list) -> list:
-        if len(set(values)) != len(values):
-            raise ValueError("values must be unique")
-        return values
-
     def run_configs(self) -> list[tuple[str, ExperimentConfig]]:
         """One config per (variant, seed), in submission order."""
         base = self.config.model_dump(exclude={"seed"})
         return [(v, ExperimentConfig(**base, seed=s)) for v in self.variants for s in self.seeds]
+
+
+class ExperimentPatch(BaseModel):
+    """What ``PATCH /experiments/{id}`` sets; a field left out is left as it is."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    tags: distinct_list(Tag, 0, MAX_TAGS) = Field(
+        [], description=f"replaces the old tags: at most {MAX_TAGS} distinct ones, of 1-{TAG_CHARS} characters"
+    )
+    notes: Annotated[str, Field(max_length=NOTES_CHARS)] = Field(
+        "", description=f"free text, at most {NOTES_CHARS} characters"
+    )
 
 
 class Attempt(BaseModel):
@@ -116,6 +154,8 @@ class Experiment(BaseModel):
     variants: list[str]
     seeds: list[int]
     config: dict[str, Any]
+    tags: list[str] = Field(description="set by PATCH /experiments/{id}")
+    notes: str = Field(description="set by PATCH /experiments/{id}")
     episodes_done: int
     episodes_total: int
     runs: list[Run]
@@ -152,8 +192,20 @@ class ValidationErrorBody(BaseModel):
     detail: list[ValidationErrorItem]
 
 
+TOTAL_COUNT = "X-Total-Count"
+PAGE: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": f"One page; the `{TOTAL_COUNT}` header counts every match over all pages",
+        "headers": {
+            TOTAL_COUNT: {"description": "matches over all pages", "schema": {"type": "integer", "minimum": 0}}
+        },
+    }
+}
 NOT_FOUND: dict[int | str, dict[str, Any]] = {
     404: {"model": Error, "description": "No such id", "content": {"application/json": {}}}
+}
+STATE_CONFLICT: dict[int | str, dict[str, Any]] = {
+    409: {"model": Error, "description": "Not in a state that allows it; the detail says which"}
 }
 INVALID: dict[int | str, dict[str, Any]] = {
     422: {"model": ValidationErrorBody, "description": "Invalid input; `loc` names the field"}

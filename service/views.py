@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 
 from service.models import Attempt, Experiment, Run, RunDetail
+from storage import states
 from storage.catalog import Catalog, ExperimentRecord, RunRecord
 from storage.states import RunStatus
 
@@ -52,15 +53,7 @@ def run_detail(catalog: Catalog, run: RunRecord) -> RunDetail:
 
 
 def experiment_status(runs: list[RunRecord]) -> RunStatus:
-    statuses = {r.status for r in runs}
-    if statuses <= {RunStatus.QUEUED}:
-        return RunStatus.QUEUED
-    if statuses & {RunStatus.QUEUED, RunStatus.RUNNING}:
-        return RunStatus.RUNNING
-    for final in (RunStatus.FAILED, RunStatus.CANCELLED):
-        if final in statuses:
-            return final
-    return RunStatus.SUCCEEDED
+    return states.experiment_status(r.status for r in runs)
 
 
 def experiment_view(catalog: Catalog, experiment: ExperimentRecord) -> Experiment:
@@ -73,6 +66,8 @@ def experiment_view(catalog: Catalog, experiment: ExperimentRecord) -> Experimen
         variants=experiment.spec["variants"],
         seeds=experiment.spec["seeds"],
         config=experiment.spec["config"],
+        tags=list(experiment.tags),
+        notes=experiment.notes,
         episodes_done=sum(r.episodes_done for r in runs),
         episodes_total=sum(r.episodes_total for r in runs),
         runs=[run_view(r) for r in runs],

@@ -21,7 +21,9 @@ def server(serve):
 
 
 def count(client: httpx.Client) -> tuple[int, int]:
-    return len(client.get("/experiments", params={"limit": 1000}).json()), len(client.get("/runs").json())
+    return tuple(
+        int(client.get(path, params={"limit": 1}).headers["X-Total-Count"]) for path in ("/experiments", "/runs")
+    )
 
 
 GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps_per_episode": 2}}
@@ -49,6 +51,23 @@ GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps
         ),
         ({**GOOD, "unknown": 1}, ["body", "unknown"]),
         ({"seeds": [0]}, ["body", "variants"]),
+        # Strict: a string is never a number, a number never a boolean, in the body and its config.
+        ({**GOOD, "config": {"episodes": "3"}}, ["body", "config", "episodes"]),
+        ({**GOOD, "config": {"episodes": 2.0}}, ["body", "config", "episodes"]),
+        ({**GOOD, "config": {"kde_bandwidth": "0.5"}}, ["body", "config", "kde_bandwidth"]),
+        ({**GOOD, "config": {"standardize": 1}}, ["body", "config", "standardize"]),
+        ({**GOOD, "config": {"standardize": "true"}}, ["body", "config", "standardize"]),
+        ({**GOOD, "config": {"search": 1}}, ["body", "config", "search"]),
+        (
+            {**GOOD, "config": {"initial_joint_positions": [0, "0.1", 0, 0, 0, 0, 0]}},
+            ["body", "config", "initial_joint_positions", 1],
+        ),
+        ({**GOOD, "seeds": ["1"]}, ["body", "seeds", 0]),
+        ({**GOOD, "seeds": [1.0]}, ["body", "seeds", 0]),
+        ({**GOOD, "name": 5}, ["body", "name"]),
+        ({**GOOD, "force": 1}, ["body", "force"]),
+        ({**GOOD, "force": "true"}, ["body", "force"]),
+        ({**GOOD, "force": None}, ["body", "force"]),
         (
             {**GOOD, "seeds": list(range(10)), "config": {"episodes": 20, "steps_per_episode": 20}},
             ["body", "config", "episodes"],
@@ -62,6 +81,36 @@ def test_bad_experiments_are_refused_naming_the_field_and_nothing_is_written(cli
     assert response.status_code == 422, response.text
     assert loc in [item["loc"] for item in response.json()["detail"]], response.json()
     assert count(client) == before
+
+
+def test_strict_bodies_take_what_json_can_say(client):
+    """Arrays for the joint positions' tuple, strings for the choices, integers for decimals."""
+    positions = [0, 0.5, 0, -0.25, 0, 0, 1]
+    config = {"initial_joint_positions": positions, "search": "lean", "kde_bandwidth": 1, "standardize": True}
+    body = {**GOOD, "name": "strict but json", "config": {**GOOD["config"], **config}, "force": True}
+    response = client.post("/experiments", json=body)
+    assert response.status_code == 201, response.text
+    stored = response.json()["runs"][0]["config"]
+    assert stored["initial_joint_positions"] == positions and stored["search"] == "lean"
+    assert stored["kde_bandwidth"] == 1.0 and stored["standardize"] is True
+
+
+@pytest.mark.parametrize(
+    "path, params, name",
+    [
+        ("/runs", {"statu": "queued"}, "statu"),
+        ("/runs", {"status": "queued", "limt": 1}, "limt"),
+        ("/experiments", {"tags": "x"}, "tags"),
+        ("/experiments/exp_nope", {"verbose": 1}, "verbose"),
+        ("/runs/run_nope/pairs", {"episode": 1}, "episode"),
+        ("/health", {"x": ""}, "x"),
+        ("/", {"stauts": "running"}, "stauts"),
+    ],
+)
+def test_an_unknown_query_parameter_is_a_422_naming_it(client, path, params, name):
+    response = client.get(path, params=params)
+    assert response.status_code == 422, response.text
+    assert [item["loc"] for item in response.json()["detail"]] == [["query", name]]
 
 
 @pytest.mark.parametrize("content", [b"{not json", b"\xff\xfe\x00garbage", b"[]", b'"text"', b""])
@@ -143,18 +192,18 @@ def test_booleans_are_not_numbers_in_a_workers_requests(client, route, body, fie
 
 @pytest.mark.slow
 def test_schemathesis_finds_no_server_error_and_no_response_contradicting_the_schema(server):
-    """Every check but positive_data_acceptance: this server's cap on experiment size (and the
-    uniqueness of an idempotent submission) refuse some schema-valid bodies by design."""
+    """Every check, positive and negative data; tests/schemathesis.toml names the three operations
+    whose schema-valid requests may still be refused by rules JSON Schema cannot state."""
     cli = Path(sys.executable).with_name("schemathesis")
     proc = subprocess.run(
         [
             str(cli),
+            "--config-file",
+            str(Path(__file__).with_name("schemathesis.toml")),
             "run",
             f"{server.url}/openapi.json",
             "--checks",
             "all",
-            "--exclude-checks",
-            "positive_data_acceptance",
             "-n",
             "30",
             "--seed",
@@ -195,4 +244,128 @@ def test_a_queued_run_is_cancelled_at_once_and_stays_cancelled(client):
     result = client.post(f"/experiments/{exp['id']}/cancel").json()
     assert result == {"cancelled": [second], "stopping": []}
     assert client.get(f"/experiments/{exp['id']}").json()["status"] == "cancelled"
-    assert client.post(f"/runs/{first}/cancel").json()["status"] == "cancelled"
+
+
+def test_cancelling_what_has_ended_is_a_409_naming_its_status(client):
+    exp = client.post("/experiments", json={**GOOD, "name": "cancel ended"}).json()
+    run_id = exp["runs"][0]["id"]
+    assert client.post(f"/runs/{run_id}/cancel").json()["status"] == "cancelled"
+    for path in (f"/runs/{run_id}/cancel", f"/experiments/{exp['id']}/cancel"):
+        response = client.post(path)
+        assert response.status_code == 409 and "ended: cancelled" in response.json()["detail"], response.text
+    assert client.get(f"/runs/{run_id}").json()["status"] == "cancelled"
+
+
+# -- organising experiments: tags and notes, filters and pages, delete ---------------------------------
+def submit(client: httpx.Client, name: str, seeds: list[int] = [0], variants: list[str] = ["baseline"]) -> dict:  # noqa: B006
+    response = client.post(
+        "/experiments", json={**GOOD, "name": name, "seeds": seeds, "variants": variants, "force": True}
+    )
+    assert response.status_code == 201, response.text
+    return response.json()
+
+
+def test_tags_and_notes_are_set_apart_or_together_and_listed(client):
+    exp = submit(client, "tagged")
+    assert (exp["tags"], exp["notes"]) == ([], "")
+    url = f"/experiments/{exp['id']}"
+    assert client.patch(url, json={"tags": ["a", "b c"]}).json()["tags"] == ["a", "b c"]
+    both = client.patch(url, json={"notes": "why we ran it"}).json()
+    assert (both["tags"], both["notes"]) == (["a", "b c"], "why we ran it")
+    assert client.patch(url, json={"tags": []}).json()["tags"] == []
+    assert client.get(url).json()["notes"] == "why we ran it"
+    assert client.patch("/experiments/exp_nope", json={"tags": ["a"]}).status_code == 404
+
+
+@pytest.mark.parametrize(
+    "body, loc",
+    [
+        ({"tags": "a"}, ["body", "tags"]),
+        ({"tags": ["a", "a"]}, ["body", "tags"]),
+        ({"tags": [""]}, ["body", "tags", 0]),
+        ({"tags": ["x" * 41]}, ["body", "tags", 0]),
+        ({"tags": [f"t{i}" for i in range(21)]}, ["body", "tags"]),
+        ({"tags": [1]}, ["body", "tags", 0]),
+        ({"tags": None}, ["body", "tags"]),
+        ({"notes": 3}, ["body", "notes"]),
+        ({"notes": "n" * 10_001}, ["body", "notes"]),
+        ({"tags": ["ok"], "colour": "red"}, ["body", "colour"]),
+    ],
+)
+def test_bad_tags_and_notes_are_refused_naming_the_field_and_nothing_is_written(client, body, loc):
+    exp = submit(client, f"bad patch {loc}")
+    url = f"/experiments/{exp['id']}"
+    client.patch(url, json={"tags": ["before"], "notes": "before"})
+    response = client.patch(url, json=body)
+    assert response.status_code == 422, response.text
+    assert loc in [item["loc"] for item in response.json()["detail"]], response.json()
+    after = client.get(url).json()
+    assert (after["tags"], after["notes"]) == (["before"], "before")
+
+
+def test_experiments_and_runs_are_filtered_and_paged_with_their_total(client):
+    tag = "filters-and-pages"
+    made = [submit(client, f"Filter {i}", seeds=[0, 1], variants=["baseline", "uniform"]) for i in range(3)]
+    for exp in made:
+        client.patch(f"/experiments/{exp['id']}", json={"tags": [tag]})
+    client.post(f"/experiments/{made[0]['id']}/cancel")
+
+    def listed(path, **params):
+        response = client.get(path, params=params)
+        assert response.status_code == 200, response.text
+        return response.json(), int(response.headers["X-Total-Count"])
+
+    newest_first = [e["id"] for e in reversed(made)]
+    assert [e["id"] for e in listed("/experiments", tag=tag)[0]] == newest_first
+    page, total = listed("/experiments", tag=tag, limit=1, offset=1)
+    assert [e["id"] for e in page] == newest_first[1:2] and total == 3
+    assert listed("/experiments", tag=tag, offset=3) == ([], 3)
+    assert [e["id"] for e in listed("/experiments", tag=tag, status="cancelled")[0]] == [made[0]["id"]]
+    assert listed("/experiments", tag=tag, status="queued")[1] == 2
+    assert [e["id"] for e in listed("/experiments", name="filter 2")[0]] == [made[2]["id"]]  # any case
+
+    exp_id = made[1]["id"]
+    runs, total = listed("/runs", experiment_id=exp_id)
+    assert total == 4 and [r["id"] for r in runs] == [r["id"] for r in made[1]["runs"]]
+    picked, total = listed("/runs", experiment_id=exp_id, variant="uniform", seed=1)
+    assert total == 1 and (picked[0]["variant"], picked[0]["seed"]) == ("uniform", 1)
+    page, total = listed("/runs", experiment_id=exp_id, limit=2, offset=1)
+    assert total == 4 and [r["id"] for r in page] == [r["id"] for r in runs[1:3]]
+    assert listed("/runs", experiment_id=made[0]["id"], status="cancelled")[1] == 4
+    assert listed("/runs", experiment_id=exp_id, status="cancelled")[1] == 0
+
+
+@pytest.mark.parametrize(
+    "path, params, field",
+    [
+        ("/experiments", {"limit": 0}, "limit"),
+        ("/experiments", {"limit": 1001}, "limit"),
+        ("/experiments", {"offset": -1}, "offset"),
+        ("/experiments", {"status": "done"}, "status"),
+        ("/experiments", {"tag": ""}, "tag"),
+        ("/runs", {"limit": 10_001}, "limit"),
+        ("/runs", {"seed": -1}, "seed"),
+        ("/runs", {"seed": "x"}, "seed"),
+        ("/runs", {"variant": "nope"}, "variant"),
+        ("/runs", {"status": "true"}, "status"),
+    ],
+)
+def test_bad_filters_and_pages_are_422_naming_the_parameter(client, path, params, field):
+    response = client.get(path, params=params)
+    assert response.status_code == 422 and ["query", field] in [i["loc"] for i in response.json()["detail"]]
+
+
+def test_an_experiment_is_deleted_once_ended_and_only_it(client):
+    gone, kept = submit(client, "to delete", seeds=[0, 1]), submit(client, "to keep")
+    before = count(client)
+    response = client.delete(f"/experiments/{gone['id']}")
+    assert response.status_code == 409 and "2 queued" in response.json()["detail"], response.text
+    assert count(client) == before  # nothing removed
+    client.post(f"/experiments/{gone['id']}/cancel")
+    assert client.delete(f"/experiments/{gone['id']}").status_code == 204
+    assert count(client) == (before[0] - 1, before[1] - 2)
+    for path in (f"/experiments/{gone['id']}", f"/runs/{gone['runs'][0]['id']}", f"/experiments/{gone['id']}/events"):
+        assert client.get(path).status_code == 404, path
+    assert int(client.get("/runs", params={"experiment_id": gone["id"]}).headers["X-Total-Count"]) == 0
+    assert client.get(f"/experiments/{kept['id']}").json()["runs"] == kept["runs"]
+    assert client.delete(f"/experiments/{gone['id']}").status_code == 404

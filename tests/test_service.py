@@ -128,7 +128,9 @@ def test_cancel_stops_a_running_run_within_an_episode_and_keeps_what_it_stored(c
     assert 1 <= run["episodes_done"] <= stopped.json()["episodes_done"] + 1
     stored = client.get(f"/runs/{running['id']}/pairs", params={"format": "json"}).json()
     assert len(stored) == run["episodes_done"] * 10
-    assert client.post(f"/runs/{running['id']}/cancel").json()["status"] == "cancelled"  # final, and idempotent
+    again = client.post(f"/runs/{running['id']}/cancel")  # final: a cancel now is refused, naming its status
+    assert again.status_code == 409 and "ended: cancelled" in again.json()["detail"]
+    assert client.get(f"/runs/{running['id']}").json() == run  # unchanged
 
 
 @pytest.mark.slow

@@ -26,15 +26,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field
 
-# Its numbers are JSON numbers, never booleans: pydantic's lax mode would take true for 1.
+# Its numbers are JSON numbers, never booleans: pydantic's lax mode would take true for 1. The
+# requests are strict throughout (REQUEST), as every request body of the service.
 AttemptNumber = Annotated[int, Field(ge=1, le=2**31 - 1, strict=True)]
 EpisodeNumber = Annotated[int, Field(ge=0, le=2**31 - 1, strict=True)]
 Number = Annotated[float, Field(strict=True)]
+REQUEST = ConfigDict(extra="forbid", strict=True)
 ERROR_CHARS = 20_000  # the longest error a worker reports (the tail of its traceback)
 
 
 class ClaimRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     worker: Annotated[str, Field(min_length=1, max_length=200)]
 
 
@@ -49,7 +51,7 @@ class Assignment(BaseModel):
 
 
 class EpisodeUpload(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     attempt: AttemptNumber
     episode: EpisodeNumber
     pairs: str = Field(description="base64 of an Arrow IPC stream of the episode's pairs")
@@ -60,12 +62,12 @@ class EpisodeUpload(BaseModel):
 
 
 class HeartbeatRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     attempt: AttemptNumber
 
 
 class FinishRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     attempt: AttemptNumber
     outcome: Literal["succeeded", "cancelled", "error"]
     error: Annotated[str | None, Field(max_length=ERROR_CHARS)] = None

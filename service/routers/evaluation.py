@@ -17,18 +17,18 @@ from service.models import INVALID, NOT_FOUND
 router = APIRouter(tags=["evaluation"])
 
 CHECKPOINTS_HELP = (
-    "comma-separated episode counts c (metrics over episodes 1..c); "
+    "comma-separated episode counts c >= 1 (metrics over episodes 1..c), each at most the episodes stored; "
     "default: a quarter, half, three quarters and all of the stored episodes"
 )
+# What the schema promises: positive counts of up to 9 digits, separated by commas (spaces and
+# empty items allowed), so that every string it matches parses.
+COUNT = r" *([1-9][0-9]{0,8})? *"
+CHECKPOINTS_PATTERN = rf"^{COUNT}(,{COUNT})*$"
 
 
 def _parse(checkpoints: str | None) -> list[int] | None:
-    if checkpoints is None or not checkpoints.strip():
-        return None
-    try:
-        return [int(c) for c in checkpoints.split(",") if c.strip()]
-    except ValueError:
-        raise _invalid("checkpoints", f"a comma-separated list of integers is expected, got {checkpoints!r}") from None
+    counts = [int(c) for c in (checkpoints or "").split(",") if c.strip()]
+    return counts or None
 
 
 def _invalid(field: str, msg: str) -> HTTPException:
@@ -45,7 +45,7 @@ def _guard(call, *args):
 
 
 CONFLICT = {409: {"description": "Nothing stored yet to evaluate", "content": {"application/json": {}}}}
-Checkpoints = Annotated[str | None, Query(description=CHECKPOINTS_HELP, max_length=2000)]
+Checkpoints = Annotated[str | None, Query(description=CHECKPOINTS_HELP, max_length=2000, pattern=CHECKPOINTS_PATTERN)]
 
 
 @router.get("/runs/{run_id}/metrics", response_model=RunMetrics, responses={**NOT_FOUND, **INVALID, **CONFLICT})

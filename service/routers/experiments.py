@@ -1,4 +1,4 @@
-"""/experiments: submit, list, read and cancel experiments (one run per variant x seed)."""
+"""/experiments: submit, list, read, tag, cancel and delete experiments (one run per variant x seed)."""
 
 from __future__ import annotations
 
@@ -7,17 +7,29 @@ import json
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from engine.provenance import code_version, package_versions
 from engine.variants import DEAREST_FIRST
-from service.deps import CatalogDep, ExperimentDep, LastEventId, SettingsDep
+from service.deps import CatalogDep, ExperimentDep, LastEventId, Offset, SettingsDep
 from service.events import experiment_stream
-from service.models import INVALID, INVALID_JSON, NOT_FOUND, CancelResult, Experiment, ExperimentCreate
-from service.views import experiment_view
-from storage.catalog import NewRun
+from service.models import (
+    INVALID,
+    INVALID_JSON,
+    NOT_FOUND,
+    PAGE,
+    STATE_CONFLICT,
+    TAG_CHARS,
+    TOTAL_COUNT,
+    CancelResult,
+    Experiment,
+    ExperimentCreate,
+    ExperimentPatch,
+)
+from service.views import experiment_status, experiment_view
+from storage.catalog import ExperimentActive, NewRun
 from storage.states import TERMINAL, RunStatus
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
@@ -80,18 +92,57 @@ def create_experiment(
     return experiment_view(catalog, experiment)
 
 
-@router.get("", response_model=list[Experiment], responses=INVALID)
+@router.get("", response_model=list[Experiment], responses={**PAGE, **INVALID})
 def list_experiments(
     catalog: CatalogDep,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
+    response: Response,
+    limit: Annotated[int, Query(ge=1, le=1000, description="experiments per page")] = 100,
+    offset: Offset = 0,
+    status: Annotated[
+        RunStatus | None, Query(description="only experiments of this status (as `GET /experiments/{id}` shows it)")
+    ] = None,
+    name: Annotated[str | None, Query(max_length=200, description="only names containing this (any case)")] = None,
+    tag: Annotated[str | None, Query(min_length=1, max_length=TAG_CHARS, description="only those tagged so")] = None,
 ) -> list[Experiment]:
-    return [experiment_view(catalog, e) for e in catalog.list_experiments(limit, offset)]
+    """The newest first, one page of them; the total over all pages is in `X-Total-Count`."""
+    response.headers[TOTAL_COUNT] = str(catalog.count_experiments(status=status, name=name, tag=tag))
+    page = catalog.list_experiments(limit, offset, status=status, name=name, tag=tag)
+    return [experiment_view(catalog, e) for e in page]
 
 
 @router.get("/{experiment_id}", response_model=Experiment, responses=NOT_FOUND)
 def get_experiment(experiment: ExperimentDep, catalog: CatalogDep) -> Experiment:
     return experiment_view(catalog, experiment)
+
+
+@router.patch("/{experiment_id}", response_model=Experiment, responses={**NOT_FOUND, **INVALID})
+def update_experiment(experiment: ExperimentDep, body: ExperimentPatch, catalog: CatalogDep) -> Experiment:
+    """Set the experiment's `tags` (replacing the old ones) and/or its `notes`; a field left out
+    stays as it is. Neither is part of the specification an idempotent submission compares."""
+    given = body.model_dump(include=body.model_fields_set)
+    updated = catalog.update_experiment(experiment.id, **given)
+    if updated is None:
+        raise HTTPException(404, f"no experiment {experiment.id!r}")
+    return experiment_view(catalog, updated)
+
+
+@router.delete(
+    "/{experiment_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    response_class=Response,
+    responses={**NOT_FOUND, **STATE_CONFLICT},
+)
+def delete_experiment(experiment: ExperimentDep, catalog: CatalogDep) -> Response:
+    """Remove the experiment, its runs and everything stored for them (pairs, control steps,
+    checkpoints, episodes, cached metrics, reports and figures, its events) in one transaction.
+    A `409` while any of its runs is queued or running: cancel it first."""
+    try:
+        existed = catalog.delete_experiment(experiment.id)
+    except ExperimentActive as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    if not existed:
+        raise HTTPException(404, f"no experiment {experiment.id!r}")
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.get("/{experiment_id}/events", response_class=EventSourceResponse, responses={**NOT_FOUND, **INVALID_JSON})
@@ -107,10 +158,16 @@ async def experiment_events(
         yield event
 
 
-@router.post("/{experiment_id}/cancel", response_model=CancelResult, responses=NOT_FOUND)
+@router.post("/{experiment_id}/cancel", response_model=CancelResult, responses={**NOT_FOUND, **STATE_CONFLICT})
 def cancel_experiment(experiment: ExperimentDep, catalog: CatalogDep) -> CancelResult:
+    """Cancel the runs not yet ended (as `POST /runs/{id}/cancel`); a `409` naming its status
+    if every run has ended already."""
+    runs = catalog.list_runs(experiment.id)
+    ended = experiment_status(runs)
+    if ended in TERMINAL:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"experiment {experiment.id} has ended: {ended}")
     result = CancelResult(cancelled=[], stopping=[])
-    for run in catalog.list_runs(experiment.id):
+    for run in runs:
         if run.status not in TERMINAL:
             after = catalog.request_cancel(run.id)
             (result.cancelled if after and after.status == RunStatus.CANCELLED else result.stopping).append(run.id)

@@ -5,26 +5,56 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from service.deps import CatalogDep, LastEventId, RunDep
+from engine.config import SEED_MAX
+from engine.variants import Variant
+from service.deps import CatalogDep, LastEventId, Offset, RunDep
 from service.events import run_stream
-from service.models import INVALID, INVALID_JSON, NOT_FOUND, EpisodeInfo, Run, RunDetail
+from service.models import (
+    INVALID,
+    INVALID_JSON,
+    NOT_FOUND,
+    PAGE,
+    STATE_CONFLICT,
+    TOTAL_COUNT,
+    EpisodeInfo,
+    Run,
+    RunDetail,
+)
 from service.streams import csv_stream, json_stream, parquet_stream
 from service.views import run_detail, run_view
+from storage.states import TERMINAL, RunStatus
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
 MEDIA = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
 STREAMS = {"parquet": parquet_stream, "csv": csv_stream, "json": json_stream}
-Episode = Annotated[int | None, Query(ge=0, le=2**31 - 1)]
+EPISODE_MAX = 2**31 - 1
+EpisodeFrom = Annotated[int | None, Query(ge=0, le=EPISODE_MAX, description="the first episode (0-based) to include")]
+EpisodeTo = Annotated[
+    int | None,
+    Query(ge=0, le=EPISODE_MAX, description="the last episode to include; at least `episode_from` (a 422 otherwise)"),
+]
 
 
-@router.get("", response_model=list[Run], responses=INVALID)
-def list_runs(catalog: CatalogDep, experiment_id: str | None = None) -> list[Run]:
-    return [run_view(r) for r in catalog.list_runs(experiment_id)]
+@router.get("", response_model=list[Run], responses={**PAGE, **INVALID})
+def list_runs(
+    catalog: CatalogDep,
+    response: Response,
+    experiment_id: Annotated[str | None, Query(max_length=200, description="only this experiment's runs")] = None,
+    status: Annotated[RunStatus | None, Query(description="only runs of this status")] = None,
+    variant: Annotated[Variant | None, Query(description="only runs of this variant")] = None,
+    seed: Annotated[int | None, Query(ge=0, le=SEED_MAX, description="only runs of this seed")] = None,
+    limit: Annotated[int, Query(ge=1, le=10_000, description="runs per page")] = 1000,
+    offset: Offset = 0,
+) -> list[Run]:
+    """In queue order, one page of them; the total over all pages is in `X-Total-Count`."""
+    filters = {"status": status, "variant": variant, "seed": seed}
+    response.headers[TOTAL_COUNT] = str(catalog.count_runs(experiment_id, **filters))
+    return [run_view(r) for r in catalog.list_runs(experiment_id, **filters, limit=limit, offset=offset)]
 
 
 @router.get("/{run_id}", response_model=RunDetail, responses=NOT_FOUND)
@@ -32,10 +62,12 @@ def get_run(run: RunDep, catalog: CatalogDep) -> RunDetail:
     return run_detail(catalog, run)
 
 
-@router.post("/{run_id}/cancel", response_model=Run, responses=NOT_FOUND)
+@router.post("/{run_id}/cancel", response_model=Run, responses={**NOT_FOUND, **STATE_CONFLICT})
 def cancel_run(run: RunDep, catalog: CatalogDep) -> Run:
     """A queued run is cancelled at once; a running one stops after its current episode,
-    keeping what it stored (marked partial)."""
+    keeping what it stored (marked partial); one that has ended already is a `409` naming its status."""
+    if run.status in TERMINAL:
+        raise HTTPException(409, f"run {run.id} has ended: {run.status}")
     after = catalog.request_cancel(run.id)
     assert after is not None
     return run_view(after)
@@ -56,8 +88,8 @@ def get_pairs(
     run: RunDep,
     catalog: CatalogDep,
     format: Literal["parquet", "csv", "json"] = "parquet",
-    episode_from: Episode = None,
-    episode_to: Episode = None,
+    episode_from: EpisodeFrom = None,
+    episode_to: EpisodeTo = None,
 ) -> StreamingResponse:
     if episode_from is not None and episode_to is not None and episode_from > episode_to:
         raise HTTPException(
