@@ -53,6 +53,10 @@ def spec_of(body: ExperimentCreate) -> dict:
 def create_experiment(
     body: ExperimentCreate, response: Response, catalog: CatalogDep, settings: SettingsDep
 ) -> Experiment:
+    """One queued run per (variant, seed), the dearest variants first. An experiment above the
+    size cap (variants x seeds x episodes x steps_per_episode > `SANEX_MAX_DECISION_STEPS`) is a
+    `422` naming `config.episodes`; the same specification again answers the existing experiment
+    (`200`) unless `force`."""
     cfg = body.config
     work = len(body.variants) * len(body.seeds) * cfg.episodes * cfg.steps_per_episode
     if work > settings.max_decision_steps:

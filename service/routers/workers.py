@@ -90,6 +90,9 @@ def _stale(exc: StaleAttempt) -> HTTPException:
 
 @router.post("/runs/{run_id}/episodes", response_model=GoOn, responses={**NOT_FOUND, **STALE, **INVALID})
 def store_episode(run: RunDep, body: EpisodeUpload, jobs: JobsDep) -> GoOn:
+    """Store one finished episode of the running attempt. Its `pairs` and `control_steps` must
+    be base64 Arrow IPC streams of the engine's schemas holding this run's rows of this one
+    episode, and `checkpoint` base64 (a `422` naming the field otherwise)."""
     pairs, control_steps, checkpoint = _episode_tables(run, body)
     try:
         stop = jobs.store_episode(
