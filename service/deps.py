@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException, Query, Request
 from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
+from pydantic import BeforeValidator
 
 from service.jobs import JobManager
 from service.settings import Settings
@@ -80,9 +82,22 @@ def get_experiment(experiment_id: str, catalog: CatalogDep) -> ExperimentRecord:
 RunDep = Annotated[RunRecord, Depends(get_run)]
 ExperimentDep = Annotated[ExperimentRecord, Depends(get_experiment)]
 
+_DIGITS = re.compile(r"[0-9]+")
+
+
+def _decimal(value: object) -> object:
+    # pydantic's lax mode would also take "1.0", "+1", " 1" or "1_000" for an integer.
+    if isinstance(value, str) and not _DIGITS.fullmatch(value):
+        raise ValueError("an integer in decimal digits is expected")
+    return value
+
+
+# Every integer of a query or a header is plain decimal digits (the strict reading of a string).
+Digits = BeforeValidator(_decimal)
+
 # A page of a list: at most ``limit`` items after the first ``offset``.
-Offset = Annotated[int, Query(ge=0, le=2**31 - 1, description="items to skip")]
+Offset = Annotated[int, Query(ge=0, le=2**31 - 1, description="items to skip"), Digits]
 
 
 # The id of the last server-sent event a reconnecting client saw (EventSource sends it itself).
-LastEventId = Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=2**63 - 1)]
+LastEventId = Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=2**63 - 1), Digits]

@@ -348,6 +348,12 @@ def test_experiments_and_runs_are_filtered_and_paged_with_their_total(client):
         ("/runs", {"seed": "x"}, "seed"),
         ("/runs", {"variant": "nope"}, "variant"),
         ("/runs", {"status": "true"}, "status"),
+        # Strict: an integer is written in decimal digits.
+        ("/runs", {"seed": "1.0"}, "seed"),
+        ("/runs", {"seed": "true"}, "seed"),
+        ("/experiments", {"limit": "1_0"}, "limit"),
+        ("/experiments", {"offset": " 1"}, "offset"),
+        ("/experiments", {"limit": "+5"}, "limit"),
     ],
 )
 def test_bad_filters_and_pages_are_422_naming_the_parameter(client, path, params, field):

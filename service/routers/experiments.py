@@ -13,7 +13,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from engine.provenance import code_version, package_versions
 from engine.variants import DEAREST_FIRST
-from service.deps import CatalogDep, ExperimentDep, LastEventId, Offset, SettingsDep
+from service.deps import CatalogDep, Digits, ExperimentDep, LastEventId, Offset, SettingsDep
 from service.events import experiment_stream
 from service.models import (
     INVALID,
@@ -100,7 +100,7 @@ def create_experiment(
 def list_experiments(
     catalog: CatalogDep,
     response: Response,
-    limit: Annotated[int, Query(ge=1, le=1000, description="experiments per page")] = 100,
+    limit: Annotated[int, Query(ge=1, le=1000, description="experiments per page"), Digits] = 100,
     offset: Offset = 0,
     status: Annotated[
         RunStatus | None, Query(description="only experiments of this status (as `GET /experiments/{id}` shows it)")

@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, Field
 
-from service.deps import CatalogDep, ExperimentDep, RunDep
+from service.deps import CatalogDep, Digits, ExperimentDep, RunDep
 from service.models import INVALID, NOT_FOUND
 from service.visualise import experiment_rrd, run_rrd
 from storage.states import TERMINAL
@@ -23,7 +23,9 @@ NOTHING_STORED = {
     }
 }
 Stride = Annotated[
-    int, Query(ge=1, le=1000, description="keep every n-th control step (the last of each decision step always)")
+    int,
+    Query(ge=1, le=1000, description="keep every n-th control step (the last of each decision step always)"),
+    Digits,
 ]
 
 
