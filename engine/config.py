@@ -27,16 +27,26 @@ def _reject_bool(value: object) -> object:
     return value
 
 
+def _integral(value: object) -> object:
+    # JSON has one kind of number: 2.0 is the integer 2, as JSON Schema reads it (2.5 is none).
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+# An integer field takes an integral JSON number (2 or 2.0), even where strict mode would not.
+Integral = BeforeValidator(_integral)
+
 MAX_COUNT = 1_000_000  # no count of this config is meaningful beyond this; it bounds a request's cost
 
 
 def _count(maximum: int = MAX_COUNT, minimum: int = 1):
-    return Annotated[int, Field(ge=minimum, le=maximum), BeforeValidator(_reject_bool)]
+    return Annotated[int, Field(ge=minimum, le=maximum), BeforeValidator(_reject_bool), Integral]
 
 
 Count = _count()
 SEED_MAX = 2**32 - 1  # numpy's seeds are 32-bit
-Seed = Annotated[int, Field(ge=0, le=SEED_MAX), BeforeValidator(_reject_bool)]
+Seed = Annotated[int, Field(ge=0, le=SEED_MAX), BeforeValidator(_reject_bool), Integral]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False), BeforeValidator(_reject_bool)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False), BeforeValidator(_reject_bool)]
 

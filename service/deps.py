@@ -100,4 +100,6 @@ Offset = Annotated[int, Query(ge=0, le=2**31 - 1, description="items to skip"), 
 
 
 # The id of the last server-sent event a reconnecting client saw (EventSource sends it itself).
-LastEventId = Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=2**63 - 1), Digits]
+# Optional parameters are typed without None (their default): a query or a header carries no null,
+# so the schema does not offer one.
+LastEventId = Annotated[int, Header(alias="Last-Event-ID", ge=0, le=2**63 - 1), Digits]

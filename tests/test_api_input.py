@@ -53,7 +53,7 @@ GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps
         ({"seeds": [0]}, ["body", "variants"]),
         # Strict: a string is never a number, a number never a boolean, in the body and its config.
         ({**GOOD, "config": {"episodes": "3"}}, ["body", "config", "episodes"]),
-        ({**GOOD, "config": {"episodes": 2.0}}, ["body", "config", "episodes"]),
+        ({**GOOD, "config": {"episodes": 2.5}}, ["body", "config", "episodes"]),
         ({**GOOD, "config": {"kde_bandwidth": "0.5"}}, ["body", "config", "kde_bandwidth"]),
         ({**GOOD, "config": {"standardize": 1}}, ["body", "config", "standardize"]),
         ({**GOOD, "config": {"standardize": "true"}}, ["body", "config", "standardize"]),
@@ -63,7 +63,7 @@ GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps
             ["body", "config", "initial_joint_positions", 1],
         ),
         ({**GOOD, "seeds": ["1"]}, ["body", "seeds", 0]),
-        ({**GOOD, "seeds": [1.0]}, ["body", "seeds", 0]),
+        ({**GOOD, "seeds": [1.5]}, ["body", "seeds", 0]),
         ({**GOOD, "name": 5}, ["body", "name"]),
         ({**GOOD, "force": 1}, ["body", "force"]),
         ({**GOOD, "force": "true"}, ["body", "force"]),
@@ -84,15 +84,23 @@ def test_bad_experiments_are_refused_naming_the_field_and_nothing_is_written(cli
 
 
 def test_strict_bodies_take_what_json_can_say(client):
-    """Arrays for the joint positions' tuple, strings for the choices, integers for decimals."""
+    """Arrays for the joint positions' tuple, strings for the choices, integers for decimals and
+    integral numbers for integers (JSON Schema's reading of 2.0)."""
     positions = [0, 0.5, 0, -0.25, 0, 0, 1]
-    config = {"initial_joint_positions": positions, "search": "lean", "kde_bandwidth": 1, "standardize": True}
+    config = {
+        "initial_joint_positions": positions,
+        "search": "lean",
+        "kde_bandwidth": 1,
+        "standardize": True,
+        "episodes": 2.0,
+    }
     body = {**GOOD, "name": "strict but json", "config": {**GOOD["config"], **config}, "force": True}
     response = client.post("/experiments", json=body)
     assert response.status_code == 201, response.text
     stored = response.json()["runs"][0]["config"]
     assert stored["initial_joint_positions"] == positions and stored["search"] == "lean"
     assert stored["kde_bandwidth"] == 1.0 and stored["standardize"] is True
+    assert stored["episodes"] == 2 and isinstance(stored["episodes"], int)
 
 
 @pytest.mark.parametrize(
@@ -158,6 +166,15 @@ def test_the_service_binds_to_loopback_by_default():
 
 def test_booleans_are_not_integers_in_query_parameters(client):
     assert client.get("/experiments", params={"limit": "true"}).status_code == 422
+
+
+def test_an_integral_number_is_an_attempt_number(client):
+    """Found by schemathesis: {"attempt": 20841.0} is an integer to JSON Schema."""
+    run_id = client.post("/experiments", json={**GOOD, "name": "integral attempt"}).json()["runs"][0]["id"]
+    response = client.post(f"/worker/runs/{run_id}/heartbeat", json={"attempt": 2.0})
+    assert response.status_code == 409, response.text  # read as attempt 2: not the running attempt
+    response = client.post(f"/worker/runs/{run_id}/heartbeat", json={"attempt": 2.5})
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "attempt"]
 
 
 @pytest.mark.parametrize(

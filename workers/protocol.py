@@ -26,10 +26,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field
 
+from engine.config import Integral
+
 # Its numbers are JSON numbers, never booleans: pydantic's lax mode would take true for 1. The
 # requests are strict throughout (REQUEST), as every request body of the service.
-AttemptNumber = Annotated[int, Field(ge=1, le=2**31 - 1, strict=True)]
-EpisodeNumber = Annotated[int, Field(ge=0, le=2**31 - 1, strict=True)]
+AttemptNumber = Annotated[int, Field(ge=1, le=2**31 - 1, strict=True), Integral]
+EpisodeNumber = Annotated[int, Field(ge=0, le=2**31 - 1, strict=True), Integral]
 Number = Annotated[float, Field(strict=True)]
 REQUEST = ConfigDict(extra="forbid", strict=True)
 ERROR_CHARS = 20_000  # the longest error a worker reports (the tail of its traceback)

@@ -45,7 +45,7 @@ def _guard(call, *args):
 
 
 CONFLICT = {409: {"description": "Nothing stored yet to evaluate", "content": {"application/json": {}}}}
-Checkpoints = Annotated[str | None, Query(description=CHECKPOINTS_HELP, max_length=2000, pattern=CHECKPOINTS_PATTERN)]
+Checkpoints = Annotated[str, Query(description=CHECKPOINTS_HELP, max_length=2000, pattern=CHECKPOINTS_PATTERN)]
 
 
 @router.get("/runs/{run_id}/metrics", response_model=RunMetrics, responses={**NOT_FOUND, **INVALID, **CONFLICT})

@@ -103,10 +103,10 @@ def list_experiments(
     limit: Annotated[int, Query(ge=1, le=1000, description="experiments per page"), Digits] = 100,
     offset: Offset = 0,
     status: Annotated[
-        RunStatus | None, Query(description="only experiments of this status (as `GET /experiments/{id}` shows it)")
+        RunStatus, Query(description="only experiments of this status (as `GET /experiments/{id}` shows it)")
     ] = None,
-    name: Annotated[str | None, Query(max_length=200, description="only names containing this (any case)")] = None,
-    tag: Annotated[str | None, Query(min_length=1, max_length=TAG_CHARS, description="only those tagged so")] = None,
+    name: Annotated[str, Query(max_length=200, description="only names containing this (any case)")] = None,
+    tag: Annotated[str, Query(min_length=1, max_length=TAG_CHARS, description="only those tagged so")] = None,
 ) -> list[Experiment]:
     """The newest first, one page of them; the total over all pages is in `X-Total-Count`."""
     response.headers[TOTAL_COUNT] = str(catalog.count_experiments(status=status, name=name, tag=tag))

@@ -33,11 +33,9 @@ router = APIRouter(prefix="/runs", tags=["runs"])
 MEDIA = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
 STREAMS = {"parquet": parquet_stream, "csv": csv_stream, "json": json_stream}
 EPISODE_MAX = 2**31 - 1
-EpisodeFrom = Annotated[
-    int | None, Query(ge=0, le=EPISODE_MAX, description="the first episode (0-based) to include"), Digits
-]
+EpisodeFrom = Annotated[int, Query(ge=0, le=EPISODE_MAX, description="the first episode (0-based) to include"), Digits]
 EpisodeTo = Annotated[
-    int | None,
+    int,
     Query(ge=0, le=EPISODE_MAX, description="the last episode to include; at least `episode_from` (a 422 otherwise)"),
     Digits,
 ]
@@ -47,10 +45,10 @@ EpisodeTo = Annotated[
 def list_runs(
     catalog: CatalogDep,
     response: Response,
-    experiment_id: Annotated[str | None, Query(max_length=200, description="only this experiment's runs")] = None,
-    status: Annotated[RunStatus | None, Query(description="only runs of this status")] = None,
-    variant: Annotated[Variant | None, Query(description="only runs of this variant")] = None,
-    seed: Annotated[int | None, Query(ge=0, le=SEED_MAX, description="only runs of this seed"), Digits] = None,
+    experiment_id: Annotated[str, Query(max_length=200, description="only this experiment's runs")] = None,
+    status: Annotated[RunStatus, Query(description="only runs of this status")] = None,
+    variant: Annotated[Variant, Query(description="only runs of this variant")] = None,
+    seed: Annotated[int, Query(ge=0, le=SEED_MAX, description="only runs of this seed"), Digits] = None,
     limit: Annotated[int, Query(ge=1, le=10_000, description="runs per page"), Digits] = 1000,
     offset: Offset = 0,
 ) -> list[Run]:
