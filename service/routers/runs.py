@@ -1,32 +1,63 @@
-"""/runs: status, progress, cancel, the stored pairs and control steps, and a live event stream."""
+"""/runs: status, progress, cancel, the stored pairs, and a live event stream."""
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
+from engine.config import SEED_MAX
 from engine.records import COLUMN_DOCS, PAIRS_SCHEMA, described
-from service.deps import CatalogDep, LastEventId, RunDep
+from engine.variants import Variant
+from service.deps import CatalogDep, Digits, LastEventId, Offset, RunDep
 from service.events import run_stream
-from service.models import INVALID, INVALID_JSON, NOT_FOUND, EpisodeInfo, Run, RunDetail
+from service.models import (
+    INVALID,
+    INVALID_JSON,
+    NOT_FOUND,
+    PAGE,
+    STATE_CONFLICT,
+    TOTAL_COUNT,
+    EpisodeInfo,
+    Run,
+    RunDetail,
+)
 from service.streams import csv_stream, json_stream, parquet_stream
 from service.views import run_detail, run_view
+from storage.states import TERMINAL, RunStatus
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
 MEDIA = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
 STREAMS = {"parquet": parquet_stream, "csv": csv_stream, "json": json_stream}
-Episode = Annotated[int | None, Query(ge=0, le=2**31 - 1)]
 Format = Literal["parquet", "csv", "json"]
+EPISODE_MAX = 2**31 - 1
+EpisodeFrom = Annotated[int, Query(ge=0, le=EPISODE_MAX, description="the first episode (0-based) to include"), Digits]
+EpisodeTo = Annotated[
+    int,
+    Query(ge=0, le=EPISODE_MAX, description="the last episode to include; at least `episode_from` (a 422 otherwise)"),
+    Digits,
+]
 
 
-@router.get("", response_model=list[Run], responses=INVALID)
-def list_runs(catalog: CatalogDep, experiment_id: str | None = None) -> list[Run]:
-    return [run_view(r) for r in catalog.list_runs(experiment_id)]
+@router.get("", response_model=list[Run], responses={**PAGE, **INVALID})
+def list_runs(
+    catalog: CatalogDep,
+    response: Response,
+    experiment_id: Annotated[str, Query(max_length=200, description="only this experiment's runs")] = None,
+    status: Annotated[RunStatus, Query(description="only runs of this status")] = None,
+    variant: Annotated[Variant, Query(description="only runs of this variant")] = None,
+    seed: Annotated[int, Query(ge=0, le=SEED_MAX, description="only runs of this seed"), Digits] = None,
+    limit: Annotated[int, Query(ge=1, le=10_000, description="runs per page"), Digits] = 1000,
+    offset: Offset = 0,
+) -> list[Run]:
+    """In queue order, one page of them; the total over all pages is in `X-Total-Count`."""
+    filters = {"status": status, "variant": variant, "seed": seed}
+    response.headers[TOTAL_COUNT] = str(catalog.count_runs(experiment_id, **filters))
+    return [run_view(r) for r in catalog.list_runs(experiment_id, **filters, limit=limit, offset=offset)]
 
 
 @router.get("/{run_id}", response_model=RunDetail, responses=NOT_FOUND)
@@ -34,10 +65,12 @@ def get_run(run: RunDep, catalog: CatalogDep) -> RunDetail:
     return run_detail(catalog, run)
 
 
-@router.post("/{run_id}/cancel", response_model=Run, responses=NOT_FOUND)
+@router.post("/{run_id}/cancel", response_model=Run, responses={**NOT_FOUND, **STATE_CONFLICT})
 def cancel_run(run: RunDep, catalog: CatalogDep) -> Run:
     """A queued run is cancelled at once; a running one stops after its current episode,
-    keeping what it stored (marked partial)."""
+    keeping what it stored (marked partial); one that has ended already is a `409` naming its status."""
+    if run.status in TERMINAL:
+        raise HTTPException(409, f"run {run.id} has ended: {run.status}")
     after = catalog.request_cancel(run.id)
     assert after is not None
     return run_view(after)
@@ -76,8 +109,8 @@ def get_pairs(
     run: RunDep,
     catalog: CatalogDep,
     format: Format = "parquet",
-    episode_from: Episode = None,
-    episode_to: Episode = None,
+    episode_from: EpisodeFrom = None,
+    episode_to: EpisodeTo = None,
 ) -> StreamingResponse:
     _check_episodes(episode_from, episode_to)
     return _download(run.id, catalog.pairs_reader, format, episode_from, episode_to)
@@ -97,8 +130,8 @@ def get_control_steps(
     run: RunDep,
     catalog: CatalogDep,
     format: Format = "parquet",
-    episode_from: Episode = None,
-    episode_to: Episode = None,
+    episode_from: EpisodeFrom = None,
+    episode_to: EpisodeTo = None,
 ) -> StreamingResponse:
     """The blended trajectory Eq. 4.1 commanded and the arm followed, streamed batch by batch; a
     run with no stored episode yet is a 409 (after bad input, a 422)."""
