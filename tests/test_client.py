@@ -102,3 +102,18 @@ def test_the_cli_lists_shows_and_exports(server, finished, tmp_path):
 def test_the_cli_has_a_version():
     out = subprocess.run([SANEX, "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.startswith("sanex ")
+
+
+def test_the_client_and_the_cli_delete_an_experiment_that_has_ended(idle):
+    with Client(idle.url) as sanex:
+        by_cli, by_client = (sanex.submit({**SMALL, "name": name}) for name in ("rm by cli", "delete by client"))
+        for exp in (by_cli, by_client):
+            sanex.cancel(exp["id"])
+        removed = cli(idle, "rm", by_cli["id"], token="")
+        assert removed.returncode == 0, removed.stderr
+        sanex.delete(by_client["id"])
+        for exp in (by_cli, by_client):
+            with pytest.raises(ServiceError) as gone:
+                sanex.experiment(exp["id"])
+            assert gone.value.status == 404
+        assert cli(idle, "rm", by_cli["id"], token="").returncode == 2  # no such experiment any more
