@@ -31,12 +31,16 @@ def _one_torch_thread() -> Iterator[None]:
         torch.set_num_threads(previous)
 
 
+class TooFewPairs(ValueError):
+    """An encoder cannot be fitted on the pairs asked for: a checkpoint too early to evaluate."""
+
+
 def fit_encoder(kind: str, pairs: np.ndarray, config: ExperimentConfig, seed: int) -> Encoder:
     """A PCA (Table A.5) fitted on ``pairs``, or a fresh autoencoder (Tables A.3, A.4) trained on them
     once for ``config.ae_epochs`` epochs (initialisation and shuffling from ``seed``)."""
     pairs = np.asarray(pairs, dtype=np.float64)
     if len(pairs) <= config.latent_dim:
-        raise ValueError(
+        raise TooFewPairs(
             f"fitting a {kind} encoder needs more than latent_dim={config.latent_dim} pairs, got {len(pairs)}"
         )
     if kind == "pca":

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -17,7 +18,7 @@ from pydantic import BaseModel, Field
 from engine.config import ExperimentConfig
 from engine.variants import ENCODER_CHOICES, NOVELTY_VARIANTS
 from evaluation.data import RunData, check_checkpoints, run_data_from_tables
-from evaluation.encoders import fit_shared_encoders
+from evaluation.encoders import TooFewPairs, fit_shared_encoders
 from evaluation.models import MetricEntry, Report
 from evaluation.report import METRICS_VERSION, evaluate_experiment, run_metrics
 from service import reports
@@ -140,6 +141,16 @@ def load_run(
     )
 
 
+@contextmanager
+def _enough_pairs() -> Iterator[None]:
+    """A checkpoint too early to fit an encoder on (no more than latent_dim pairs) is the
+    request's to change: a 422 naming ``checkpoints``, not a server error."""
+    try:
+        yield
+    except TooFewPairs as exc:
+        raise EvaluationError("checkpoints", f"too early to evaluate: {exc}") from None
+
+
 def _checkpoints(requested: list[int] | None, available: int) -> list[int]:
     if available == 0:
         raise EvaluationError("run", "no episode is stored yet")
@@ -182,7 +193,8 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
             shared = fit_shared_encoders(peer_data, missing_cps)
         return {key(e.checkpoint): e for e in run_metrics(data, missing_cps, encoder, shared)}
 
-    values = cached(catalog, [key(c) for c in cps], compute)
+    with _enough_pairs():
+        values = cached(catalog, [key(c) for c in cps], compute)
     return RunMetrics(
         run_id=run.id,
         variant=run.variant,
@@ -220,7 +232,8 @@ def _experiment_results(
             out.update({key(name): png for name, png in reports.figures(evaluation.figures).items()})
         return out
 
-    values = cached(catalog, [key(n) for n in names], compute)
+    with _enough_pairs():
+        values = cached(catalog, [key(n) for n in names], compute)
     return runs, {name: values[key(name)] for name in names}
 
 

@@ -284,3 +284,24 @@ def test_a_bad_duckdb_memory_cap_exits_2_naming_the_setting_and_writes_nothing(t
     )
     assert proc.returncode == 2 and "duckdb_memory_limit" in proc.stderr and message in proc.stderr, proc.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_a_checkpoint_too_early_to_fit_an_encoder_is_a_422_not_a_server_error(client):
+    """With 3 pairs an episode, checkpoint 1 holds no more than latent_dim = 5 pairs: no encoder
+    can be fitted on it, which the request can change (a later checkpoint), so it is a 422
+    naming checkpoints; checkpoint 2 (6 pairs) evaluates."""
+    body = {
+        "name": "too early",
+        "variants": ["pca", "baseline"],
+        "seeds": [0],
+        "config": {"episodes": 2, "steps_per_episode": 3},
+    }
+    exp = wait_experiment(client, client.post("/experiments", json=body).json()["id"])
+    assert exp["status"] == "succeeded"
+    pca = next(r["id"] for r in exp["runs"] if r["variant"] == "pca")
+    for path in (f"/experiments/{exp['id']}/report", f"/runs/{pca}/metrics"):
+        early = client.get(path, params={"checkpoints": "1"})
+        assert early.status_code == 422, early.text
+        (detail,) = early.json()["detail"]
+        assert detail["loc"] == ["query", "checkpoints"] and "latent_dim=5" in detail["msg"]
+        assert client.get(path, params={"checkpoints": "2"}).status_code == 200
