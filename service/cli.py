@@ -334,7 +334,7 @@ def search_choices() -> tuple[str, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sanex", description=__doc__)
-    parser.add_argument("--version", action="version", version=f"sanex {version()}")
+    parser.add_argument("--version", action=VersionAction, nargs=0, help="print sanex's version and exit")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run one experiment in this process, without the service")
@@ -429,6 +429,15 @@ def build_parser() -> argparse.ArgumentParser:
     pairs.add_argument("--url", help=URL_HELP)
     pairs.set_defaults(func=cmd_pairs)
     return parser
+
+
+class VersionAction(argparse.Action):
+    """``--version``, asking git for the code's version only when given (argparse's own version
+    action needs the string when the parser is built, i.e. on every command)."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"sanex {version()}")
+        parser.exit()
 
 
 def version() -> str:

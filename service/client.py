@@ -190,7 +190,7 @@ class Client:
         self.http.close()
 
     def _get(self, path: str, **params: Any) -> Any:
-        return request(self.http, "GET", path, params={k: v for k, v in params.items() if v is not None}).json()
+        return request(self.http, "GET", path, params=_given(params)).json()
 
     def submit(self, body: dict[str, Any]) -> dict:
         """The experiment of ``body`` (POST /experiments' fields): created, or the existing one
@@ -218,9 +218,7 @@ class Client:
 
     def pairs(self, run_id: str, episode_from: int | None = None, episode_to: int | None = None) -> pa.Table:
         params = {"format": "parquet", "episode_from": episode_from, "episode_to": episode_to}
-        response = request(
-            self.http, "GET", f"/runs/{run_id}/pairs", params={k: v for k, v in params.items() if v is not None}
-        )
+        response = request(self.http, "GET", f"/runs/{run_id}/pairs", params=_given(params))
         return pq.read_table(io.BytesIO(response.content))
 
     def report(self, experiment_id: str, checkpoints: list[int] | None = None, format: str = "json") -> Any:
@@ -229,7 +227,7 @@ class Client:
             self.http,
             "GET",
             f"/experiments/{experiment_id}/report",
-            params={k: v for k, v in params.items() if v is not None},
+            params=_given(params),
         )
         return response.json() if format == "json" else response.text
 
@@ -252,6 +250,11 @@ class Client:
 
     def delete(self, experiment_id: str) -> None:
         request(self.http, "DELETE", f"/experiments/{experiment_id}")
+
+
+def _given(params: dict[str, Any]) -> dict[str, Any]:
+    """The query parameters with a value (None: left to the service's default)."""
+    return {k: v for k, v in params.items() if v is not None}
 
 
 def _is_run(some_id: str) -> bool:
