@@ -107,10 +107,11 @@ class ExperimentConfig(BaseModel):
     """CMA-ES's iterations per decision step (Table A.2)."""
     constraint_penalty: NonNegative = 10.0  # B
     """B: the objective of an action beyond a_c is B + the excess, in log-density units (Eq. A.1)."""
-    # Not in the thesis: "cma" = pycma (A.3); "lean" = engine.search.lean_search, a compact
-    # CMA-ES compiled with numba (other random stream, so other but statistically equivalent actions).
-    search: Literal["cma", "lean"] = "cma"
-    """The action search: `cma` is pycma (the thesis); `lean` a compiled CMA-ES (statistically equivalent actions)."""
+    # Not in the thesis: "lean" = engine.search.lean_search, a compact CMA-ES with pycma's
+    # constants compiled with numba (its own random stream, so other but statistically
+    # equivalent actions); "cma" = pycma (A.3), which the naive reference runs too.
+    search: Literal["cma", "lean"] = "lean"
+    """The action search: `lean`, a compiled CMA-ES with pycma's constants; `cma`, pycma itself (the thesis' tool)."""
 
     # Autoencoder (A.4, Tables A.3, A.4). Hidden width 16; batch size is not in the thesis.
     ae_hidden: _count(4096) = 16

@@ -490,6 +490,20 @@ def novelty_values(actions, limit, penalty, encoder_args, kde_args, codes):
 
 
 # -- the lean CMA-ES -------------------------------------------------------------------------
+INITIAL_EIGENVALUE_SPREAD = 1e-4  # pycma's start: C = diag(exp(spread / n * i)), no equal eigenvalues
+
+
+@numba.njit(cache=True)
+def initial_distribution(n):
+    """pycma's initial C = B diag(D)^2 B^T, nearly the identity (its eigenvalues kept apart for
+    the eigensolver), as (C, B, BD_t)."""
+    C, B, BD_t = np.eye(n), np.eye(n), np.eye(n)
+    for i in range(n):
+        C[i, i] = math.exp(INITIAL_EIGENVALUE_SPREAD / n * i)
+        BD_t[i, i] = math.sqrt(C[i, i])
+    return C, B, BD_t
+
+
 @numba.njit(cache=True)
 def ask(z, m, sigma, BD_t, y, candidates):
     """The population from the standard normals z: y = z BD_t (y ~ N(0, C)), candidates m + sigma y."""
@@ -505,8 +519,9 @@ def ask(z, m, sigma, BD_t, y, candidates):
 
 @numba.njit(cache=True)
 def tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
-    """One update of the tutorial's Fig. 6 from the population (z, y) and its values, in place
-    on m, sigma[0], C, B, BD_t and the paths; returns the index of the population's best."""
+    """One update of the tutorial's Fig. 6 with pycma's constants and refinements
+    (engine.search._pycma_constants) from the population (z, y) and its values, in place on m,
+    sigma[0], C, B, BD_t and the paths; returns the index of the population's best."""
     lam, n = z.shape
     order = np.argsort(values, kind="mergesort")  # stable: ties keep the population's order
     y_w, z_w = np.zeros(n), np.zeros(n)
@@ -525,11 +540,11 @@ def tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
         p_sigma[i] = (1 - k.c_sigma) * p_sigma[i] + k.sqrt_cs * acc
         norm2 += p_sigma[i] * p_sigma[i]
     norm_ps = math.sqrt(norm2)
-    h_sigma = norm_ps / math.sqrt(1 - (1 - k.c_sigma) ** (2 * (g + 1))) < k.h_sigma_bound
+    h_sigma = norm2 / (1 - (1 - k.c_sigma) ** (2 * (g + 1))) < k.h_sigma_bound
     for j in range(n):
         p_c[j] = (1 - k.c_c) * p_c[j] + (k.sqrt_cc * y_w[j] if h_sigma else 0.0)
     delta_h = 0.0 if h_sigma else k.c_c * (2 - k.c_c)
-    # Rank-mu with all lambda weights; a negative weight is rescaled by n / ||C^(-1/2) y||^2.
+    # Rank-mu with all lambda weights; a negative weight is rescaled by n / (||C^(-1/2) y|| + 1e-9)^2.
     w_circ = np.empty(lam)
     for r in range(lam):
         if r < mu:
@@ -538,7 +553,7 @@ def tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
             z_norm2 = 0.0
             for j in range(n):
                 z_norm2 += z[order[r], j] * z[order[r], j]
-            w_circ[r] = weights[r] * n / max(z_norm2, 1e-300)
+            w_circ[r] = weights[r] * n / (math.sqrt(z_norm2) + k.negative_norm_offset) ** 2
     decay = 1 + k.c_1 * delta_h - k.c_1 - k.c_mu * k.weights_sum
     for i in range(n):
         for j in range(i + 1):  # C stays exactly symmetric: the lower triangle, mirrored
@@ -546,7 +561,8 @@ def tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c):
             for r in range(lam):
                 rank_mu += w_circ[r] * y[order[r], i] * y[order[r], j]
             C[i, j] = C[j, i] = decay * C[i, j] + k.c_1 * p_c[i] * p_c[j] + k.c_mu * rank_mu
-    sigma[0] = s * math.exp((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1))
+    log_change = (k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1)
+    sigma[0] = s * math.exp(min(k.max_delta_log_sigma, max(-k.max_delta_log_sigma, log_change)))
     eigenvalues, vectors = np.linalg.eigh(C)  # raises if LAPACK fails
     for j in range(n):  # column j of B is the eigenvector of eigenvalue D_j^2
         d = math.sqrt(max(eigenvalues[j], 1e-300))
@@ -563,7 +579,7 @@ def lean_novelty_search(zs, mean, sigma0, weights, mu, constants, limit, penalty
     Returns (best, best value, queries scored, kernels evaluated)."""
     maxiter, lam, n = zs.shape
     m, sigma = mean.copy(), np.array([sigma0])
-    C, B, BD_t = np.eye(n), np.eye(n), np.eye(n)
+    C, B, BD_t = initial_distribution(n)
     p_sigma, p_c = np.zeros(n), np.zeros(n)
     y, candidates = np.empty((lam, n)), np.empty((lam, n))
     best, best_value, queries, kernels = m.copy(), np.inf, 0, 0

@@ -1,10 +1,11 @@
-"""Statistics over the seeds of a variant: mean and sample variance, and whether a difference of
-two means exceeds the seed-to-seed spread."""
+"""Statistics over the seeds of a variant: mean and sample variance, whether a difference of two
+means exceeds the seed-to-seed spread, and whether two samples are equivalent within a margin."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -50,3 +51,38 @@ def compare(a: SeedStat, b: SeedStat) -> Comparison:
     exceeds = bool(abs(difference) > spread)
     verdict = ("higher" if difference > 0 else "lower") if exceeds else "within spread"
     return Comparison(difference=difference, spread=spread, exceeds_spread=exceeds, verdict=verdict)
+
+
+@dataclass(frozen=True)
+class Equivalence:
+    """Two one-sided tests (Schuirmann) that mean(b) - mean(a) lies within +-margin, by Welch's
+    t: the (1 - 2 alpha) confidence interval of the difference, and equivalence when it lies
+    inside (-margin, margin), the same as both one-sided tests rejecting at level alpha."""
+
+    difference: float
+    low: float
+    high: float
+    margin: float
+    p_value: float  # the larger of the two one-sided p-values
+    equivalent: bool
+
+
+def equivalence(a: Sequence[float], b: Sequence[float], margin: float, alpha: float = 0.05) -> Equivalence:
+    """TOST for independent samples ``a`` and ``b`` (at least two each) with unequal variances."""
+    from scipy import stats  # only a caller of this test pays for scipy's import
+
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if min(x.size, y.size) < 2 or not margin > 0:
+        raise ValueError("needs two or more values per sample and a positive margin")
+    difference = float(y.mean() - x.mean())
+    va, vb = x.var(ddof=1) / x.size, y.var(ddof=1) / y.size
+    se = math.sqrt(va + vb)
+    if se == 0.0:  # no spread at all: the interval is the point
+        inside = abs(difference) < margin
+        return Equivalence(difference, difference, difference, margin, 0.0 if inside else 1.0, inside)
+    df = (va + vb) ** 2 / (va**2 / (x.size - 1) + vb**2 / (y.size - 1))  # Welch-Satterthwaite
+    half = float(stats.t.ppf(1 - alpha, df)) * se
+    p_lower = float(stats.t.sf((difference + margin) / se, df))  # H0: difference <= -margin
+    p_upper = float(stats.t.cdf((difference - margin) / se, df))  # H0: difference >= margin
+    low, high = difference - half, difference + half
+    return Equivalence(difference, low, high, margin, max(p_lower, p_upper), bool(-margin < low and high < margin))

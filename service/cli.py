@@ -325,6 +325,9 @@ def cmd_pairs(args: argparse.Namespace) -> int:
     return 0
 
 
+SEARCH_HELP = "the action search: lean (default), a compiled CMA-ES with pycma's constants; or cma, pycma itself"
+
+
 def search_choices() -> tuple[str, ...]:
     """The config's ``search`` values (engine.config), for --search."""
     from engine.config import ExperimentConfig
@@ -343,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=int, help="M decision steps per episode (default 200)")
     run.add_argument("--seed", type=int, help="the run's seed (default 0)")
     run.add_argument("--config", help="a JSON file of config fields")
-    run.add_argument("--search", choices=search_choices(), help="the action search: pycma (default) or the lean CMA-ES")
+    run.add_argument("--search", choices=search_choices(), help=SEARCH_HELP)
     run.add_argument("--db", default="runs.duckdb", help="the DuckDB file to write (default runs.duckdb)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
@@ -372,9 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed,pink,ou")
     submit.add_argument("--seeds", help="comma-separated integers")
     submit.add_argument("--config", help="a JSON file of config overrides")
-    submit.add_argument(
-        "--search", choices=search_choices(), help="the action search: pycma (default) or the lean CMA-ES"
-    )
+    submit.add_argument("--search", choices=search_choices(), help=SEARCH_HELP)
     submit.add_argument("--name", help="the experiment's name")
     submit.add_argument("--force", action="store_true", help="a new experiment even if the same one exists")
     submit.add_argument("--url", help=URL_HELP)

@@ -15,11 +15,13 @@ import httpx
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from engine.variants import TABLE_ORDER
+
 # Presets of `sanex submit --preset`: the thesis' protocol, and small ones for a first look.
 PRESETS: dict[str, dict[str, Any]] = {
-    "thesis": {  # Chapter 5 and A.8: 3 variants x 200 episodes x 200 steps; 5 seeds (docs/fidelity.md)
+    "thesis": {  # Chapter 5 and A.8 (200 episodes x 200 steps), every strategy, 5 seeds (docs/fidelity.md)
         "name": "thesis",
-        "variants": ["baseline", "pca", "autoencoder"],
+        "variants": list(TABLE_ORDER),
         "seeds": [0, 1, 2, 3, 4],
         "config": {},
     },

@@ -21,19 +21,19 @@
     entropy carry the test.
 """
 
+import json
+
 import numpy as np
 import pyarrow as pa
 import pytest
 from pydantic import ValidationError
 from scipy import stats
 
+from benchmarks import bench_lean_equivalence
 from engine.config import ExperimentConfig
-from engine.encoders import PCAEncoder
-from engine.env import KukaEnv
-from engine.kernels import ask, tell
+from engine.kernels import ask, initial_distribution, tell
 from engine.runner import JobSpec, run_job
-from engine.search import _tutorial_constants, lean_search
-from evaluation import metrics
+from engine.search import _pycma_constants, lean_search
 
 DIM = 7
 
@@ -79,8 +79,9 @@ def test_lean_search_keeps_the_contract_of_cma_search():
 
 
 def reference_update(z, values, g, m, sigma, C, B, p_sigma, p_c, n, lam):
-    """One iteration of the tutorial's Fig. 6 in plain numpy, the equations as written."""
-    weights, mu, k = _tutorial_constants(n, lam)
+    """One iteration of the tutorial's Fig. 6 in plain numpy, the equations as written, with
+    pycma's refinements (its h_sigma test, the negative weights' offset, the step-size cap)."""
+    weights, mu, k = _pycma_constants(n, lam)
     eigenvalues, vectors = np.linalg.eigh(C)
     assert np.allclose(vectors, B)
     y = z @ (B * np.sqrt(eigenvalues)).T
@@ -90,17 +91,17 @@ def reference_update(z, values, g, m, sigma, C, B, p_sigma, p_c, n, lam):
     m = m + sigma * y_w
     p_sigma = (1 - k.c_sigma) * p_sigma + k.sqrt_cs * (B @ (weights[:mu] @ z_r[:mu]))
     norm_ps = np.linalg.norm(p_sigma)
-    h_sigma = norm_ps / np.sqrt(1 - (1 - k.c_sigma) ** (2 * (g + 1))) < k.h_sigma_bound
+    h_sigma = norm_ps**2 / (1 - (1 - k.c_sigma) ** (2 * (g + 1))) / n - 1 < 1 + 4 / (n + 1)
     p_c = (1 - k.c_c) * p_c + (k.sqrt_cc * y_w if h_sigma else 0.0)
     delta_h = 0.0 if h_sigma else k.c_c * (2 - k.c_c)
     w_circ = weights.copy()
-    w_circ[mu:] *= n / np.sum(z_r[mu:] ** 2, axis=1)
+    w_circ[mu:] *= n / (np.linalg.norm(z_r[mu:], axis=1) + 1e-9) ** 2
     C = (
         (1 + k.c_1 * delta_h - k.c_1 - k.c_mu * weights.sum()) * C
         + k.c_1 * np.outer(p_c, p_c)
         + k.c_mu * sum(w * np.outer(v, v) for w, v in zip(w_circ, y_r, strict=False))
     )
-    sigma = sigma * np.exp((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1))
+    sigma = sigma * np.exp(np.clip((k.c_sigma / k.d_sigma) * (norm_ps / k.chi_n - 1), -1, 1))
     return y, order[0], m, sigma, C, p_sigma, p_c, h_sigma
 
 
@@ -110,7 +111,7 @@ def test_the_compiled_update_is_the_tutorials(stalled):
     off zero); ``stalled`` makes |p_sigma| large, so h_sigma = 0 takes the other branch."""
     rng = np.random.default_rng(5)
     n, lam, g = DIM, 16, 3
-    weights, mu, constants = _tutorial_constants(n, lam)
+    weights, mu, constants = _pycma_constants(n, lam)
     a = rng.normal(size=(n, n))
     C = a @ a.T / n + 0.1 * np.eye(n)
     eigenvalues, B = np.linalg.eigh(C)
@@ -120,6 +121,7 @@ def test_the_compiled_update_is_the_tutorials(stalled):
     z, values = rng.standard_normal((lam, n)), rng.normal(size=lam)
     want = reference_update(z, values, g, m, sigma[0], C, B, p_sigma, p_c, n, lam)
     assert bool(want[-1]) is not stalled
+    assert bool(want[3] == pytest.approx(sigma[0] * np.e)) is stalled  # so long a path: the step-size cap
 
     y, candidates = np.empty((lam, n)), np.empty((lam, n))
     ask(z, m, sigma[0], BD_t, y, candidates)
@@ -136,8 +138,44 @@ def test_the_compiled_update_is_the_tutorials(stalled):
     np.testing.assert_allclose(B @ np.diag(np.linalg.eigvalsh(C)) @ B.T, C, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.parametrize("lam", [8, 16, 32])
+@pytest.mark.parametrize("landscape", ["ellipsoid", "linear"])
+def test_the_update_is_pycmas(lam, landscape):
+    """Given pycma's own populations, ``tell`` moves the distribution as pycma does, to
+    rounding, for 40 iterations: its constants (c_sigma, d_sigma, c_c, c_1, c_mu, the weights),
+    the initial C and the h_sigma stall (a linear slope makes |p_sigma| long; the step-size cap
+    is exercised in test_the_compiled_update_is_the_tutorials)."""
+    import cma
+
+    n, start, sigma0 = DIM, np.full(DIM, 0.3), 0.25
+    weights, mu, k = _pycma_constants(n, lam)
+    es = cma.CMAEvolutionStrategy(start, sigma0, {"popsize": lam, "seed": 3, "verbose": -9, "maxiter": 1000})
+    assert (es.adapt_sigma.cs, es.adapt_sigma.damps) == pytest.approx((k.c_sigma, k.d_sigma), rel=1e-14)
+    assert (es.sp.cc, es.sp.c1, es.sp.cmu) == pytest.approx((k.c_c, k.c_1, k.c_mu), rel=1e-14)
+    np.testing.assert_allclose(np.asarray(es.sp.weights), weights, rtol=1e-13)
+    objective = {"ellipsoid": rotated_ellipsoid, "linear": lambda x: x @ np.arange(1.0, DIM + 1)}[landscape]
+    m, sigma, (C, B, BD_t) = start.copy(), np.array([sigma0]), initial_distribution(n)
+    np.testing.assert_allclose(C, es.sm.C, rtol=1e-15)
+    p_sigma, p_c, stalls = np.zeros(n), np.zeros(n), 0
+    for g in range(40):
+        x = np.asarray(es.ask())
+        y = (x - m) / sigma[0]
+        z = np.linalg.solve(BD_t.T, y.T).T  # y = z BD_t: pycma's samples in the lean search's terms
+        values = objective(x)
+        es.tell(list(x), values.tolist())
+        tell(z, y, values, g, weights, mu, k, m, sigma, C, B, BD_t, p_sigma, p_c)
+        stalls += int(p_sigma @ p_sigma / (1 - (1 - k.c_sigma) ** (2 * (g + 1))) >= k.h_sigma_bound)
+        np.testing.assert_allclose(m, es.mean, rtol=1e-12, atol=1e-14)
+        assert sigma[0] == pytest.approx(es.sigma, rel=1e-12)
+        np.testing.assert_allclose(C, es.sm.C, rtol=1e-11, atol=1e-14 * np.abs(C).max())
+        np.testing.assert_allclose(p_sigma, es.adapt_sigma.ps, rtol=1e-11, atol=1e-13)
+        np.testing.assert_allclose(p_c, es.pc, rtol=1e-11, atol=1e-13 * max(1.0, np.abs(p_c).max()))
+    if landscape == "linear":
+        assert stalls > 0  # the stall's branch was taken
+
+
 def test_the_config_chooses_the_search():
-    assert ExperimentConfig().search == "cma"
+    assert ExperimentConfig().search == "lean"
     with pytest.raises(ValidationError):
         ExperimentConfig(search="cmaes")
     runs = {
@@ -174,34 +212,7 @@ STATISTICS = (
 
 def exploration_statistics(variant, search, seed):
     config = ExperimentConfig(episodes=EPISODES, steps_per_episode=STEPS, seed=seed, search=search)
-    table = pa.concat_tables([r.pairs for r in run_job(JobSpec("r", variant, config))])
-
-    def columns(*names):
-        return np.column_stack([table.column(c).to_numpy() for c in names])
-
-    q = columns(*(f"q{i}" for i in range(1, 8)))
-    pairs = columns(*(f"q{i}" for i in range(1, 8)), *(f"dq{i}" for i in range(1, 8)), *(f"a{i}" for i in range(1, 8)))
-    env = KukaEnv(config)
-    lower, upper = env.lower, env.upper
-    env.close()
-    return {
-        "joint_grid_cells": metrics.joint_grid_cells(q, lower, upper),
-        "workspace_voxels": metrics.workspace_voxels(columns("ee_x", "ee_y", "ee_z")),
-        "knn_entropy": metrics.knn_entropy(pairs),
-        # Over episodes 1-3, which search in every run (episode 0 draws the baseline's actions:
-        # the autoencoder's all of it, pca's until R holds latent_dim + 1 pairs).
-        "mean_abs_action_deg": float(np.degrees(np.abs(pairs[STEPS:, 14:])).mean()),
-        # Eq. 5.2 on the run's pairs under a PCA (Table A.5) fitted on them, and the density the
-        # search itself reached: the log density of each chosen pair under its KDE window.
-        "mean_density": metrics.mean_kde_density(fitted_pca(config, pairs).encode(pairs), config.kde_bandwidth),
-        "chosen_log_density": float(np.mean(table.column("log_density").to_numpy()[STEPS:])),
-    }
-
-
-def fitted_pca(config, pairs):
-    encoder = PCAEncoder(config)
-    encoder.fit(pairs)
-    return encoder
+    return bench_lean_equivalence.exploration_statistics(variant, config)
 
 
 def welch_p(a, b):
@@ -230,3 +241,36 @@ def test_lean_and_pycma_explore_alike(variant, baseline_runs):
         assert p > 0.01, f"{k}: pycma {mean_cma:.3f} vs lean {mean_lean:.3f}, Welch p = {p:.4f}; {report}"
     for k in ("mean_abs_action_deg", "knn_entropy"):  # the test has the power to see a real difference
         assert welch_p(values["lean"][k], values["baseline"][k]) < 0.01, k
+
+
+# -- (c) the equivalence benchmark (benchmarks/bench_lean_equivalence.py) ---------------------
+def test_equivalence_on_samples_computed_by_hand():
+    """a = (1, 2, 3), b = (2, 3, 4): difference 1, each sample variance 1, so se = sqrt(2/3) and
+    Welch's df = (2/3)^2 / (2 (1/3)^2 / 2) = 4; t(0.95, 4) = 2.131847: the 90 % interval is
+    1 +- 2.131847 sqrt(2/3) = 1 +- 1.740646."""
+    from evaluation.statistics import equivalence
+
+    wide = equivalence([1, 2, 3], [2, 3, 4], margin=3.0)
+    assert wide.difference == pytest.approx(1.0)
+    assert (wide.low, wide.high) == pytest.approx((1 - 1.740646, 1 + 1.740646), abs=2e-6)
+    assert wide.equivalent and wide.p_value == pytest.approx(stats.t.cdf((1 - 3) / np.sqrt(2 / 3), 4))
+    narrow = equivalence([1, 2, 3], [2, 3, 4], margin=2.0)
+    assert not narrow.equivalent and narrow.p_value > 0.05  # the interval reaches past +2
+    assert equivalence([1, 1], [1, 1], margin=0.5).equivalent  # no spread: the point decides
+    with pytest.raises(ValueError):
+        equivalence([1], [1, 2], margin=1.0)
+
+
+def test_the_equivalence_benchmark_reports_every_statistic(tmp_path):
+    out = tmp_path / "equivalence.json"
+    argv = ["--seeds", "2", "--episodes", "2", "--steps", "4", "--variants", "pca", "--workers", "1", "--out", str(out)]
+    assert bench_lean_equivalence.main(argv) == 0
+    report = json.loads(out.read_text())
+    rows = {r["statistic"]: r for r in report["rows"]}
+    assert set(rows) == set(STATISTICS) and {r["variant"] for r in report["rows"]} == {"pca"}
+    for name, row in rows.items():
+        assert ("equivalent" in row) is (name in bench_lean_equivalence.MARGINS)
+        if "equivalent" in row:
+            low, high = row["ci90_pct"]
+            assert low <= row["difference_pct"] <= high
+            assert row["equivalent"] is (-row["margin_pct"] < low and high < row["margin_pct"])
