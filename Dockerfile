@@ -8,7 +8,7 @@ COPY service service
 COPY storage storage
 COPY workers workers
 # torch is pinned to 2.13.0; point pip at a CPU-only index to avoid the large CUDA build.
-RUN pip install --no-cache-dir .
+RUN pip install --no-cache-dir ".[minari]"
 ENV SANEX_DATA_DIR=/data
 EXPOSE 8000
 CMD ["sanex", "serve", "--host", "0.0.0.0", "--port", "8000"]

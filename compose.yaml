@@ -54,7 +54,7 @@ services:
         COPY service service
         COPY storage storage
         COPY workers workers
-        RUN pip install --no-cache-dir '.[ray]'
+        RUN pip install --no-cache-dir '.[ray,minari]'
         ENV SANEX_DATA_DIR=/data
     image: sanex-ray:latest
     command: ["ray", "start", "--head", "--port=6379", "--num-cpus=0", "--include-dashboard=false",

@@ -29,6 +29,7 @@ every reward is at most log(j + 1) + 21/2 log(2 pi h^2) (docs/fidelity.md).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Literal
 
 import gymnasium
@@ -115,6 +116,12 @@ class KukaIiwaExploreEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     def close(self) -> None:
         self._env.close()
+
+
+def env_spec(config: ExperimentConfig) -> gymnasium.envs.registration.EnvSpec:
+    """The registered spec with ``config``'s fields as its keyword arguments: what a dataset of a
+    run names, so that ``gymnasium.make(spec)`` makes the environment the run explored."""
+    return dataclasses.replace(gymnasium.spec(ENV_ID), kwargs=config.model_dump(mode="json"))
 
 
 if ENV_ID not in gymnasium.registry:

@@ -325,6 +325,95 @@ def cmd_pairs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """One dataset per run (of a run id, or each run of an experiment id with a stored episode)
+    under DIR, in the layout of service/export.py: from a running service, or (``--db``) straight
+    from a DuckDB file no service holds. Everything is written to a temporary directory first and
+    moved into DIR at the end, so a refusal writes nothing."""
+    import shutil
+    import tempfile
+
+    from service.export import FORMATS
+
+    if args.format not in FORMATS:
+        _fail(f"--format: {args.format!r} is not one of {', '.join(FORMATS)}")
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        _fail(f"--output: {out} is not a directory")
+    if out.exists() and any(out.iterdir()) and not args.force:
+        _fail(f"--output: {out} exists and is not empty (--force writes into it, replacing these runs' datasets)")
+    staging = Path(tempfile.mkdtemp(prefix="sanex-export-"))
+    try:
+        written = _export_db(args, staging) if args.db else _export_service(args, staging)
+        for relative in written:
+            target = out / relative
+            if target.exists():
+                shutil.rmtree(target)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(staging / relative, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    for relative in written:
+        print(f"wrote {out / relative}")
+    return 0
+
+
+def _stored(some_id: str, runs: list[tuple[str, int]]) -> list[str]:
+    """The ids of ``runs`` ((id, episodes stored)) with a stored episode; none is an error (exit 1)."""
+    stored = [run_id for run_id, done in runs if done]
+    for run_id, done in runs:
+        if not done:
+            print(f"sanex: {run_id} has no stored episode yet: left out", file=sys.stderr)
+    if not stored:
+        print(f"sanex: nothing to export: {some_id} has no stored episode yet", file=sys.stderr)
+        raise SystemExit(1)
+    return stored
+
+
+def _export_service(args: argparse.Namespace, staging: Path) -> list[Path]:
+    import zipfile
+
+    from service.export import dataset_path
+
+    def fetch(client) -> list[Path]:
+        found = client.status(args.id)
+        runs = found["runs"] if "runs" in found else [found]
+        written = []
+        for run_id in _stored(args.id, [(r["id"], r["episodes_done"]) for r in runs]):
+            archive = client.dataset(run_id, args.format, staging / f"{run_id}.zip")
+            with zipfile.ZipFile(archive) as zipped:
+                zipped.extractall(staging)
+            archive.unlink()
+            written.append(dataset_path(run_id, args.format))
+        return written
+
+    return with_service(args.url, None, fetch)
+
+
+def _export_db(args: argparse.Namespace, staging: Path) -> list[Path]:
+    from service.export import dataset_path, write
+    from storage.catalog import Catalog
+
+    if not Path(args.db).exists():
+        _fail(f"--db: no such file {args.db}")
+    catalog = Catalog(args.db, read_only=True)
+    try:
+        if args.id.startswith("run_"):
+            run = catalog.get_run(args.id)
+            runs = [run] if run is not None else []
+        else:
+            runs = catalog.list_runs(args.id) if catalog.get_experiment(args.id) is not None else []
+        if not runs:
+            _fail(f"id: no run or experiment {args.id!r} in {args.db}")
+        by_id = {r.id: r for r in runs}
+        stored = _stored(args.id, [(r.id, r.episodes_done) for r in runs])
+        for run_id in stored:
+            write(catalog, by_id[run_id], args.format, staging)
+        return [dataset_path(run_id, args.format) for run_id in stored]
+    finally:
+        catalog.close()
+
+
 def search_choices() -> tuple[str, ...]:
     """The config's ``search`` values (engine.config), for --search."""
     from engine.config import ExperimentConfig
@@ -428,6 +517,15 @@ def build_parser() -> argparse.ArgumentParser:
     pairs.add_argument("--episode-to", type=int, help="the last episode (default the last stored)")
     pairs.add_argument("--url", help=URL_HELP)
     pairs.set_defaults(func=cmd_pairs)
+
+    export = sub.add_parser("export", help="write the datasets of a run or of an experiment's runs (Minari, HF)")
+    export.add_argument("id", help="a run id (run_...), or an experiment id: one dataset per run")
+    export.add_argument("--format", required=True, help="minari or hf (Hugging Face)")
+    export.add_argument("-o", "--output", required=True, help="the directory to write them under")
+    export.add_argument("--force", action="store_true", help="write into a directory that is not empty")
+    export.add_argument("--url", help=URL_HELP)
+    export.add_argument("--db", help="read a DuckDB file directly instead (no service may hold it)")
+    export.set_defaults(func=cmd_export)
     return parser
 
 

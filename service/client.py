@@ -234,8 +234,16 @@ class Client:
     def recording(self, some_id: str, path: str | Path) -> Path:
         """The .rrd of a run or an experiment, streamed into ``path``."""
         kind = "runs" if _is_run(some_id) else "experiments"
+        return self._download(f"/{kind}/{some_id}/recording.rrd", path)
+
+    def dataset(self, run_id: str, format: str, path: str | Path) -> Path:
+        """A run's dataset (``format`` "minari" or "hf"; service/export.py), a zip of its
+        directory, streamed into ``path``."""
+        return self._download(f"/runs/{run_id}/dataset", path, format=format)
+
+    def _download(self, url: str, path: str | Path, **params: Any) -> Path:
         path = Path(path)
-        with self.http.stream("GET", f"/{kind}/{some_id}/recording.rrd") as response:
+        with self.http.stream("GET", url, params=params) as response:
             if response.status_code >= 400:
                 response.read()
                 raise ServiceError(response.status_code, _detail(response))

@@ -1,15 +1,20 @@
-"""Stream Arrow record batches as Parquet, CSV or JSON bytes, one batch at a time."""
+"""Stream Arrow record batches as Parquet, CSV or JSON bytes, one batch at a time, and a
+directory as a zip archive, one chunk at a time."""
 
 from __future__ import annotations
 
 import io
 import json
 import math
+import zipfile
 from collections.abc import Iterator
+from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
+
+ZIP_CHUNK_BYTES = 1 << 20  # read from each file, compressed and handed on at a time
 
 
 class _Chunks(io.RawIOBase):
@@ -71,3 +76,18 @@ def json_stream(reader: pa.RecordBatchReader) -> Iterator[bytes]:
         yield (text if first else "," + text).encode()
         first = False
     yield b"]"
+
+
+def zip_stream(root: Path) -> Iterator[bytes]:
+    """The files under ``root`` as a zip archive (paths relative to ``root``), never more than a
+    chunk of a file in memory."""
+    sink = _Chunks()
+    with zipfile.ZipFile(sink, "w") as archive:
+        for path in sorted(p for p in root.rglob("*") if p.is_file()):
+            info = zipfile.ZipInfo.from_file(path, path.relative_to(root).as_posix())
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with path.open("rb") as source, archive.open(info, "w") as target:
+                while chunk := source.read(ZIP_CHUNK_BYTES):
+                    target.write(chunk)
+                    yield sink.take()
+    yield sink.take()  # the central directory

@@ -90,6 +90,20 @@ class Results(Database):
         """The blended control-step trajectory as a stream of record batches, as ``pairs_reader``."""
         return self._reader("control_steps", run_id, episode_from, episode_to, batch_rows)
 
+    def episode_ends(self, run_id: str, episode_to: int) -> pa.Table:
+        """The last control-step row of each episode 0..``episode_to``, in order: its measured q
+        and dq are the state the episode ended in, after its last action."""
+        return (
+            self._cursor()
+            .sql(
+                "SELECT * FROM control_steps WHERE run_id = ? AND episode <= ? "
+                "QUALIFY row_number() OVER (PARTITION BY episode ORDER BY step DESC, control_step DESC) = 1 "
+                "ORDER BY episode",
+                params=[run_id, episode_to],
+            )
+            .to_arrow_table()
+        )
+
     def commanded_velocity_table(self, run_id: str) -> pa.Table:
         """The blended velocity commands of a run at control-step resolution (for smoothness)."""
         return (

@@ -84,6 +84,21 @@ def test_gymnasium_is_imported_only_by_the_gym_environment():
     assert users == ["engine/gym_env.py"]
 
 
+def test_minari_is_imported_only_by_the_export_and_only_when_writing_and_datasets_never():
+    """Minari is an optional extra; `datasets` only reads exports back in the tests."""
+    users = [
+        p.relative_to(ROOT).as_posix()
+        for pkg in ("engine", "evaluation", "service", "workers", "storage", "benchmarks")
+        for p in modules(pkg)
+        if imports(p) & {"minari", "datasets"}
+    ]
+    assert users == ["service/export.py"]
+    tree = ast.parse((ROOT / "service" / "export.py").read_text())
+    top = {a.name for node in tree.body if isinstance(node, ast.Import) for a in node.names}
+    top |= {node.module for node in tree.body if isinstance(node, ast.ImportFrom) and node.module}
+    assert not {name.split(".")[0] for name in top} & {"minari", "datasets"}
+
+
 QUEUE_METHODS = {
     "claim_next",
     "renew_lease",

@@ -1,17 +1,22 @@
-"""/runs: status, progress, cancel, the stored pairs, and a live event stream."""
+"""/runs: status, progress, cancel, the stored pairs and control steps, datasets, and a live event stream."""
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+import shutil
+import tempfile
+from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
+from starlette.background import BackgroundTask
 
 from engine.config import SEED_MAX
 from engine.records import COLUMN_DOCS, PAIRS_SCHEMA, described
 from engine.variants import Variant
+from service import export
 from service.deps import CatalogDep, Digits, LastEventId, Offset, RunDep
 from service.events import run_stream
 from service.models import (
@@ -22,10 +27,11 @@ from service.models import (
     STATE_CONFLICT,
     TOTAL_COUNT,
     EpisodeInfo,
+    Error,
     Run,
     RunDetail,
 )
-from service.streams import csv_stream, json_stream, parquet_stream
+from service.streams import csv_stream, json_stream, parquet_stream, zip_stream
 from service.views import run_detail, run_view
 from storage.states import TERMINAL, RunStatus
 
@@ -139,6 +145,58 @@ def get_control_steps(
     if run.episodes_done == 0:
         raise HTTPException(409, f"run {run.id} has no stored episode yet")
     return _download(run.id, catalog.control_steps_reader, format, episode_from, episode_to)
+
+
+@router.get(
+    "/{run_id}/dataset",
+    responses={
+        200: {"description": "The dataset's directory as a zip archive", "content": {"application/zip": {}}},
+        **NOT_FOUND,
+        409: {"model": Error, "description": "No episode stored yet", "content": {"application/json": {}}},
+        **INVALID,
+        501: {
+            "model": Error,
+            "description": "Minari is not installed on the service",
+            "content": {"application/json": {}},
+        },
+    },
+)
+def get_dataset(
+    run: RunDep,
+    catalog: CatalogDep,
+    format: Annotated[
+        export.ExportFormat,
+        Query(description="`minari`: a Minari dataset; `hf`: a Hugging Face dataset (Parquet shards and a card)"),
+    ],
+) -> StreamingResponse:
+    """The run's stored episodes as one dataset offline-RL tools read, a zip of its directory
+    (unzip it into `MINARI_DATASETS_PATH`, or anywhere for `datasets.load_dataset`); what each
+    holds is in service/export.py. A run with no stored episode yet is a 409."""
+    if run.episodes_done == 0:
+        raise HTTPException(409, f"run {run.id} has no stored episode yet")
+    staging = Path(tempfile.mkdtemp(prefix="sanex-dataset-"))
+    try:
+        export.write(catalog, run, format, staging)
+    except export.MinariMissing as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise HTTPException(501, str(exc)) from exc
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return StreamingResponse(
+        _zipped_then_removed(staging),
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="{run.id}-{format}.zip"'},
+        # after the last byte; a client that leaves early closes the generator, which removes it then
+        background=BackgroundTask(shutil.rmtree, staging, ignore_errors=True),
+    )
+
+
+def _zipped_then_removed(staging: Path) -> Iterator[bytes]:
+    try:
+        yield from zip_stream(staging)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 @router.get("/{run_id}/events", response_class=EventSourceResponse, responses={**NOT_FOUND, **INVALID_JSON})
