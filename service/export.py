@@ -45,7 +45,7 @@ FORMATS: tuple[str, ...] = get_args(ExportFormat)
 MINARI_NAMESPACE = "sanex/KukaIiwaExplore"  # the environment's id without its version
 MINARI_VERSION = 0  # the dataset version in its id; a run's data never changes once stored
 MINARI_FORMAT = "arrow"  # Minari's storage format (its default, HDF5, needs h5py)
-SHARD_ROWS = 1_000_000  # rows per Parquet shard: tens of MB, well below the hub's recommended cap
+SHARD_ROWS = 1_000_000  # rows per Parquet shard: a thesis-size run's control steps (200 x 200 x 20) fit one
 HF_CONFIGS = {  # config name: what a row is
     "pairs": "one row per decision step: the state, the action chosen, the end effector and the search",
     "control_steps": "one row per control step: the blended trajectory (Eq. 4.1) the arm followed",
@@ -176,15 +176,16 @@ def write_minari(catalog: Catalog, run: RunRecord, root: Path) -> Path:
     storage.update_metadata(minari_metadata(run, ENV_ID, minari.__version__))
     last = run.episodes_done - 1
     ends = catalog.episode_ends(run.id, last)
-    final_states = _columns(ends, Q + DQ)
-    episodes = ends.column("episode").to_pylist()
     buffers = (
-        EpisodeBuffer(id=episode, **minari_episode(pairs, final_states[i]))
-        for i, (episode, pairs) in enumerate(
-            zip(episodes, by_episode(catalog.pairs_reader(run.id, None, last)), strict=True)
+        EpisodeBuffer(id=episode, **minari_episode(pairs, final_state))
+        for episode, final_state, pairs in zip(
+            ends.column("episode").to_pylist(),
+            _columns(ends, Q + DQ),
+            by_episode(catalog.pairs_reader(run.id, None, last)),
+            strict=True,
         )
     )
-    storage.update_episodes(buffers)
+    storage.update_episodes(buffers)  # one episode at a time, as the generator reads them
     return directory
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import zipfile
 
 import pyarrow.parquet as pq
 import pytest
@@ -57,6 +58,8 @@ def test_the_client_submits_waits_and_reads_back_what_the_service_stored(server,
         assert "# " in sanex.report(finished["id"], format="markdown")
         path = sanex.recording(run_id, tmp_path / "run.rrd")
         assert path.read_bytes()[:3] == b"RRF"
+        with zipfile.ZipFile(sanex.dataset(run_id, "hf", tmp_path / "run.zip")) as dataset:
+            assert f"{run_id}/README.md" in dataset.namelist()
         with pytest.raises(ServiceError) as missing:
             sanex.run("run_missing")
         assert missing.value.status == 404 and "run_missing" in str(missing.value)

@@ -93,6 +93,7 @@ def test_each_run_is_a_minari_dataset_with_the_numbers_duckdb_holds(exported, mo
             np.testing.assert_array_equal(episode.infos["log_density"], [*log_density, np.nan])
         searched = pairs.column("log_density").null_count < pairs.num_rows
         assert searched == (run["variant"] == "pca")
+        assert dataset.spec.dataset_id == minari_id(run["id"]) and minari_id("").startswith(ENV_ID.split("-v")[0])
         metadata = dataset.storage.metadata
         assert metadata["env_id"] == ENV_ID == dataset.spec.env_spec.id
         assert metadata["config"] == run["config"] == dataset.spec.env_spec.kwargs
