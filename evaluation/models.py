@@ -22,11 +22,13 @@ Value = int | float | list[float]  # int first: a count stays an int in the JSON
 
 
 class SeedStat(BaseModel):
-    """Mean and sample variance (ddof=1) over seeds of the values of the runs in ``run_ids``;
-    variance None with fewer than two values, both None with none."""
+    """Mean, sample variance (ddof=1, the thesis' form) and sample standard deviation over seeds
+    of the values of the runs in ``run_ids``; variance and sd None with fewer than two values,
+    all three None with none."""
 
     mean: Stat | None
     variance: Stat | None
+    sd: Stat | None
     n: int
     values: list[Value]
     run_ids: list[str | None]
@@ -235,6 +237,35 @@ class CoverageTable(BaseModel):
     rows: list[CoverageRow]
 
 
+# ----------------------------------------------------------------------------- verdicts
+
+
+class Evidence(BaseModel):
+    """One comparison a claim rests on, signed so that a positive difference is the claimed
+    direction: mean difference, Hedges' g, one-sided Welch p-value, 95 % interval (None: one seed)."""
+
+    measure: str
+    kind: Literal["thesis (own range)", "shared range", "encoder-independent"]
+    a: str
+    b: str
+    difference: float
+    hedges_g: float | None
+    p_value: float | None
+    ci95: list[float] | None
+    n_a: int
+    n_b: int
+
+
+class Verdict(BaseModel):
+    """A claim of the thesis (or ours) at one checkpoint, and the comparisons it rests on."""
+
+    claim: str
+    source: str
+    checkpoint: int | None
+    verdict: Literal["holds", "in direction only", "does not hold", "mixed", "not testable"]
+    evidence: list[Evidence]
+
+
 # ----------------------------------------------------------------------------- the report
 
 
@@ -243,6 +274,8 @@ class Report(BaseModel):
 
     metrics_version: str
     checkpoints: list[int]
+    encoder_checkpoints: list[int]  # the checkpoints of the encoder tables (data large enough to fit one)
+    notes: list[str]  # what the report leaves out, and why
     variants: list[str]
     seeds: dict[str, list[int]]
     run_ids: dict[str, list[str]]
@@ -252,4 +285,17 @@ class Report(BaseModel):
     table_5_6: Table56
     shared_encoder: SharedEncoderTable
     coverage: CoverageTable
+    verdicts: list[Verdict] = []  # evaluation.verdicts, from the tables above
     runs: dict[str, list[MetricEntry]]  # run id -> every entry the tables used
+
+
+class ReportHeader(BaseModel):
+    """What a report is of: the experiment, what its runs' config changed from the defaults, and
+    the code and packages that ran them (from the runs' provenance)."""
+
+    experiment_id: str
+    name: str | None
+    created: str  # ISO 8601, UTC
+    config_changes: dict[str, str]  # field -> its value (JSON), or the values of the runs where they differ
+    code_versions: list[str]
+    package_versions: dict[str, str]  # package -> version, or the versions of the runs where they differ

@@ -7,16 +7,22 @@ Choices where the thesis is silent (also in ``CHOICES``, which every report carr
 * Own encoder after c episodes (what the run itself had): pca runs -> a PCA fitted on the last
   L = ``pca_window_episodes`` episodes of data[:c] (Algorithm 4, line 7, as the strategy does);
   autoencoder runs -> the weights stored with episode c-1's checkpoint. Other variants have none.
-* Fitted encoder (for data without an own encoder of that kind, e.g. "Baseline - AE"): a PCA
-  fitted on data[:c], or a *fresh* ``AutoencoderEncoder(config, seed=run seed)`` trained once
-  for ``config.ae_epochs`` epochs on data[:c]. It has fewer gradient steps than a variant's own
-  autoencoder, which was trained for ``ae_epochs`` epochs at every one of its c episode ends.
+* Data under an encoder kind it has no own encoder of ("Baseline - AE" in Table 5.2, "BL on AE"
+  in Table 5.3, the same definition in both): the own encoder of that kind's novelty run of the
+  same seed, as the thesis compresses the baseline's pairs "using the autoencoder"; without such
+  a run, an encoder fitted on the data itself: a PCA fitted on data[:c], or a *fresh*
+  ``AutoencoderEncoder(config, seed=run seed)`` trained once for ``config.ae_epochs`` epochs on
+  data[:c] (fewer gradient steps than a variant's own autoencoder, which was trained for
+  ``ae_epochs`` epochs at every one of its c episode ends).
+* A checkpoint whose data is too small to fit an encoder on (no more than latent_dim pairs in a
+  run, or in a pca run's window) has coverage but no encoder tables; the report's notes say so.
 * Shared encoder: ONE PCA (deterministic, no training budget to argue about) fitted on the
   union of data[:c] of all runs; its value ranges are min..max of all runs' codes in that space,
   so "entropy_shared_range" counts every run on the same fixed 1000 bins.
 * Spread criterion: a difference of means is called real when |mean_a - mean_b| > 2 x the
   pooled sample standard deviation of the two groups of seeds; None with fewer than 2 seeds.
-* Variance over seeds is the sample variance (ddof=1); with one seed it is None, never 0.
+* Spread over seeds: the sample standard deviation (``sd``) and the sample variance (ddof=1, the
+  thesis' form); with one seed both are None, never 0.
 * Smoothness is computed per episode (each episode restarts the arm at rest, so an episode
   boundary is no blending artefact) and the maximum over the episodes is reported.
 """
@@ -54,8 +60,9 @@ from evaluation.encoders import (
     SHARED_ENCODER_KIND,
     Encoder,
     SharedEncoders,
+    TooFewPairs,
     fit_encoder,
-    fit_shared_encoders,
+    fit_shared,
     own_encoder,
 )
 from evaluation.metrics import (
@@ -97,22 +104,25 @@ from evaluation.models import (
     Table56,
 )
 from evaluation.statistics import SPREAD_FACTOR, compare, seed_stat
+from evaluation.verdicts import verdicts
 
-METRICS_VERSION = "1"  # bump on any change of a definition in the evaluation package
+METRICS_VERSION = "2"  # bump on any change of a definition in the evaluation package
 
 CHOICES = {
     "checkpoint": "a checkpoint c is a count of episodes: the data of episodes 0..c-1",
     "own_encoder": "pca runs: PCA on the last L = pca_window_episodes episodes of data[:c]; "
     "autoencoder runs: the weights stored with episode c-1; other variants have none",
-    "fitted_encoder": "PCA fitted on data[:c], or a fresh autoencoder (seed = run seed) trained once for "
-    "config.ae_epochs epochs on data[:c]",
+    "other_encoder": "data under an encoder kind it has no own encoder of (Table 5.2's 'Baseline - AE', "
+    "Table 5.3's 'BL on AE'): the own encoder of that kind's run of the same seed; without one, a PCA fitted "
+    "on data[:c] or a fresh autoencoder (seed = run seed) trained once for config.ae_epochs epochs on data[:c]",
     "shared_encoder": "one PCA fitted on the union of data[:c] of all runs; value ranges = min..max of all "
     "runs' codes in that space (degenerate ranges widened by +-0.5)",
-    "variance": "sample variance over seeds (ddof=1); None (not available) with one seed",
+    "spread_over_seeds": "sample standard deviation (sd) and sample variance (ddof=1, the thesis' form) over "
+    "seeds; None (not available) with one seed",
     "spread": f"|mean difference| > {SPREAD_FACTOR:g} x pooled sample standard deviation; None with one seed",
     "smoothness": "acceleration_jumps / peak_jerk of the commanded velocity per episode, max over episodes",
-    "table_5_3": "encoder columns are the own encoders of the autoencoder / pca runs of the same seed; "
-    "without such a run, an encoder of that kind fitted on the data itself (see encoder_source)",
+    "too_small": "a checkpoint with no more than latent_dim pairs in a run (or in a pca run's window) has "
+    "coverage only: no encoder can be fitted on it",
 }
 
 _DENSITY_BLOCK = 4_000_000  # queries x points per KDE call: bounds the (queries, points) matrix
@@ -319,7 +329,8 @@ def run_metrics(
 
 def table_5_2_columns(variants: Iterable[str]) -> list[EntropyColumn]:
     """Table 5.2's columns for the variants present: novelty data on its own encoder, every other
-    variant's data on a fitted autoencoder ("<X> - AE") and a fitted PCA ("<X> - PCA")."""
+    variant's data under the autoencoder ("<X> - AE") and the PCA ("<X> - PCA"): the own encoder
+    of that kind's run of the same seed, or one fitted on the data without such a run."""
     present = set(variants)
     columns = [
         EntropyColumn(key=v, label=LABELS[v], data=v, encoder="own") for v in ("autoencoder", "pca") if v in present
@@ -339,7 +350,8 @@ def table_5_2_columns(variants: Iterable[str]) -> list[EntropyColumn]:
 
 
 def _cross_entry(memo: _Memo, by: dict[str, dict[int, RunData]], run: RunData, kind: str, c: int) -> MetricEntry:
-    """Table 5.3 cell entry: ``run``'s data under the own ``kind`` encoder of the same seed's run."""
+    """``run``'s data under the ``kind`` encoder (Tables 5.2 and 5.3): the own encoder of the same
+    seed's ``kind`` run, the run's own if it is that run, else one fitted on its data."""
     owner = by.get(kind, {}).get(run.seed)
     if owner is None:
         return memo.entry(run, c, kind)  # fitted on the data itself
@@ -460,78 +472,81 @@ def evaluate_experiment(
     cps = check_runs_checkpoints(runs, checkpoints)
     check_compatible(runs)
     memo = _Memo(joint_lower, joint_upper)
-    shared = fit_shared_encoders(runs, cps)
     variants = list(by)
     table_variants = [v for v in TABLE_ORDER if v in by]  # the thesis' column order: AE, PCA, BL (+ controls)
     runs_in = {v: [by[v][s] for s in sorted(by[v])] for v in variants}
-
-    # Table 5.2: entropy per compressed dimension (Eq. 5.1).
     columns_52 = table_5_2_columns(variants)
-    rows_52 = []
-    for c in cps:
-        cells = {}
-        for col in columns_52:
-            entries = [memo.entry(r, c, col.encoder) for r in runs_in[col.data]]
-            cells[col.key] = _stat(entries, (e.entropy for e in entries))
-        rows_52.append(StatRow(checkpoint=c, cells=cells))
-
-    # Table 5.3: mean density (Eq. 5.2), every variant's data under every encoder kind.
-    rows_53 = []
-    for c in cps:
-        cross = []
-        for kind in ENCODER_KINDS:
-            for v in table_variants:
-                entries = [_cross_entry(memo, by, r, kind, c) for r in runs_in[v]]
-                cross.append(
-                    CrossCell(
-                        data=v,
-                        encoder=kind,
-                        label=f"{ABBREVIATIONS[v]} on {ABBREVIATIONS[kind]}",
-                        encoder_source=_summary_source(entries),
-                        encoder_runs=[e.encoder_run for e in entries],
-                        **dict(_stat(entries, (e.mean_density for e in entries))),
-                    )
-                )
-        rows_53.append(CrossRow(checkpoint=c, cells=cross))
-
-    # Table 5.6: reconstruction MSE (Eq. 5.3) of each novelty variant's own encoder on its own data.
     columns_56 = [Column(key=v, label=LABELS[v]) for v in ("autoencoder", "pca") if v in by]
-    rows_56 = []
-    for c in cps:
-        cells = {}
-        for col in columns_56:
-            entries = [memo.entry(r, c, "own") for r in runs_in[col.key]]
-            cells[col.key] = _stat(entries, (e.reconstruction_mse for e in entries))
-        rows_56.append(StatRow(checkpoint=c, cells=cells))
 
-    # The shared encoder: every run on one PCA and fixed bins.
-    rows_shared = []
+    def entry_52(col: EntropyColumn, run: RunData, c: int) -> MetricEntry:
+        return memo.entry(run, c, "own") if col.encoder == "own" else _cross_entry(memo, by, run, col.encoder, c)
+
+    rows_52, rows_53, rows_56, rows_shared, shared, notes = [], [], [], [], {}, []
     for c in cps:
-        shared_cells = {}
-        for v in variants:
-            entries = [memo.entry(r, c, "shared", shared=shared) for r in runs_in[v]]
-            shared_cells[v] = SharedCell(
-                entropy_shared_range=_stat(entries, (e.entropy_shared_range for e in entries)),
-                entropy=_stat(entries, (e.entropy for e in entries)),
-                mean_density=_stat(entries, (e.mean_density for e in entries)),
-                reconstruction_mse=_stat(entries, (e.reconstruction_mse for e in entries)),
-            )
+        try:
+            shared[c] = fit_shared(runs, c)
+            # Table 5.2: entropy per compressed dimension (Eq. 5.1).
+            cells_52 = {}
+            for col in columns_52:
+                entries = [entry_52(col, r, c) for r in runs_in[col.data]]
+                cells_52[col.key] = _stat(entries, (e.entropy for e in entries))
+            # Table 5.3: mean density (Eq. 5.2), every variant's data under every encoder kind.
+            cross = []
+            for kind in ENCODER_KINDS:
+                for v in table_variants:
+                    entries = [_cross_entry(memo, by, r, kind, c) for r in runs_in[v]]
+                    cross.append(
+                        CrossCell(
+                            data=v,
+                            encoder=kind,
+                            label=f"{ABBREVIATIONS[v]} on {ABBREVIATIONS[kind]}",
+                            encoder_source=_summary_source(entries),
+                            encoder_runs=[e.encoder_run for e in entries],
+                            **dict(_stat(entries, (e.mean_density for e in entries))),
+                        )
+                    )
+            # Table 5.6: reconstruction MSE (Eq. 5.3) of each novelty variant's own encoder on its own data.
+            cells_56 = {}
+            for col in columns_56:
+                entries = [memo.entry(r, c, "own") for r in runs_in[col.key]]
+                cells_56[col.key] = _stat(entries, (e.reconstruction_mse for e in entries))
+            # The shared encoder: every run on one PCA and fixed bins.
+            shared_cells = {}
+            for v in variants:
+                entries = [memo.entry(r, c, "shared", shared=shared) for r in runs_in[v]]
+                shared_cells[v] = SharedCell(
+                    entropy_shared_range=_stat(entries, (e.entropy_shared_range for e in entries)),
+                    entropy=_stat(entries, (e.entropy for e in entries)),
+                    mean_density=_stat(entries, (e.mean_density for e in entries)),
+                    reconstruction_mse=_stat(entries, (e.reconstruction_mse for e in entries)),
+                )
+        except TooFewPairs as exc:
+            shared.pop(c, None)
+            notes.append(f"After {c} episode{'s' if c != 1 else ''}: coverage only, no encoder tables ({exc}).")
+            continue
+        rows_52.append(StatRow(checkpoint=c, cells=cells_52))
+        rows_53.append(CrossRow(checkpoint=c, cells=cross))
+        rows_56.append(StatRow(checkpoint=c, cells=cells_56))
         rows_shared.append(SharedRow(checkpoint=c, value_ranges=shared[c][1].tolist(), cells=shared_cells))
 
     rows_cov = [_coverage_row(by, memo, c) for c in cps]
 
-    # Fig. 5.5: the columns of Table 5.2 at the last checkpoint, on the encoders fitted for it.
-    last = max(cps)
+    # Fig. 5.5: the columns of Table 5.2 at the last checkpoint with encoder tables, on their encoders.
     latent = []
-    for col in columns_52:
-        seeds = by[col.data]
-        run = seeds[min(seeds)]
-        enc = memo.own(run, last) if col.encoder == "own" else memo.fitted(run, col.encoder, last)
-        latent.append(LatentColumn(col, run.run_id, run.seed, enc.encode(run.data(last)), run.config.kde_bandwidth))
+    if shared:
+        last = max(shared)
+        for col in columns_52:
+            seeds = by[col.data]
+            run = seeds[min(seeds)]
+            owner = run if col.encoder == "own" else by.get(col.encoder, {}).get(run.seed)
+            enc = memo.own(owner, last) if owner is not None else memo.fitted(run, col.encoder, last)
+            latent.append(LatentColumn(col, run.run_id, run.seed, enc.encode(run.data(last)), run.config.kde_bandwidth))
 
     report = Report(
         metrics_version=METRICS_VERSION,
         checkpoints=cps,
+        encoder_checkpoints=list(shared),
+        notes=notes,
         variants=variants,
         seeds={v: sorted(by[v]) for v in variants},
         run_ids={v: [r.run_id for r in runs_in[v]] for v in variants},
@@ -548,6 +563,7 @@ def evaluate_experiment(
         ),
         runs=memo.entries(runs),
     )
+    report = report.model_copy(update={"verdicts": verdicts(report)})
     figures = FigureInputs(
         checkpoints=cps,
         first_runs=first_runs(runs),

@@ -20,20 +20,26 @@ def _to_list(x: Any) -> Stat:
 
 
 def seed_stat(values: Sequence[Any], run_ids: Sequence[str] | None = None) -> SeedStat:
-    """Mean and sample variance (ddof=1) over seeds of scalars or equal-length vectors.
+    """Mean, sample variance (ddof=1) and sample standard deviation over seeds of scalars or
+    equal-length vectors.
 
-    None values (a metric not available for a run) are left out; variance is None with fewer
-    than two values ("not available", never 0).
+    None values (a metric not available for a run) are left out; variance and sd are None with
+    fewer than two values ("not available", never 0).
     """
     run_ids = list(run_ids) if run_ids is not None else [None] * len(values)
     kept = [(v, r) for v, r in zip(values, run_ids, strict=False) if v is not None]
     kept_values, kept_ids = [v for v, _ in kept], [r for _, r in kept]
     if not kept:
-        return SeedStat(mean=None, variance=None, n=0, values=kept_values, run_ids=kept_ids)
+        return SeedStat(mean=None, variance=None, sd=None, n=0, values=kept_values, run_ids=kept_ids)
     arr = np.asarray(kept_values, dtype=np.float64)
-    variance = _to_list(arr.var(axis=0, ddof=1)) if len(kept) >= 2 else None
+    variance = arr.var(axis=0, ddof=1) if len(kept) >= 2 else None
     return SeedStat(
-        mean=_to_list(arr.mean(axis=0)), variance=variance, n=len(kept), values=kept_values, run_ids=kept_ids
+        mean=_to_list(arr.mean(axis=0)),
+        variance=None if variance is None else _to_list(variance),
+        sd=None if variance is None else _to_list(np.sqrt(variance)),
+        n=len(kept),
+        values=kept_values,
+        run_ids=kept_ids,
     )
 
 

@@ -121,7 +121,7 @@ def compare(catalog: Catalog, views: list[Experiment], measure: str, checkpoint:
             stat = getattr(measures, measure)
             out.cells[(variant, view.id)] = {
                 "mean": stat.mean,
-                "sd": stat.variance**0.5 if stat.variance is not None else None,
+                "sd": stat.sd,
                 "n": stat.n,
             }
             present.add(variant)

@@ -19,10 +19,10 @@ from engine.config import ExperimentConfig
 from engine.variants import ENCODER_CHOICES, NOVELTY_VARIANTS
 from evaluation.data import RunData, check_checkpoints, run_data_from_tables
 from evaluation.encoders import TooFewPairs, fit_shared_encoders
-from evaluation.models import MetricEntry, Report
+from evaluation.models import MetricEntry, Report, ReportHeader
 from evaluation.report import METRICS_VERSION, evaluate_experiment, run_metrics
 from service import reports
-from storage.catalog import Catalog, RunRecord
+from storage.catalog import Catalog, ExperimentRecord, RunRecord
 from storage.states import RunStatus
 
 CHECKPOINT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # the thesis reports after 50, 100, 150, 200 of 200 episodes
@@ -51,6 +51,32 @@ class RunMetrics(BaseModel):
 class ExperimentReport(Report):
     experiment_id: str
     partial: bool = Field(description="a run has not succeeded (yet): the report covers its stored episodes only")
+    header: ReportHeader = Field(description="what the report is of: experiment, config changes, code and packages")
+
+
+def _differing(values: Sequence[str]) -> str:
+    """One value, or the distinct values of the runs in order, comma-separated."""
+    return ", ".join(dict.fromkeys(values))
+
+
+def report_header(experiment: ExperimentRecord, runs: Sequence[RunRecord]) -> ReportHeader:
+    """The experiment, the config fields its runs changed from the defaults (as JSON; where
+    runs differ, e.g. over a grid, each distinct value), the code and package versions."""
+    defaults = ExperimentConfig().model_dump(mode="json")
+    changes = {}
+    for key, default in defaults.items():
+        values = [json.dumps(r.config.get(key, default)) for r in runs]
+        if key != "seed" and any(v != json.dumps(default) for v in values):  # the seeds head the report
+            changes[key] = _differing(values)
+    packages = sorted({name for r in runs for name in r.package_versions})
+    return ReportHeader(
+        experiment_id=experiment.id,
+        name=experiment.name,
+        created=experiment.created_at.isoformat(),
+        config_changes=changes,
+        code_versions=list(dict.fromkeys(r.code_version for r in runs)),
+        package_versions={p: _differing([r.package_versions.get(p, "absent") for r in runs]) for p in packages},
+    )
 
 
 # ----------------------------------------------------------------------------- the cache
@@ -232,8 +258,7 @@ def _experiment_results(
             out.update({key(name): png for name, png in reports.figures(evaluation.figures).items()})
         return out
 
-    with _enough_pairs():
-        values = cached(catalog, [key(n) for n in names], compute)
+    values = cached(catalog, [key(n) for n in names], compute)
     return runs, {name: values[key(name)] for name in names}
 
 
@@ -241,10 +266,14 @@ def report_cached(
     catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, figures: Sequence[str] = ()
 ) -> tuple[ExperimentReport, dict[str, bytes]]:
     """The experiment's report, and the PNGs of the named figures (from the same data)."""
-    runs, values = _experiment_results(catalog, experiment_id, checkpoints, [REPORT, *figures])
+    experiment = catalog.get_experiment(experiment_id)
+    if experiment is None:
+        raise EvaluationError("experiment", f"no experiment {experiment_id!r}")
+    runs, values = _experiment_results(catalog, experiment.id, checkpoints, [REPORT, *figures])
     report = Report.model_validate_json(values.pop(REPORT))
     partial = any(r.status != RunStatus.SUCCEEDED for r in runs)
-    return ExperimentReport(**dict(report), experiment_id=experiment_id, partial=partial), values
+    header = report_header(experiment, runs)
+    return ExperimentReport(**dict(report), experiment_id=experiment.id, partial=partial, header=header), values
 
 
 def figure_cached(catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, name: str) -> bytes:

@@ -10,8 +10,9 @@ from __future__ import annotations
 import base64
 import html
 import io
+import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -21,8 +22,9 @@ from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the "3d" proje
 from engine.config import JOINT_LIMITS_DEG, N_JOINTS
 from engine.density import gaussian_kde_log_density
 from engine.variants import LABELS
-from evaluation.models import Comparison, Report
+from evaluation.models import Comparison, Report, ReportHeader, SeedStat
 from evaluation.report import FigureInputs
+from evaluation.verdicts import ALPHA
 
 FIGURE_NAMES: tuple[str, ...] = ("end_effector", "latent_density", "joint_positions", "autoencoder_loss")
 FIGURE_CAPTIONS = {
@@ -50,6 +52,13 @@ JOINTS_SHOWN = (1, 2, 3, 4, 5)  # joints 2-6 (Figs. B.1-B.3)
 
 # ----------------------------------------------------------------------------- formatting
 
+SIGNIFICANT_DIGITS = 3  # of a table column's largest value; the column's other values get its decimals
+Spread = Literal["sd", "variance"]
+SPREAD_WORDS = {
+    "sd": "sample standard deviation",
+    "variance": "sample variance (the thesis' form)",
+}
+
 
 def format_number(x: Any) -> str:
     """4 significant digits; "n/a" for a value that is not available."""
@@ -62,19 +71,34 @@ def format_number(x: Any) -> str:
     return f"{float(x):.4g}"
 
 
-def format_variance(v: Any) -> str:
-    return "n/a" if v is None else f"{float(v):.3g}"
+def column_decimals(values: list[Any]) -> int:
+    """Decimals that give the largest |value| SIGNIFICANT_DIGITS significant digits (negative:
+    rounded to tens, hundreds, ...); every value of the column is shown with them."""
+    finite = [abs(float(v)) for v in values if v is not None and math.isfinite(float(v)) and v != 0]
+    if not finite:
+        return SIGNIFICANT_DIGITS - 1
+    return SIGNIFICANT_DIGITS - 1 - math.floor(math.log10(max(finite)))
 
 
-def format_stat(mean: Any, variance: Any) -> str:
-    """mean ± sample variance over seeds; "n/a" where not available (one seed)."""
-    return f"{format_number(mean)} ± {format_variance(variance)}"
+def fixed(x: Any, decimals: int) -> str:
+    """``x`` with ``decimals`` decimals (rounded to 10^-decimals when negative); "n/a" for None."""
+    if x is None:
+        return "n/a"
+    if decimals >= 0:
+        return f"{float(x):.{decimals}f}"
+    return f"{round(float(x), decimals):.0f}"
 
 
 @dataclass
 class _Cell:
-    text: str
+    """A label (``text``), or a statistic over seeds formatted by its column (``mean``, ``spread``, ``n``)."""
+
+    text: str = ""
     bold: bool = False
+    mean: float | None = None
+    spread: float | None = None
+    n: int | None = None
+    numeric: bool = False
 
 
 @dataclass
@@ -84,46 +108,86 @@ class _Table:
     rows: list[list[_Cell]]
     caption: str = ""
     notes: list[str] = field(default_factory=list)
+    thesis: bool = False  # copies a thesis table: its spread may be shown as the thesis' variance
 
 
-def _bold_best(cells: list[_Cell], means: list[Any], highest: bool) -> list[_Cell]:
-    values = [m for m in means if m is not None]
+def _stat_cell(stat: SeedStat, index: int | None = None, spread: Spread = "sd") -> _Cell:
+    def pick(value: Any) -> float | None:
+        return None if value is None else float(value if index is None else value[index])
+
+    return _Cell(mean=pick(stat.mean), spread=pick(getattr(stat, spread)), n=stat.n, numeric=True)
+
+
+def _format_columns(table: _Table, seeds: int) -> None:
+    """Each numeric cell's text: mean ± spread with its column's decimals; the mean alone where
+    there is no spread (one seed: the report says n = 1 once); "(n = k)" where a cell has fewer
+    values than the experiment has seeds (a metric not available for some run)."""
+    for j in range(len(table.header)):
+        cells = [row[j] for row in table.rows if j < len(row) and row[j].numeric]
+        decimals = column_decimals([c.mean for c in cells])
+        for c in cells:
+            text = fixed(c.mean, decimals)
+            if c.mean is not None and c.spread is not None:
+                text += f" ± {fixed(c.spread, decimals)}"
+            if c.mean is not None and c.n is not None and c.n < seeds:
+                text += f" (n = {c.n})"
+            c.text = text
+
+
+def _bold_best(cells: list[_Cell], highest: bool) -> list[_Cell]:
+    values = [c.mean for c in cells if c.mean is not None]
     if len(values) > 1:
         best = max(values) if highest else min(values)
-        for cell, m in zip(cells, means, strict=False):
-            cell.bold = m is not None and m == best
+        for cell in cells:
+            cell.bold = cell.mean is not None and cell.mean == best
     return cells
 
 
-def _tables(report: Report) -> list[_Table]:
-    tables: list[_Table] = []
+def _seed_counts(report: Report) -> list[int]:
+    return sorted({len(s) for s in report.seeds.values()})
+
+
+def _spread_words(report: Report, spread: Spread) -> str:
+    counts = _seed_counts(report)
+    if counts == [1]:
+        return "the one seed's value"
+    n = f"n = {counts[0]}" if len(counts) == 1 else "n = " + "-".join(map(str, (counts[0], counts[-1])))
+    return f"mean ± {SPREAD_WORDS[spread]} over seeds ({n})"
+
+
+def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
+    """The report's tables, their numbers formatted; ``spread`` is what the thesis' tables show
+    after ± (the coverage tables always show the standard deviation)."""
+    tables: list[_Table] = [_verdict_table(report)] if report.verdicts else []
+    thesis_words, coverage_words = _spread_words(report, spread), _spread_words(report, "sd")
 
     t52 = report.table_5_2
-    rows = []
-    for row in t52.rows:
-        dims = max((len(cell.mean) for cell in row.cells.values() if cell.mean is not None), default=0)
-        for d in range(dims):
-            cells, means = [], []
-            for col in t52.columns:
-                cell = row.cells[col.key]
-                mean = None if cell.mean is None else cell.mean[d]
-                var = None if cell.variance is None else cell.variance[d]
-                cells.append(_Cell(format_stat(mean, var)))
-                means.append(mean)
-            rows.append([_Cell(str(row.checkpoint)), _Cell(str(d + 1))] + _bold_best(cells, means, highest=True))
-    tables.append(
-        _Table(
-            f"Table 5.2 — {t52.title} (Eq. {t52.equation})",
-            ["Episodes", "Dimension"] + [c.label for c in t52.columns],
-            rows,
-            "Mean ± variance over seeds of the entropy (1000 bins over each dimension's own range). "
-            "Novelty data on its own encoder; other data on an encoder of that kind fitted on it. "
-            "Best (highest) in bold.",
+    if t52.rows:
+        rows = []
+        for row in t52.rows:
+            dims = max((len(cell.mean) for cell in row.cells.values() if cell.mean is not None), default=0)
+            for d in range(dims):
+                cells = [
+                    _stat_cell(row.cells[col.key], d, spread)
+                    if row.cells[col.key].mean is not None
+                    else _Cell(text="n/a")
+                    for col in t52.columns
+                ]
+                rows.append([_Cell(str(row.checkpoint)), _Cell(str(d + 1))] + _bold_best(cells, highest=True))
+        tables.append(
+            _Table(
+                f"Table 5.2 — {t52.title} (Eq. {t52.equation})",
+                ["Episodes", "Dimension"] + [c.label for c in t52.columns],
+                rows,
+                f"Entropy (1000 bins over each dimension's own range), {thesis_words}. Novelty data on its own "
+                "encoder; other data on the encoder of that kind of the same seed's novelty run (fitted on the "
+                "data itself without one). Best (highest) in bold.",
+                thesis=True,
+            )
         )
-    )
 
     t53 = report.table_5_3
-    for kind in t53.encoder_kinds:
+    for kind in t53.encoder_kinds if t53.rows else ():
         labels: list[str] = []
         sources: dict[str, str] = {}
         rows = []
@@ -132,62 +196,60 @@ def _tables(report: Report) -> list[_Table]:
             labels = [c.label for c in cross]
             for c in cross:
                 sources.setdefault(c.label, c.encoder_source)
-            body = [_Cell(format_stat(c.mean, c.variance)) for c in cross]
-            rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, [c.mean for c in cross], highest=False))
+            body = [_stat_cell(c, spread=spread) for c in cross]
+            rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, highest=False))
         name = "autoencoder" if kind == "autoencoder" else "PCA"
         tables.append(
             _Table(
                 f"Table 5.3 ({name}) — {t53.title} under the {name} (Eq. {t53.equation})",
                 ["Episodes"] + labels,
                 rows,
-                "Mean ± variance over seeds of the mean KDE density (bandwidth 0.5) of the codes. "
-                "Best (lowest) in bold.",
+                f"Mean KDE density (bandwidth 0.5) of the codes, {thesis_words}. Best (lowest) in bold.",
                 [f"{label}: {source}" for label, source in sources.items()],
+                thesis=True,
             )
         )
 
     t56 = report.table_5_6
-    rows = []
-    for row in t56.rows:
-        stats = [row.cells[c.key] for c in t56.columns]
-        body = [_Cell(format_stat(c.mean, c.variance)) for c in stats]
-        rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, [c.mean for c in stats], highest=False))
-    tables.append(
-        _Table(
-            f"Table 5.6 — {t56.title} (Eq. {t56.equation})",
-            ["Episodes"] + [c.label for c in t56.columns],
-            rows,
-            "Mean ± variance over seeds of the reconstruction MSE of each novelty variant's own encoder on its data. "
-            "Best (lowest) in bold." + ("" if t56.columns else " No novelty variant in this experiment."),
+    if t56.rows and t56.columns:
+        rows = []
+        for row in t56.rows:
+            body = [_stat_cell(row.cells[c.key], spread=spread) for c in t56.columns]
+            rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, highest=False))
+        tables.append(
+            _Table(
+                f"Table 5.6 — {t56.title} (Eq. {t56.equation})",
+                ["Episodes"] + [c.label for c in t56.columns],
+                rows,
+                f"Reconstruction MSE of each novelty variant's own encoder on its data, {thesis_words}. "
+                "Best (lowest) in bold.",
+                thesis=True,
+            )
         )
-    )
 
     shared = report.shared_encoder
-    rows = []
-    dims = 0
-    for row in shared.rows:
-        for variant, cell in row.cells.items():
-            h = cell.entropy_shared_range
-            dims = max(dims, len(h.mean) if h.mean is not None else 0)
-            body = [
-                _Cell(format_stat(None if h.mean is None else h.mean[d], None if h.variance is None else h.variance[d]))
-                for d in range(len(h.mean or []))
-            ]
-            density = cell.mean_density
-            rows.append(
-                [_Cell(str(row.checkpoint)), _Cell(LABELS.get(variant, variant))]
-                + body
-                + [_Cell(format_stat(density.mean, density.variance))]
+    if shared.rows:
+        rows = []
+        dims = 0
+        for row in shared.rows:
+            for variant, cell in row.cells.items():
+                h = cell.entropy_shared_range
+                dims = max(dims, len(h.mean) if h.mean is not None else 0)
+                body = [_stat_cell(h, d) for d in range(len(h.mean or []))]
+                rows.append(
+                    [_Cell(str(row.checkpoint)), _Cell(LABELS.get(variant, variant))]
+                    + body
+                    + [_stat_cell(cell.mean_density)]
+                )
+        tables.append(
+            _Table(
+                f"Shared encoder — {shared.title}",
+                ["Episodes", "Variant"] + [f"H dim {d + 1}" for d in range(dims)] + ["Mean density"],
+                rows,
+                "Every run encoded by one PCA fitted on all runs' data up to the checkpoint; entropy on fixed bins "
+                f"over the min..max of all runs' codes, so the columns compare variants directly; {coverage_words}.",
             )
-    tables.append(
-        _Table(
-            f"Shared encoder — {shared.title}",
-            ["Episodes", "Variant"] + [f"H dim {d + 1}" for d in range(dims)] + ["Mean density"],
-            rows,
-            "Every run encoded by one PCA fitted on all runs' data up to the checkpoint; entropy on fixed bins over "
-            "the min..max of all runs' codes, so the columns compare variants directly.",
         )
-    )
 
     cov = report.coverage
     measures = cov.measures
@@ -195,7 +257,7 @@ def _tables(report: Report) -> list[_Table]:
         c = row.checkpoint
         body = []
         for variant, per_measure in row.variants.items():
-            cells = [_Cell(format_stat(s.mean, s.variance)) for s in (getattr(per_measure, m) for m in measures)]
+            cells = [_stat_cell(getattr(per_measure, m)) for m in measures]
             body.append([_Cell(LABELS.get(variant, variant))] + cells)
         best = "; ".join(
             f"{MEASURE_LABELS[m]}: {', '.join(LABELS.get(v, v) for v in vs) or 'n/a'}" for m, vs in row.best
@@ -205,7 +267,7 @@ def _tables(report: Report) -> list[_Table]:
                 f"Coverage after {_episodes(c)}",
                 ["Variant"] + [MEASURE_LABELS[m] for m in measures],
                 body,
-                "Encoder-independent measures, mean ± variance over seeds.",
+                f"Encoder-independent measures, {coverage_words}.",
                 [f"Explores most — {best}"],
             )
         )
@@ -222,7 +284,7 @@ def _tables(report: Report) -> list[_Table]:
                     ["Comparison"] + [MEASURE_LABELS[m] for m in measures],
                     body,
                     f"Difference of means (verdict: beyond {cov.spread_factor:g} × pooled standard deviation of the "
-                    "seeds, or within that spread; n/a with one seed).",
+                    "seeds, or within that spread; none with one seed).",
                 )
             )
         if row.vs_controls:
@@ -234,39 +296,97 @@ def _tables(report: Report) -> list[_Table]:
                     body.append(
                         [_Cell(f"{LABELS.get(variant, variant)} − {LABELS.get(ctrl, ctrl)}")]
                         + [_Cell(_format_comparison(getattr(comp.measures, m))) for m in explore]
-                        + [_Cell(f"{format_number(speed.variant)} vs {format_number(speed.control)}")]
+                        + [_Cell(f"{_significant(speed.variant)} vs {_significant(speed.control)}")]
                     )
             tables.append(
                 _Table(
                     f"Coverage after {_episodes(c)}: smarter or only faster?",
                     ["Comparison"] + [MEASURE_LABELS[m] for m in explore] + ["mean |a| (deg/s)"],
                     body,
-                    "Novelty variants against the uniform and max-speed controls, with both mean |a| beside.",
+                    "Novelty variants against the speed and noise controls, with both mean |a| beside.",
                 )
             )
+    seeds = max(_seed_counts(report), default=1)
+    for table in tables:
+        _format_columns(table, seeds)
     return tables
+
+
+def _verdict_table(report: Report) -> _Table:
+    """The claims first: each verdict with how many of its comparisons point the claimed way,
+    how many are significant, and the range of their effect sizes, per kind of measure."""
+    rows = []
+    for v in report.verdicts:
+        kinds = []
+        for kind in dict.fromkeys(e.kind for e in v.evidence):
+            ev = [e for e in v.evidence if e.kind == kind]
+            right = sum(e.difference > 0 for e in ev)
+            tested = [e for e in ev if e.p_value is not None]
+            text = f"{kind}: {right}/{len(ev)} the claimed way"
+            if tested:
+                text += f", {sum(e.p_value < ALPHA for e in tested)} with p < {ALPHA:g}"
+                gs = [e.hedges_g for e in tested if e.hedges_g is not None and math.isfinite(e.hedges_g)]
+                if gs:
+                    text += f", Hedges' g {_significant(min(gs))} to {_significant(max(gs))}"
+            kinds.append(text)
+        after = "" if v.checkpoint is None else str(v.checkpoint)
+        rows.append(
+            [_Cell(v.claim), _Cell(v.source), _Cell(after), _Cell(v.verdict, bold=True), _Cell("; ".join(kinds))]
+        )
+    return _Table(
+        "Verdicts",
+        ["Claim", "Source", "Episodes", "Verdict", "Evidence"],
+        rows,
+        "Each claim's comparisons over seeds (one-sided Welch tests in the claimed direction, effect size Hedges' g), "
+        "by kind of measure: the thesis' own-range measures, the shared-range ones (one PCA, the same bins for every "
+        f"run) and the encoder-independent coverage. Holds: every comparison the claimed way with p < {ALPHA:g}; in "
+        "direction only: every one the claimed way, not all significant; mixed; does not hold: none the claimed way.",
+    )
 
 
 def _episodes(c: int) -> str:
     return f"{c} episode" if c == 1 else f"{c} episodes"
 
 
+def _significant(x: float | None, sign: bool = False) -> str:
+    """SIGNIFICANT_DIGITS significant digits; "n/a" for None."""
+    if x is None:
+        return "n/a"
+    return f"{x:+.{SIGNIFICANT_DIGITS}g}" if sign else f"{x:.{SIGNIFICANT_DIGITS}g}"
+
+
 def _format_comparison(comp: Comparison) -> str:
     if comp.difference is None:
         return "n/a"
-    return f"{comp.difference:+.4g} ({comp.verdict or 'spread n/a'})"
+    difference = _significant(comp.difference, sign=True)
+    return f"{difference} ({comp.verdict})" if comp.verdict else difference  # no verdict with one seed
 
 
-def _preamble(report: Report) -> tuple[str, list[str]]:
+def _preamble(report: Report, header: ReportHeader | None) -> list[str]:
+    """What the report is of, as lines: the experiment, its seeds, what its config changed, the
+    code and package versions, and what the report leaves out."""
     seeds = ", ".join(
-        f"{LABELS.get(v, v)} ({len(s)} seed{'s' if len(s) != 1 else ''})" for v, s in report.seeds.items()
+        f"{LABELS.get(v, v)} ({len(s)} seed{'s' if len(s) != 1 else ''}: {', '.join(map(str, s))})"
+        for v, s in report.seeds.items()
     )
-    lines = [
-        f"Metrics version {report.metrics_version}; checkpoints (episodes): "
-        f"{', '.join(str(c) for c in report.checkpoints)}; variants: {seeds}.",
-    ]
-    choices = [f"{k}: {v}" for k, v in report.choices.items()]
-    return " ".join(lines), choices
+    lines = []
+    if header is not None:
+        lines.append(f"Experiment {header.name or '(unnamed)'}, id {header.experiment_id}, created {header.created}.")
+    lines.append(f"Variants and seeds: {seeds}.")
+    if _seed_counts(report) == [1]:
+        lines.append("n = 1: one seed per variant, so no spread over seeds is shown.")
+    lines.append(f"Checkpoints (episodes): {', '.join(str(c) for c in report.checkpoints)}.")
+    if header is not None:
+        changes = ", ".join(f"{k} = {v}" for k, v in header.config_changes.items())
+        lines.append(f"Config: the thesis' defaults{', except ' + changes if changes else ''}.")
+        lines.append(f"Code version {', '.join(header.code_versions)}; metrics version {report.metrics_version}.")
+        lines.append("Packages: " + ", ".join(f"{k} {v}" for k, v in header.package_versions.items()) + ".")
+    else:
+        lines.append(f"Metrics version {report.metrics_version}.")
+    if not report.table_5_6.columns:
+        lines.append("Table 5.6 is left out: it measures the novelty variants' own encoders, and none ran here.")
+    lines += report.notes
+    return lines
 
 
 # ----------------------------------------------------------------------------- Markdown / HTML
@@ -276,11 +396,16 @@ def _md_escape(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def render_markdown(report: Report) -> str:
-    """The report's tables in GitHub Markdown: mean ± variance, "n/a" where not available."""
-    intro, choices = _preamble(report)
-    out = ["# Experiment report", "", intro, "", "Choices:", ""] + [f"- {c}" for c in choices] + [""]
-    for table in _tables(report):
+def _title(header: ReportHeader | None) -> str:
+    return f"Experiment report: {header.name or header.experiment_id}" if header is not None else "Experiment report"
+
+
+def render_markdown(report: Report, header: ReportHeader | None = None, spread: Spread = "sd") -> str:
+    """The report in GitHub Markdown: what it is of, then its tables (``spread`` after ± in the
+    thesis' tables), three significant digits per column."""
+    out = [f"# {_title(header)}", ""] + _preamble(report, header) + ["", "Choices:", ""]
+    out += [f"- {k}: {v}" for k, v in report.choices.items()] + [""]
+    for table in _tables(report, spread):
         out += [f"## {table.title}", ""]
         if table.caption:
             out += [table.caption, ""]
@@ -300,7 +425,7 @@ def render_markdown(report: Report) -> str:
 
 _CSS = """
 body { font-family: system-ui, sans-serif; margin: 2em; color: #222; }
-table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; }
+table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; font-variant-numeric: tabular-nums; }
 th, td { border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: right; }
 th { background: #eee; } td:first-child, th:first-child { text-align: left; }
 figure { margin: 1em 0 2em; } img { max-width: 100%; }
@@ -308,27 +433,28 @@ figcaption, .caption { color: #555; font-size: 0.9em; }
 """
 
 
-def render_html(report: Report, figures: dict[str, bytes], name: str | None = None) -> str:
-    """A self-contained HTML page: the tables of render_markdown and every figure inline (base64 PNG),
-    headed by the experiment's ``name`` (as text, whatever it holds)."""
+def render_html(
+    report: Report, figures: dict[str, bytes], header: ReportHeader | None = None, spread: Spread = "sd"
+) -> str:
+    """A self-contained HTML page: what render_markdown shows and every figure inline (base64
+    PNG); the experiment's name as text, whatever it holds."""
     e = html.escape
-    intro, choices = _preamble(report)
-    named = f": {name}" if name else ""
+    title = _title(header)
     out = [
         "<!DOCTYPE html>",
         '<html lang="en">',
         "<head>",
         '<meta charset="utf-8">',
-        f"<title>sanex experiment report{e(named)}</title>",
+        f"<title>sanex {e(title[0].lower() + title[1:])}</title>",
         f"<style>{_CSS}</style>",
         "</head>",
         "<body>",
-        f"<h1>Experiment report{e(named)}</h1>",
-        f"<p>{e(intro)}</p>",
-        "<ul>",
+        f"<h1>{e(title)}</h1>",
     ]
-    out += [f"<li>{e(c)}</li>" for c in choices] + ["</ul>"]
-    for table in _tables(report):
+    out += [f"<p>{e(line)}</p>" for line in _preamble(report, header)]
+    out += ["<details><summary>Choices</summary><ul>"]
+    out += [f"<li>{e(k)}: {e(v)}</li>" for k, v in report.choices.items()] + ["</ul></details>"]
+    for table in _tables(report, spread):
         out.append(f"<h2>{e(table.title)}</h2>")
         if table.caption:
             out.append(f'<p class="caption">{e(table.caption)}</p>')
@@ -415,6 +541,8 @@ def _end_effector_figure(inputs: FigureInputs) -> bytes:
 def _latent_density_figure(inputs: FigureInputs) -> bytes:
     c = max(inputs.checkpoints)
     columns = inputs.latent
+    if not columns:
+        return _placeholder("Compressed representation (Fig. 5.5)", "too few pairs to fit an encoder on")
     n = len(columns)
     ncols = min(4, n)
     nrows = -(-n // ncols)

@@ -245,11 +245,13 @@ def test_cross_matrix_has_one_cell_per_data_and_encoder(report, runs):
 def test_report_mean_and_variance_match_a_hand_computation(report):
     c = 3
     ids = [f"baseline-{s}" for s in SEEDS]
-    # Table 5.2, "Baseline - PCA": per-dimension entropy of the baseline on a fitted PCA.
+    # Table 5.2, "Baseline - PCA": per-dimension entropy of the baseline under the pca run's own
+    # encoder of the same seed, as "BL on PCA" in Table 5.3 below.
     cell = report.table_5_2.rows[1].cells["baseline_pca"]
-    mean, var = stat_by_hand([entry(report, r, c, "pca").entropy for r in ids])
+    mean, var = stat_by_hand([entry(report, r, c, "cross", f"pca-{r[-1]}").entropy for r in ids])
     np.testing.assert_allclose(cell.mean, mean)
     np.testing.assert_allclose(cell.variance, var)
+    np.testing.assert_allclose(cell.sd, np.sqrt(var))
     assert cell.n == 2 and cell.run_ids == ids
     # Table 5.6, "Autoencoder": own encoder's MSE.
     cell = report.table_5_6.rows[1].cells["autoencoder"]
@@ -263,7 +265,11 @@ def test_report_mean_and_variance_match_a_hand_computation(report):
     cov = report.coverage.rows[1]
     for variant in VARIANTS:
         values = [
-            entry(report, f"{variant}-{s}", c, "own" if variant in ("pca", "autoencoder") else "pca").ee_voxels
+            (
+                entry(report, f"{variant}-{s}", c, "own")
+                if variant in ("pca", "autoencoder")
+                else entry(report, f"{variant}-{s}", c, "cross", f"pca-{s}")
+            ).ee_voxels
             for s in SEEDS
         ]
         mean, var = stat_by_hand(values)
@@ -299,7 +305,7 @@ def test_one_seed_gives_no_variance_and_missing_variants_are_fine(runs, limits):
 
 # --------------------------------------------------------------------------- the report's JSON
 
-STAT_KEYS = ["mean", "variance", "n", "values", "run_ids"]
+STAT_KEYS = ["mean", "variance", "sd", "n", "values", "run_ids"]
 COMPARISON_KEYS = ["difference", "spread", "exceeds_spread", "verdict"]
 ENTRY_KEYS = [
     "run_id",
@@ -331,6 +337,8 @@ def test_the_report_json_has_the_served_keys_in_order_and_survives_the_cache(rep
     assert list(doc) == [
         "metrics_version",
         "checkpoints",
+        "encoder_checkpoints",
+        "notes",
         "variants",
         "seeds",
         "run_ids",
@@ -340,6 +348,7 @@ def test_the_report_json_has_the_served_keys_in_order_and_survives_the_cache(rep
         "table_5_6",
         "shared_encoder",
         "coverage",
+        "verdicts",
         "runs",
     ]
     assert doc["seeds"] == {v: list(SEEDS) for v in VARIANTS}
@@ -407,3 +416,54 @@ def test_the_report_json_has_the_served_keys_in_order_and_survives_the_cache(rep
 
     # What the cache stores reads back as the same JSON.
     assert Report.model_validate_json(json.dumps(doc)).model_dump(mode="json") == doc
+
+
+# --------------------------------------------------------------------------- the verdicts
+def test_compare_seeds_by_hand():
+    """a = (3, 4, 5), b = (1, 2, 3): difference 2, pooled sd 1, Hedges' g = 2 (1 - 3/15) = 1.6;
+    Welch: se = sqrt(2/3), df = 4, one-sided p = P(T_4 > 2.449) = 0.0353, and the 95 % interval
+    2 +- 2.776445 sqrt(2/3) = 2 +- 2.266958."""
+    from evaluation.verdicts import compare_seeds
+
+    difference, g, p, ci = compare_seeds([3, 4, 5], [1, 2, 3])
+    assert difference == pytest.approx(2.0) and g == pytest.approx(1.6)
+    assert p == pytest.approx(0.03527, abs=1e-4)
+    assert ci == pytest.approx([2 - 2.266958, 2 + 2.266958], abs=1e-5)
+    assert compare_seeds([3], [1, 2]) == (pytest.approx(1.5), None, None, None)  # one seed: nothing to test
+
+
+def test_every_claim_gets_a_verdict_from_the_reports_own_numbers(report):
+    by_claim = {v.claim: v for v in report.verdicts}
+    assert len(by_claim) == 6 and all(v.verdict != "not testable" for v in report.verdicts)
+    table_52 = next(v for v in report.verdicts if v.source == "thesis, Table 5.2")
+    assert table_52.checkpoint == max(report.encoder_checkpoints)
+    assert {e.kind for e in table_52.evidence} == {"thesis (own range)", "shared range"}
+    # The first comparison: the autoencoder's entropy against PCA's in dimension 1, by hand.
+    first = table_52.evidence[0]
+    row = next(r for r in report.table_5_2.rows if r.checkpoint == table_52.checkpoint)
+    ae = [v[0] for v in row.cells["autoencoder"].values]
+    pca = [v[0] for v in row.cells["pca"].values]
+    assert (first.a, first.b, first.measure) == ("Autoencoder", "PCA", "entropy, dimension 1")
+    assert first.difference == pytest.approx(np.mean(ae) - np.mean(pca))
+    # Lower is better for densities and errors: the difference is signed the claimed way.
+    mse = next(v for v in report.verdicts if v.source == "thesis, Table 5.6").evidence[0]
+    row = next(r for r in report.table_5_6.rows if r.checkpoint == table_52.checkpoint)
+    assert mse.difference == pytest.approx(row.cells["autoencoder"].mean - row.cells["pca"].mean)
+    for v in report.verdicts:
+        right = [e.difference > 0 for e in v.evidence]
+        significant = [e.p_value is not None and e.p_value < 0.05 for e in v.evidence]
+        expected = (
+            "holds"
+            if all(r and s for r, s in zip(right, significant, strict=True))
+            else "in direction only"
+            if all(right)
+            else "does not hold"
+            if not any(right)
+            else "mixed"
+        )
+        assert v.verdict == expected, v.claim
+
+
+def test_a_claim_without_its_variants_is_not_testable(runs, limits):
+    rep = experiment_report([runs[("baseline", 0)], runs[("baseline", 1)], runs[("max_speed", 0)]], [2], *limits)
+    assert {v.verdict for v in rep.verdicts} == {"not testable"}

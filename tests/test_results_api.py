@@ -162,8 +162,9 @@ def test_a_one_seed_report_has_no_variance(client):
     wait_experiment(client, exp["id"])
     report = client.get(f"/experiments/{exp['id']}/report").json()
     cells = [c for row in report["table_5_2"]["rows"] for c in row["cells"].values()]
-    assert cells and all(c["variance"] is None for c in cells)
-    assert "n/a" in client.get(f"/experiments/{exp['id']}/report", params={"format": "markdown"}).text
+    assert cells and all(c["variance"] is None and c["sd"] is None for c in cells)
+    md = client.get(f"/experiments/{exp['id']}/report", params={"format": "markdown"}).text
+    assert md.count("n = 1") == 1 and "± n/a" not in md  # said once, not in every cell
 
 
 def test_sanex_report_prints_the_markdown_tables(server, experiment):

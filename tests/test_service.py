@@ -286,22 +286,34 @@ def test_a_bad_duckdb_memory_cap_exits_2_naming_the_setting_and_writes_nothing(t
     assert not (tmp_path / "d").exists()
 
 
-def test_a_checkpoint_too_early_to_fit_an_encoder_is_a_422_not_a_server_error(client):
-    """With 3 pairs an episode, checkpoint 1 holds no more than latent_dim = 5 pairs: no encoder
-    can be fitted on it, which the request can change (a later checkpoint), so it is a 422
-    naming checkpoints; checkpoint 2 (6 pairs) evaluates."""
+def test_an_experiment_too_small_for_an_encoder_gets_a_report_without_encoder_tables(client):
+    """1 episode of 3 steps holds no more than latent_dim = 5 pairs: no encoder can be fitted, so
+    the report has coverage only, in all three formats, and says why; a run's encoder metrics
+    at such a checkpoint are the request's to change (a later checkpoint): a 422 naming it."""
     body = {
-        "name": "too early",
+        "name": "too small",
         "variants": ["pca", "baseline"],
         "seeds": [0],
-        "config": {"episodes": 2, "steps_per_episode": 3},
+        "config": {"episodes": 1, "steps_per_episode": 3},
     }
     exp = wait_experiment(client, client.post("/experiments", json=body).json()["id"])
     assert exp["status"] == "succeeded"
+    url = f"/experiments/{exp['id']}/report"
+    report = client.get(url)
+    assert report.status_code == 200, report.text
+    report = report.json()
+    assert report["checkpoints"] == [1] and report["encoder_checkpoints"] == []
+    assert report["table_5_2"]["rows"] == [] and report["shared_encoder"]["rows"] == []
+    assert [row["checkpoint"] for row in report["coverage"]["rows"]] == [1]
+    (note,) = report["notes"]
+    assert "no encoder tables" in note and "latent_dim=5" in note
+    for format, heading in (("markdown", "\n## {}"), ("html", "<h2>{}")):
+        page = client.get(url, params={"format": format})
+        assert page.status_code == 200, page.text
+        assert heading.format("Coverage after 1 episode") in page.text and "no encoder tables" in page.text
+        assert heading.format("Table 5.2") not in page.text and heading.format("Shared encoder") not in page.text
     pca = next(r["id"] for r in exp["runs"] if r["variant"] == "pca")
-    for path in (f"/experiments/{exp['id']}/report", f"/runs/{pca}/metrics"):
-        early = client.get(path, params={"checkpoints": "1"})
-        assert early.status_code == 422, early.text
-        (detail,) = early.json()["detail"]
-        assert detail["loc"] == ["query", "checkpoints"] and "latent_dim=5" in detail["msg"]
-        assert client.get(path, params={"checkpoints": "2"}).status_code == 200
+    early = client.get(f"/runs/{pca}/metrics", params={"checkpoints": "1"})
+    assert early.status_code == 422, early.text
+    (detail,) = early.json()["detail"]
+    assert detail["loc"] == ["query", "checkpoints"] and "latent_dim=5" in detail["msg"]

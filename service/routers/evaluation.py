@@ -65,7 +65,7 @@ def get_run_metrics(
     "/experiments/{experiment_id}/report",
     responses={
         200: {
-            "description": "Tables 5.2, 5.3, 5.6 and coverage, mean ± variance over seeds",
+            "description": "Tables 5.2, 5.3, 5.6 and coverage: mean, sample sd and variance over seeds",
             "content": {"application/json": {}, "text/markdown": {}, "text/html": {}},
         },
         **NOT_FOUND,
@@ -78,13 +78,17 @@ def get_report(
     catalog: CatalogDep,
     checkpoints: Checkpoints = None,
     format: Literal["json", "markdown", "html"] = "json",
+    spread: Annotated[
+        Literal["sd", "variance"],
+        Query(description="markdown and html: what follows ± in the thesis' tables (variance: the thesis' form)"),
+    ] = "sd",
 ) -> Response:
     figures = reports.FIGURE_NAMES if format == "html" else ()
     report, pngs = _guard(report_cached, catalog, experiment.id, _parse(checkpoints), figures)
     if format == "markdown":
-        return PlainTextResponse(reports.render_markdown(report), media_type="text/markdown")
+        return PlainTextResponse(reports.render_markdown(report, report.header, spread), media_type="text/markdown")
     if format == "html":
-        return HTMLResponse(reports.render_html(report, pngs, experiment.name))
+        return HTMLResponse(reports.render_html(report, pngs, report.header, spread))
     return Response(content=json.dumps(report.model_dump(mode="json")), media_type="application/json")
 
 
