@@ -61,6 +61,54 @@ def load_config_file(path: str | None) -> dict:
     return data
 
 
+BOOLEANS = {"true": True, "false": False}
+
+
+def _grid_value(field: str, text: str) -> Any:
+    """One value of ``--grid FIELD=...``, read by the config field's type (int, float, bool, or a
+    string for a choice); exits 2 naming ``grid.FIELD`` if it does not read as one."""
+    from service.models import ExperimentSettings
+
+    annotation = ExperimentSettings.model_fields[field].annotation
+    text = text.strip()
+    try:
+        if annotation is bool:
+            return BOOLEANS[text.lower()]
+        if annotation is int:
+            return int(text)
+        if annotation is float:
+            return float(text)
+    except (KeyError, ValueError):
+        kind = "true or false" if annotation is bool else f"a{'n' if annotation is int else ''} {annotation.__name__}"
+        _fail(f"grid.{field}: {text!r} is not {kind}")
+    if get_args(annotation) and all(isinstance(choice, str) for choice in get_args(annotation)):
+        return text
+    _fail(f"grid.{field}: a field of this type is swept through the API's JSON body, not --grid")
+
+
+def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
+    """``--grid FIELD=V1,V2,...`` (repeatable) as a grid, validated as the service would (exit 2
+    naming ``grid.FIELD``: an unknown field, a value of the wrong type or out of range, a repeat)."""
+    from service.models import GRID_FIELDS, Grid
+
+    grid: dict[str, list[Any]] = {}
+    for item in items or []:
+        field, sep, values = item.partition("=")
+        field = field.strip()
+        if not sep:
+            _fail(f"--grid {item}: FIELD=V1,V2,... is expected")
+        if field not in GRID_FIELDS:
+            _fail(f"grid.{field}: not a config field to sweep; fields: {', '.join(GRID_FIELDS)}")
+        if field in grid:
+            _fail(f"grid.{field}: given twice")
+        grid[field] = [_grid_value(field, v) for v in values.split(",") if v.strip()]
+    try:
+        Grid.model_validate(grid)
+    except ValidationError as exc:
+        _fail("; ".join(f"grid.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()))
+    return grid
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -194,6 +242,11 @@ def cmd_submit(args: argparse.Namespace) -> int:
         except ValueError:
             _fail(f"--seeds: a comma-separated list of integers is expected, got {args.seeds!r}")
     body["config"] = {**body.get("config", {}), **load_config_file(args.config)}
+    grid = parse_grid(args.grid)
+    if grid:
+        body["grid"] = {**body.get("grid", {}), **grid}
+    if args.grid_mode:
+        body["grid_mode"] = args.grid_mode
     if args.search:
         body["config"]["search"] = args.search
     if args.name:
@@ -332,6 +385,12 @@ def search_choices() -> tuple[str, ...]:
     return get_args(ExperimentConfig.model_fields["search"].annotation)
 
 
+def grid_mode_choices() -> tuple[str, ...]:
+    from engine.grid import GridMode
+
+    return tuple(GridMode)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sanex", description=__doc__)
     parser.add_argument("--version", action=VersionAction, nargs=0, help="print sanex's version and exit")
@@ -367,11 +426,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     submit = sub.add_parser("submit", help="submit an experiment to a running service and follow its progress")
     submit.add_argument(
-        "--preset", choices=["thesis", "quick", "demo"], help="a whole protocol (see service/client.py)"
+        "--preset", choices=["thesis", "quick", "demo", "ablation"], help="a whole protocol (see service/client.py)"
     )
     submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed,pink,ou")
     submit.add_argument("--seeds", help="comma-separated integers")
     submit.add_argument("--config", help="a JSON file of config overrides")
+    submit.add_argument(
+        "--grid",
+        action="append",
+        metavar="FIELD=V1,V2,...",
+        help="sweep a config field over these values (repeatable): one run per variant x seed x grid point",
+    )
+    submit.add_argument("--grid-mode", choices=grid_mode_choices(), help="product (default) or one_at_a_time")
     submit.add_argument(
         "--search", choices=search_choices(), help="the action search: pycma (default) or the lean CMA-ES"
     )

@@ -35,6 +35,33 @@ PRESETS: dict[str, dict[str, Any]] = {
         "seeds": [0],
         "config": {"episodes": 5, "steps_per_episode": 30},
     },
+    # The thesis' future-work knobs, one at a time around the defaults (docs/design.md#sweeps): 30
+    # episodes x 50 steps, the windows scaled down as issue #21's comparison did (K = 5, L = 10:
+    # the thesis' K = 20, L = 50 would hold most or all of a 30-episode run and hardly slide),
+    # each knob below and above its default (standardize: on), 3 seeds, the lean search.
+    "ablation": {
+        "name": "ablation",
+        "variants": ["pca", "autoencoder"],
+        "seeds": [0, 1, 2],
+        "config": {
+            "episodes": 30,
+            "steps_per_episode": 50,
+            "kde_window_episodes": 5,
+            "pca_window_episodes": 10,
+            "search": "lean",
+        },
+        "grid": {
+            "cma_popsize": [8, 32],
+            "cma_maxiter": [25, 100],
+            "cma_sigma0": [0.125, 0.5],
+            "kde_window_episodes": [2, 10],
+            "pca_window_episodes": [5, 20],
+            "kde_bandwidth": [0.25, 1.0],
+            "latent_dim": [3, 8],
+            "standardize": [True],
+        },
+        "grid_mode": "one_at_a_time",
+    },
 }
 DEFAULT_URL = "http://127.0.0.1:8000"
 # Every client reads these (a token on the command line would show in the process list).

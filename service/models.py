@@ -3,18 +3,32 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_origin
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    create_model,
+    field_validator,
+)
 from pydantic.json_schema import SkipJsonSchema
 
 from engine.config import ExperimentConfig, Seed
+from engine.grid import GridMode, grid_points, grid_size
 from engine.variants import VARIANTS, Variant
 from storage.states import RunStatus
 from workers.protocol import Error
 
 # An experiment's labels (PATCH /experiments/{id}): at most MAX_TAGS distinct tags of 1..TAG_CHARS
 # characters, and notes of at most NOTES_CHARS.
+# No experiment holds more runs than the largest one without a grid could: every variant x 1000 seeds.
+MAX_SEEDS = 1000
+MAX_RUNS = len(VARIANTS) * MAX_SEEDS
+MAX_GRID_VALUES = 100  # values of one swept field: a knob's sweep, not a search over all its values
 MAX_TAGS = 20
 TAG_CHARS = 40
 NOTES_CHARS = 10_000
@@ -49,7 +63,46 @@ class ExperimentSettings(ExperimentConfig):
     @field_validator("initial_joint_positions", mode="before")
     @classmethod
     def _array_as_tuple(cls, value: Any) -> Any:
-        return tuple(value) if isinstance(value, list) else value
+        return _array_as_tuple(value)
+
+
+def _array_as_tuple(value: Any) -> Any:
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _no_defaults(schema: dict[str, Any]) -> None:
+    for field in schema["properties"].values():
+        field.pop("default", None)  # a field left out is no field of the grid; null is no list
+
+
+def _grid_field(name: str) -> tuple[Any, Any]:
+    """The values of one config field in a grid: a list of 1..MAX_GRID_VALUES distinct values,
+    each valid for the field as its ``config`` entry would be."""
+    info = ExperimentSettings.model_fields[name]
+    item: Any = Annotated[(info.annotation, *info.metadata)] if info.metadata else info.annotation
+    if get_origin(info.annotation) is tuple:  # JSON's array for a tuple, as ExperimentSettings takes it
+        item = Annotated[item, BeforeValidator(_array_as_tuple)]
+    return (
+        distinct_list(item, 1, MAX_GRID_VALUES),
+        Field(None, description=f"values of `config.{name}`: {info.description}"),
+    )
+
+
+GRID_FIELDS: tuple[str, ...] = tuple(f for f in ExperimentSettings.model_fields if f != "seed")
+Grid = create_model(
+    "Grid",
+    __config__=ConfigDict(extra="forbid", strict=True, json_schema_extra=_no_defaults),
+    __doc__="Config fields to sweep, each with the list of its values (see `grid_mode`).",
+    **{name: _grid_field(name) for name in GRID_FIELDS},
+)
+
+
+class GridError(ValueError):
+    """A grid that cannot be run; ``loc`` names its field within the body."""
+
+    def __init__(self, loc: tuple[str, ...], message: str) -> None:
+        super().__init__(message)
+        self.loc = loc
 
 
 class ExperimentCreate(BaseModel):
@@ -57,17 +110,58 @@ class ExperimentCreate(BaseModel):
 
     name: Annotated[str | None, Field(max_length=200)] = None
     variants: distinct_list(Variant, 1, len(VARIANTS))
-    seeds: distinct_list(Seed, 1, 1000)
+    seeds: distinct_list(Seed, 1, MAX_SEEDS)
     config: ExperimentSettings = Field(
         default_factory=ExperimentSettings,
         description="Overrides of the experiment config; the seed comes from `seeds`.",
     )
+    grid: Grid = Field(  # type: ignore[valid-type]
+        default_factory=Grid,
+        description="A sweep: config fields, each with a list of values; one run per (variant, seed, grid point), "
+        "each grid point applied over `config`. Without it, one run per (variant, seed).",
+    )
+    grid_mode: Annotated[GridMode, Field(strict=False)] = Field(
+        GridMode.PRODUCT,
+        description="`product`: every combination of the grid's values; `one_at_a_time`: the config itself once "
+        "(the default point, grid point `{}`), then each listed value of each field alone, the others at the "
+        "config (a listed value equal to the config's is the default point, not run again).",
+    )
     force: bool = Field(False, description="Create a new experiment even if the same specification exists.")
 
-    def run_configs(self) -> list[tuple[str, ExperimentConfig]]:
-        """One config per (variant, seed), in submission order."""
+    def grid_values(self) -> dict[str, list[Any]]:
+        """The grid's fields (in the config's order) and their values; {} without a grid."""
+        return {f: list(getattr(self.grid, f)) for f in GRID_FIELDS if f in self.grid.model_fields_set}
+
+    def points(self) -> list[dict[str, Any]]:
+        """The grid points in order (engine.grid); GridError (``grid``) above MAX_RUNS runs and
+        (``grid.<field>``) for a point the config refuses."""
         base = self.config.model_dump(exclude={"seed"})
-        return [(v, ExperimentConfig(**base, seed=s)) for v in self.variants for s in self.seeds]
+        grid = self.grid_values()
+        runs = grid_size(grid, self.grid_mode, base) * len(self.variants) * len(self.seeds)
+        if runs > MAX_RUNS:
+            raise GridError(
+                ("body", "grid"), f"{runs} runs (variants x seeds x grid points), above the cap of {MAX_RUNS}"
+            )
+        points = grid_points(grid, self.grid_mode, base)
+        for point in points:
+            try:
+                ExperimentConfig(**{**base, **point})
+            except ValidationError as exc:
+                error = exc.errors()[0]
+                field = error["loc"][0] if error["loc"] and error["loc"][0] in point else next(iter(point))
+                raise GridError(("body", "grid", str(field)), f"grid point {point}: {error['msg']}") from None
+        return points
+
+    def run_configs(self) -> list[tuple[str, ExperimentConfig, dict[str, Any]]]:
+        """One (variant, config, grid point) per (variant, seed, grid point), in submission order."""
+        base = self.config.model_dump(exclude={"seed"})
+        points = self.points()
+        return [
+            (v, ExperimentConfig(**{**base, **point, "seed": s}), point)
+            for v in self.variants
+            for s in self.seeds
+            for point in points
+        ]
 
 
 class ExperimentPatch(BaseModel):
@@ -129,6 +223,10 @@ class Run(BaseModel):
     duration_s: float | None = Field(description="from first start to finish (or to now while running)")
     config: dict[str, Any]
     config_hash: str
+    grid_point: dict[str, Any] = Field(
+        description="the grid point applied over the experiment's config ({} without a grid, and for "
+        "one_at_a_time's default point)"
+    )
     code_version: str
     package_versions: dict[str, str]
 
@@ -154,6 +252,8 @@ class Experiment(BaseModel):
     variants: list[str]
     seeds: list[int]
     config: dict[str, Any]
+    grid: dict[str, list[Any]] = Field(description="the swept config fields and their values ({}: no grid)")
+    grid_mode: GridMode | None = Field(description="how the grid is spanned; null without a grid")
     tags: list[str] = Field(description="set by PATCH /experiments/{id}")
     notes: str = Field(description="set by PATCH /experiments/{id}")
     episodes_done: int

@@ -34,6 +34,7 @@ def run_view(run: RunRecord) -> Run:
         duration_s=(end - run.started_at).total_seconds() if end and run.started_at else None,
         config=run.config,
         config_hash=run.config_hash,
+        grid_point=run.grid_point,
         code_version=run.code_version,
         package_versions=run.package_versions,
     )
@@ -66,6 +67,8 @@ def experiment_view(catalog: Catalog, experiment: ExperimentRecord) -> Experimen
         variants=experiment.spec["variants"],
         seeds=experiment.spec["seeds"],
         config=experiment.spec["config"],
+        grid=experiment.spec.get("grid", {}),
+        grid_mode=experiment.spec.get("grid_mode"),
         tags=list(experiment.tags),
         notes=experiment.notes,
         episodes_done=sum(r.episodes_done for r in runs),

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import duckdb
+import pyarrow as pa
 
 from storage.database import Database
 
@@ -54,6 +55,10 @@ def _event(row: tuple) -> Event:
     return Event(row[0], row[1], row[2], row[3], row[4], json.loads(row[5]))
 
 
+def _data(state: tuple, extra: dict[str, Any] | None = None) -> str:
+    return json.dumps({**dict(zip(STATE_COLUMNS, state, strict=True)), **(extra or {})}, allow_nan=False)
+
+
 def record(
     cur: duckdb.DuckDBPyConnection, run_id: str, kind: str, at: dt.datetime, extra: dict[str, Any] | None = None
 ) -> None:
@@ -62,11 +67,38 @@ def record(
     assert kind in KINDS, kind
     row = cur.execute(f"SELECT experiment_id, {', '.join(STATE_COLUMNS)} FROM runs WHERE id = ?", [run_id]).fetchall()
     experiment_id, *state = row[0]
-    data = {**dict(zip(STATE_COLUMNS, state, strict=True)), **(extra or {})}
     cur.execute(
         "INSERT INTO events VALUES (nextval('event_order'), ?, ?, ?, ?, ?)",
-        [experiment_id, run_id, kind, at, json.dumps(data, allow_nan=False)],
+        [experiment_id, run_id, kind, at, _data(tuple(state), extra)],
     )
+
+
+def record_runs(cur: duckdb.DuckDBPyConnection, run_ids: list[str], kind: str, at: dt.datetime) -> None:
+    """``record`` for many runs at once (an experiment's creation): one read of their states and
+    one insert, the events numbered in the order of ``run_ids``."""
+    assert kind in KINDS, kind
+    if not run_ids:
+        return
+    rows = cur.execute(
+        f"SELECT id, experiment_id, {', '.join(STATE_COLUMNS)} FROM runs WHERE list_contains(?, id)", [run_ids]
+    ).fetchall()
+    state = {row[0]: row[1:] for row in rows}
+    ids = sorted(r[0] for r in cur.execute("SELECT nextval('event_order') FROM range(?)", [len(run_ids)]).fetchall())
+    table = pa.table(
+        {
+            "id": pa.array(ids, pa.int64()),
+            "experiment_id": [state[r][0] for r in run_ids],
+            "run_id": run_ids,
+            "kind": [kind] * len(run_ids),
+            "logged_at": pa.array([at] * len(run_ids), pa.timestamp("us", tz="UTC")),
+            "data": [_data(state[r][1:]) for r in run_ids],
+        }
+    )
+    cur.register("_events", table)
+    try:
+        cur.execute(f"INSERT INTO events ({COLUMNS}) SELECT {COLUMNS} FROM _events")
+    finally:
+        cur.unregister("_events")
 
 
 def after(

@@ -26,7 +26,7 @@ import datetime as dt
 import json
 import uuid
 from collections.abc import Sized
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import duckdb
@@ -47,7 +47,7 @@ from storage.states import (
 RUN_COLUMNS = (
     "id, experiment_id, variant, seed, config, config_hash, status, episodes_done, episodes_total, attempts, "
     "max_attempts, error, partial, cancel_requested, code_version, package_versions, worker, lease_expires_at, "
-    "created_at, started_at, finished_at, updated_at"
+    "created_at, started_at, finished_at, updated_at, grid_point"
 )
 EXPERIMENT_COLUMNS = "id, name, spec_hash, spec, created_at, tags, notes"
 FAILURES = (Outcome.LOST, Outcome.ERROR)  # the outcomes that use up one of a run's attempts
@@ -88,6 +88,7 @@ class RunRecord:
     started_at: dt.datetime | None
     finished_at: dt.datetime | None
     updated_at: dt.datetime
+    grid_point: dict[str, Any] = field(default_factory=dict)  # the sweep's overrides applied over the config
 
 
 @dataclass(frozen=True)
@@ -108,6 +109,7 @@ class NewRun:
     config: dict[str, Any]
     config_hash: str
     episodes_total: int
+    grid_point: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,7 @@ def _run(row: tuple) -> RunRecord:
     values[4] = json.loads(values[4])
     values[6] = RunStatus(values[6])
     values[15] = json.loads(values[15])
+    values[22] = json.loads(values[22]) if values[22] is not None else {}
     return RunRecord(*values)
 
 
@@ -224,33 +227,40 @@ class RunQueue(Database):
                     "created_at": created,
                 },
             )
-            versions = json.dumps(package_versions)
-            for run in runs:
-                run_id = new_id("run")
-                _insert(
-                    cur,
-                    "runs",
-                    {
-                        "id": run_id,
-                        "experiment_id": experiment.id,
-                        "variant": run.variant,
-                        "seed": run.seed,
-                        "config": json.dumps(run.config),
-                        "config_hash": run.config_hash,
-                        "status": RunStatus.QUEUED,
-                        "episodes_done": 0,
-                        "episodes_total": run.episodes_total,
-                        "attempts": 0,
-                        "max_attempts": max_attempts,
-                        "partial": False,
-                        "cancel_requested": False,
-                        "code_version": code_version,
-                        "package_versions": versions,
-                        "created_at": created,
-                        "updated_at": created,
-                    },
-                )
-                events.record(cur, run_id, events.RUN, created)
+            # One insert of every run (a sweep may hold thousands), queued in the order given.
+            n = len(runs)
+            order = sorted(r[0] for r in cur.execute("SELECT nextval('run_order') FROM range(?)", [n]).fetchall())
+            run_ids = [new_id("run") for _ in runs]
+            table = pa.table(
+                {
+                    "id": run_ids,
+                    "queue_order": pa.array(order, pa.int64()),
+                    "experiment_id": [experiment.id] * n,
+                    "variant": [run.variant for run in runs],
+                    "seed": pa.array([run.seed for run in runs], pa.int64()),
+                    "config": [json.dumps(run.config) for run in runs],
+                    "config_hash": [run.config_hash for run in runs],
+                    "status": [str(RunStatus.QUEUED)] * n,
+                    "episodes_done": pa.array([0] * n, pa.int32()),
+                    "episodes_total": pa.array([run.episodes_total for run in runs], pa.int32()),
+                    "attempts": pa.array([0] * n, pa.int32()),
+                    "max_attempts": pa.array([max_attempts] * n, pa.int32()),
+                    "partial": [False] * n,
+                    "cancel_requested": [False] * n,
+                    "code_version": [code_version] * n,
+                    "package_versions": [json.dumps(package_versions)] * n,
+                    "created_at": pa.array([created] * n, pa.timestamp("us", tz="UTC")),
+                    "updated_at": pa.array([created] * n, pa.timestamp("us", tz="UTC")),
+                    "grid_point": [json.dumps(run.grid_point) for run in runs],
+                }
+            )
+            cur.register("_runs", table)
+            try:
+                columns = ", ".join(table.column_names)
+                cur.execute(f"INSERT INTO runs ({columns}) SELECT {columns} FROM _runs")
+            finally:
+                cur.unregister("_runs")
+            events.record_runs(cur, run_ids, events.RUN, created)
             return experiment, True
 
     def get_experiment(self, experiment_id: str) -> ExperimentRecord | None:

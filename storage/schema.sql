@@ -34,8 +34,10 @@ CREATE TABLE IF NOT EXISTS runs (
     created_at        TIMESTAMPTZ NOT NULL,
     started_at        TIMESTAMPTZ,
     finished_at       TIMESTAMPTZ,
-    updated_at        TIMESTAMPTZ NOT NULL
+    updated_at        TIMESTAMPTZ NOT NULL,
+    grid_point        JSON DEFAULT '{}'   -- the sweep's config overrides of this run ({}: none)
 );
+ALTER TABLE runs ADD COLUMN IF NOT EXISTS grid_point JSON DEFAULT '{}';  -- files written before it existed
 CREATE TABLE IF NOT EXISTS attempts (
     run_id         VARCHAR NOT NULL,
     attempt        INTEGER NOT NULL,

@@ -84,7 +84,9 @@ def home(
 
 @router.get("/ui/new", response_class=HTMLResponse)
 def new_experiment() -> HTMLResponse:
-    return _page("new.html", fields=dashboard.form_fields(), variants=VARIANTS, presets=PRESETS)
+    # The form has no grid: a sweep's preset (ablation) is for `sanex submit --preset` and the API.
+    presets = {key: preset for key, preset in PRESETS.items() if "grid" not in preset}
+    return _page("new.html", fields=dashboard.form_fields(), variants=VARIANTS, presets=presets)
 
 
 @router.get("/ui/experiments/{experiment_id}", response_class=HTMLResponse)

@@ -1,4 +1,5 @@
-"""/experiments: submit, list, read, tag, cancel and delete experiments (one run per variant x seed)."""
+"""/experiments: submit, list, read, tag, cancel and delete experiments (one run per variant x seed
+x grid point)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from service.models import (
     Experiment,
     ExperimentCreate,
     ExperimentPatch,
+    GridError,
 )
 from service.views import experiment_status, experiment_view
 from storage.catalog import ExperimentActive, NewRun
@@ -36,12 +38,23 @@ router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 
 def spec_of(body: ExperimentCreate) -> dict:
-    return {
+    """What an idempotent submission compares. The grid is part of it only when there is one, so
+    an experiment without a grid keeps the spec (and hash) it had before grids existed."""
+    spec = {
         "name": body.name,
         "variants": list(body.variants),
         "seeds": list(body.seeds),
         "config": body.config.model_dump(mode="json", exclude={"seed"}),
     }
+    grid = body.grid_values()
+    if grid:
+        spec["grid"] = body.grid.model_dump(mode="json", include=set(grid))
+        spec["grid_mode"] = str(body.grid_mode)
+    return spec
+
+
+def _invalid(loc: tuple[str, ...], message: str) -> RequestValidationError:
+    return RequestValidationError([{"loc": loc, "type": "value_error", "msg": message}])
 
 
 @router.post(
@@ -53,31 +66,30 @@ def spec_of(body: ExperimentCreate) -> dict:
 def create_experiment(
     body: ExperimentCreate, response: Response, catalog: CatalogDep, settings: SettingsDep
 ) -> Experiment:
-    """One queued run per (variant, seed), the dearest variants first. An experiment above the
-    size cap (variants x seeds x episodes x steps_per_episode > `SANEX_MAX_DECISION_STEPS`) is a
-    `422` naming `config.episodes`; the same specification again answers the existing experiment
-    (`200`) unless `force`."""
-    cfg = body.config
-    work = len(body.variants) * len(body.seeds) * cfg.episodes * cfg.steps_per_episode
+    """One queued run per (variant, seed, grid point), the dearest variants first. An experiment
+    above the size cap (episodes x steps_per_episode summed over its runs, i.e. variants x seeds
+    x grid points x episodes x steps_per_episode without a grid over those two, >
+    `SANEX_MAX_DECISION_STEPS`) is a `422` naming `config.episodes`, one of more runs than every variant
+    x 1000 seeds a `422` naming `grid`, a grid point the config refuses one naming `grid.<field>`; the same
+    specification again answers the existing experiment (`200`) unless `force`."""
+    try:
+        configs = body.run_configs()
+    except GridError as exc:
+        raise _invalid(exc.loc, str(exc)) from None
+    work = sum(c.episodes * c.steps_per_episode for _, c, _ in configs)
     if work > settings.max_decision_steps:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("body", "config", "episodes"),
-                    "type": "value_error",
-                    "msg": "experiment too large: variants x seeds x episodes x steps_per_episode = "
-                    f"{work} decision steps, "
-                    f"above the cap of {settings.max_decision_steps}",
-                }
-            ]
+        raise _invalid(
+            ("body", "config", "episodes"),
+            "experiment too large: variants x seeds x grid points x episodes x steps_per_episode = "
+            f"{work} decision steps, above the cap of {settings.max_decision_steps}",
         )
     spec = spec_of(body)
     spec_hash = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
-    # Queued dearest variant first (see DEAREST_FIRST), seeds in the order given.
+    # Queued dearest variant first (see DEAREST_FIRST), then seeds and grid points in their order.
     runs = sorted(
         (
-            NewRun(variant, c.seed, c.model_dump(mode="json"), c.config_hash(), c.episodes)
-            for variant, c in body.run_configs()
+            NewRun(variant, c.seed, c.model_dump(mode="json"), c.config_hash(), c.episodes, point)
+            for variant, c, point in configs
         ),
         key=lambda run: DEAREST_FIRST.index(run.variant),
     )

@@ -1,0 +1,263 @@
+"""Sweeps (issue #23): an experiment's grid of config values against a real `sanex serve` (no
+embedded workers: what is accepted stays queued), its bad input, `sanex submit --grid`, the
+grid point stored in DuckDB, and the ablation preset's expansion."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import re
+import subprocess
+
+import duckdb
+import httpx
+import pytest
+
+from engine.config import ExperimentConfig
+from engine.grid import GridMode
+from service.client import PRESETS
+from service.models import MAX_RUNS, ExperimentCreate
+from service.routers.experiments import spec_of
+from storage.catalog import Catalog, NewRun
+from tests.helpers.server import SANEX
+
+CAP = 5000  # decision steps per experiment on this server
+TINY = {"episodes": 2, "steps_per_episode": 2}
+
+
+@pytest.fixture(scope="module")
+def server(serve):
+    return serve(workers=0, env={"SANEX_MAX_DECISION_STEPS": str(CAP)})
+
+
+def count(client: httpx.Client) -> tuple[int, int]:
+    return tuple(
+        int(client.get(path, params={"limit": 1}).headers["X-Total-Count"]) for path in ("/experiments", "/runs")
+    )
+
+
+def body(name: str, grid: dict, **extra) -> dict:
+    return {"name": name, "variants": ["baseline", "pca"], "seeds": [0, 1], "config": TINY, "grid": grid, **extra}
+
+
+def test_a_product_grid_runs_every_variant_seed_and_combination_with_its_config(client):
+    grid = {"cma_popsize": [8, 32], "standardize": [True, False]}
+    response = client.post("/experiments", json=body("product", grid))
+    assert response.status_code == 201, response.text
+    exp = response.json()
+    assert (exp["grid"], exp["grid_mode"]) == (grid, "product")
+    runs = exp["runs"]
+    points = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
+    expected = [(v, s, p) for v in ("pca", "baseline") for s in (0, 1) for p in points]  # dearest variant first
+    assert [(r["variant"], r["seed"], r["grid_point"]) for r in runs] == expected
+    for run in runs:
+        config = ExperimentConfig(**{**TINY, **run["grid_point"], "seed": run["seed"]})
+        assert run["config"] == config.model_dump(mode="json") and run["config_hash"] == config.config_hash()
+        assert client.get(f"/runs/{run['id']}").json()["grid_point"] == run["grid_point"]
+    listed = client.get("/runs", params={"experiment_id": exp["id"]}).json()
+    assert [r["grid_point"] for r in listed] == [r["grid_point"] for r in runs]
+
+
+def test_one_at_a_time_runs_the_default_point_once_and_each_other_value_alone(client):
+    # cma_popsize's default is 16: listed, it is the default point already. The fields come in
+    # the config's order (latent_dim before cma_popsize), whatever the body's order.
+    grid = {"cma_popsize": [8, 16, 32], "latent_dim": [3]}
+    response = client.post("/experiments", json=body("one at a time", grid, grid_mode="one_at_a_time"))
+    assert response.status_code == 201, response.text
+    exp = response.json()
+    assert exp["grid_mode"] == "one_at_a_time"
+    points = [{}, {"latent_dim": 3}, {"cma_popsize": 8}, {"cma_popsize": 32}]
+    assert [r["grid_point"] for r in exp["runs"]] == points * 4
+    for run in exp["runs"]:
+        assert run["config"] == ExperimentConfig(**{**TINY, **run["grid_point"], "seed": run["seed"]}).model_dump(
+            mode="json"
+        )
+
+
+def test_the_dashboard_shows_each_runs_grid_point(client):
+    grid = {"cma_popsize": [8], "search": ["lean"]}
+    exp = client.post("/experiments", json=body("dashboard", grid, grid_mode="one_at_a_time")).json()
+    page = client.get(f"/ui/experiments/{exp['id']}").text
+    assert "Grid point" in page and 'id="grid"' in page
+    cells = re.findall(r"<td data-grid-point>(.*?)</td>", page)
+    assert cells == ["default", "cma_popsize = 8", "search = lean"] * 4
+    plain = client.post("/experiments", json={**body("dashboard, no grid", {}), "grid": {}}).json()
+    assert "Grid point" not in client.get(f"/ui/experiments/{plain['id']}").text
+
+
+def test_an_experiment_without_a_grid_has_empty_grid_points(client):
+    exp = client.post("/experiments", json={**body("no grid", {}), "grid": {}}).json()
+    assert (exp["grid"], exp["grid_mode"]) == ({}, None)
+    assert [r["grid_point"] for r in exp["runs"]] == [{}] * 4
+
+
+def test_the_same_grid_again_is_the_same_experiment_and_another_is_not(client):
+    grid = {"cma_popsize": [8, 32], "kde_bandwidth": [0.25, 1.0]}
+    first = client.post("/experiments", json=body("idempotent", grid))
+    assert first.status_code == 201
+    reordered = {"kde_bandwidth": [0.25, 1.0], "cma_popsize": [8, 32]}  # the same grid, fields in another order
+    again = client.post("/experiments", json=body("idempotent", reordered))
+    assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
+    before = count(client)
+    for other in (
+        body("idempotent", {"cma_popsize": [8, 16], "kde_bandwidth": [0.25, 1.0]}),
+        body("idempotent", grid, grid_mode="one_at_a_time"),
+        body("idempotent", {}),
+    ):
+        response = client.post("/experiments", json=other)
+        assert response.status_code == 201 and response.json()["id"] != first.json()["id"], other
+    assert count(client)[0] == before[0] + 3
+
+
+def test_without_a_grid_the_specification_and_its_hash_are_what_they_were():
+    """An experiment stored before grids existed still dedupes: its spec has no grid keys."""
+    plain = {"name": "old", "variants": ["pca"], "seeds": [0, 1], "config": TINY}
+    for extra in ({}, {"grid": {}}, {"grid": {}, "grid_mode": "one_at_a_time"}):
+        spec = spec_of(ExperimentCreate.model_validate({**plain, **extra}))
+        assert spec == {**plain, "config": ExperimentCreate.model_validate(plain).config.model_dump(mode="json")}
+    swept = spec_of(ExperimentCreate.model_validate({**plain, "grid": {"latent_dim": [3, 8]}}))
+    assert (swept["grid"], swept["grid_mode"]) == ({"latent_dim": [3, 8]}, "product")
+
+
+@pytest.mark.parametrize(
+    "grid, extra, loc",
+    [
+        ({"no_such_field": [1]}, {}, ["body", "grid", "no_such_field"]),
+        ({"seed": [1, 2]}, {}, ["body", "grid", "seed"]),  # the seeds are `seeds`
+        ({"cma_popsize": 8}, {}, ["body", "grid", "cma_popsize"]),
+        ({"cma_popsize": None}, {}, ["body", "grid", "cma_popsize"]),
+        ({"cma_popsize": []}, {}, ["body", "grid", "cma_popsize"]),
+        ({"cma_popsize": [8, 8]}, {}, ["body", "grid", "cma_popsize"]),
+        ({"cma_popsize": ["8"]}, {}, ["body", "grid", "cma_popsize", 0]),
+        ({"cma_popsize": [8.5]}, {}, ["body", "grid", "cma_popsize", 0]),
+        ({"cma_popsize": [True]}, {}, ["body", "grid", "cma_popsize", 0]),
+        ({"cma_popsize": [1]}, {}, ["body", "grid", "cma_popsize", 0]),
+        ({"standardize": [1]}, {}, ["body", "grid", "standardize", 0]),
+        ({"search": ["fast"]}, {}, ["body", "grid", "search", 0]),
+        ({"noise_beta": [1.0, 3.5]}, {}, ["body", "grid", "noise_beta", 1]),
+        ({"noise_beta": [-0.1]}, {}, ["body", "grid", "noise_beta", 0]),
+        ({"kde_bandwidth": [0]}, {}, ["body", "grid", "kde_bandwidth", 0]),
+        ({"initial_joint_positions": [[0, 3, 0, 0, 0, 0, 0]]}, {}, ["body", "grid", "initial_joint_positions", 0, 1]),
+        ({"latent_dim": [3]}, {"grid_mode": "sideways"}, ["body", "grid_mode"]),
+        ({"ae_epochs": list(range(1, 102))}, {}, ["body", "grid", "ae_epochs"]),  # above 100 values
+        # The size cap counts every run: 2 variants x 2 seeds x 400 points x 4 steps > CAP.
+        ({"ae_epochs": list(range(1, 101)), "ae_hidden": [4, 8, 16, 32]}, {}, ["body", "config", "episodes"]),
+        # Episodes swept: the cap sums each run's own episodes x steps.
+        ({"episodes": [2, 700]}, {}, ["body", "config", "episodes"]),
+        # No experiment of more runs than every variant x 1000 seeds.
+        ({"ae_epochs": list(range(1, 101)), "ae_hidden": list(range(4, 104))}, {}, ["body", "grid"]),
+    ],
+)
+def test_bad_grids_are_refused_naming_the_field_and_nothing_is_written(client, grid, extra, loc):
+    before = count(client)
+    response = client.post("/experiments", json=body(f"bad {loc}", grid, **extra))
+    assert response.status_code == 422, response.text
+    assert loc in [item["loc"] for item in response.json()["detail"]], response.json()
+    assert count(client) == before
+
+
+def submit(server, *args):
+    return subprocess.run(
+        [SANEX, "submit", "--url", server.url, "--no-wait", *args], capture_output=True, text=True, timeout=60
+    )
+
+
+def test_submit_grid_reads_each_value_by_its_fields_type(server, client, tmp_path):
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY))
+    proc = submit(
+        server,
+        *("--variants", "pca", "--seeds", "0", "--config", str(config), "--name", "cli grid"),
+        *("--grid", "cma_popsize=8,32", "--grid", "kde_bandwidth=0.25,1", "--grid", "standardize=true"),
+        *("--grid", "search=lean", "--grid-mode", "one_at_a_time"),
+    )
+    assert proc.returncode == 0, proc.stderr
+    exp = client.get("/experiments", params={"name": "cli grid"}).json()[0]
+    assert exp["grid"] == {
+        "kde_bandwidth": [0.25, 1.0],
+        "cma_popsize": [8, 32],
+        "search": ["lean"],
+        "standardize": [True],
+    }
+    assert exp["grid_mode"] == "one_at_a_time"
+    assert len(exp["runs"]) == 1 + 2 + 2 + 1 + 1
+
+
+@pytest.mark.parametrize(
+    "grid, field",
+    [
+        ("cma_popsize=8,x", "grid.cma_popsize"),
+        ("cma_popsize=8.5", "grid.cma_popsize"),
+        ("kde_bandwidth=wide", "grid.kde_bandwidth"),
+        ("standardize=1", "grid.standardize"),
+        ("search=fast", "grid.search"),
+        ("noise_beta=3.5", "grid.noise_beta"),
+        ("cma_popsize=", "grid.cma_popsize"),
+        ("no_such_field=1", "grid.no_such_field"),
+        ("cma_popsize", "cma_popsize"),
+    ],
+)
+def test_submit_a_bad_grid_exits_2_naming_the_field_and_submits_nothing(server, client, grid, field):
+    before = count(client)
+    proc = submit(server, "--variants", "pca", "--seeds", "0", "--grid", grid)
+    assert proc.returncode == 2, proc.stderr
+    assert field in proc.stderr
+    assert count(client) == before
+
+
+def test_a_catalog_written_before_grids_reads_its_runs_with_no_grid_point(tmp_path):
+    path = tmp_path / "old.duckdb"
+    catalog = Catalog(path)
+    config = ExperimentConfig(**TINY)
+    catalog.create_experiment(
+        "old",
+        {},
+        "hash",
+        [NewRun("pca", 0, config.model_dump(mode="json"), config.config_hash(), 2)],
+        code_version="x",
+        package_versions={},
+        max_attempts=1,
+    )
+    catalog.close()
+    con = duckdb.connect(str(path))  # the runs table as it was before the column existed
+    con.execute("ALTER TABLE runs DROP COLUMN grid_point")
+    con.close()
+    catalog = Catalog(path)
+    (run,) = catalog.list_runs()
+    assert run.grid_point == {}
+    catalog.close()
+
+
+def test_the_ablation_preset_sweeps_each_knob_alone_around_the_defaults():
+    preset = PRESETS["ablation"]
+    spec = ExperimentCreate.model_validate(preset)
+    assert spec.grid_mode == GridMode.ONE_AT_A_TIME and spec.config.search == "lean"
+    knobs = (
+        "cma_popsize",
+        "cma_maxiter",
+        "cma_sigma0",
+        "kde_window_episodes",
+        "pca_window_episodes",
+        "kde_bandwidth",
+        "latent_dim",
+        "standardize",
+    )
+    assert set(spec.grid_values()) == set(knobs)
+    runs = spec.run_configs()
+    per_cell = len(spec.variants) * len(spec.seeds)
+    assert (set(spec.variants), len(spec.seeds)) == ({"pca", "autoencoder"}, 3)
+    points = [p for _, _, p in runs[: len(runs) // per_cell]]
+    assert points[0] == {} and points.count({}) == 1  # the default point, once per variant and seed
+    for knob in knobs:
+        values = [p[knob] for p in points if knob in p]
+        default = getattr(spec.config, knob)
+        assert values == preset["grid"][knob] and default not in values
+        if knob == "standardize":
+            assert values == [not default]
+        else:
+            assert min(values) < default < max(values) and len(values) == 2  # one below, one above
+    assert len(points) == 1 + 2 * (len(knobs) - 1) + 1
+    assert len(runs) == per_cell * len(points) <= MAX_RUNS
+    for _, config, point in runs:
+        assert all(getattr(config, knob) == value for knob, value in point.items())
+        assert (config.episodes, config.steps_per_episode) == (30, 50)
