@@ -75,12 +75,12 @@ def test_one_at_a_time_runs_the_default_point_once_and_each_other_value_alone(cl
 
 
 def test_the_dashboard_shows_each_runs_grid_point(client):
-    grid = {"cma_popsize": [8], "search": ["lean"]}
+    grid = {"cma_popsize": [8], "search": ["cma"]}
     exp = client.post("/experiments", json=body("dashboard", grid, grid_mode="one_at_a_time")).json()
     page = client.get(f"/ui/experiments/{exp['id']}").text
     assert "Grid point" in page and 'id="grid"' in page
     cells = re.findall(r"<td data-grid-point>(.*?)</td>", page)
-    assert cells == ["default", "cma_popsize = 8", "search = lean"] * 4
+    assert cells == ["default", "cma_popsize = 8", "search = cma"] * 4
     plain = client.post("/experiments", json={**body("dashboard, no grid", {}), "grid": {}}).json()
     assert "Grid point" not in client.get(f"/ui/experiments/{plain['id']}").text
 
@@ -169,14 +169,14 @@ def test_submit_grid_reads_each_value_by_its_fields_type(server, client, tmp_pat
         server,
         *("--variants", "pca", "--seeds", "0", "--config", str(config), "--name", "cli grid"),
         *("--grid", "cma_popsize=8,32", "--grid", "kde_bandwidth=0.25,1", "--grid", "standardize=true"),
-        *("--grid", "search=lean", "--grid-mode", "one_at_a_time"),
+        *("--grid", "search=cma", "--grid-mode", "one_at_a_time"),
     )
     assert proc.returncode == 0, proc.stderr
     exp = client.get("/experiments", params={"name": "cli grid"}).json()[0]
     assert exp["grid"] == {
         "kde_bandwidth": [0.25, 1.0],
         "cma_popsize": [8, 32],
-        "search": ["lean"],
+        "search": ["cma"],
         "standardize": [True],
     }
     assert exp["grid_mode"] == "one_at_a_time"
