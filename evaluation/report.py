@@ -58,6 +58,7 @@ from evaluation.encoders import (
     fit_shared_encoders,
     own_encoder,
 )
+from evaluation.figures import ControlWindow, DimensionCodes, first_dimension_codes
 from evaluation.metrics import (
     acceleration_jumps,
     entropy_per_dimension,
@@ -439,6 +440,8 @@ class FigureInputs:
     first_runs: dict[str, RunData]  # one run per variant, the lowest seed (Figs. 5.4, B.1-B.3)
     latent: list[LatentColumn]  # every Table 5.2 column at the last checkpoint (Fig. 5.5)
     autoencoder_runs: list[RunData]  # the autoencoder runs with training losses (Fig. 5.7)
+    first_dimension: DimensionCodes | None = None  # Fig. 5.1; None without an autoencoder run
+    control_window: ControlWindow | None = None  # Figs. 4.1, 4.2: from the stored control steps (the caller's)
 
 
 @dataclass(frozen=True)
@@ -548,11 +551,13 @@ def evaluate_experiment(
         ),
         runs=memo.entries(runs),
     )
+    shown = first_runs(runs)
     figures = FigureInputs(
         checkpoints=cps,
-        first_runs=first_runs(runs),
+        first_runs=shown,
         latent=latent,
         autoencoder_runs=[r for r in runs if r.variant == "autoencoder" and r.train_losses],
+        first_dimension=first_dimension_codes(shown, cps),
     )
     return ExperimentEvaluation(report, figures)
 

@@ -16,6 +16,7 @@ from storage.states import RunStatus
 
 T = TypeVar("T")
 USAGE_ERROR = 2  # argparse's own exit code for bad input
+REPORT_FORMATS = {"markdown": "markdown", "md": "markdown", "json": "json", "html": "html"}  # sanex's -> the service's
 URL_HELP = "the service (default $SANEX_URL, else http://127.0.0.1:8000; the token of $SANEX_TOKEN)"
 
 
@@ -229,18 +230,28 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from service.client import request
-
-    params = {"format": args.format}
+    """The experiment's report from the service, printed or written to ``-o`` (replaced if it
+    exists, as ``sanex pairs`` and ``record`` do); the HTML is one self-contained file."""
+    checkpoints = None
     if args.checkpoints:
-        params["checkpoints"] = args.checkpoints
-    print(
-        with_service(
-            args.url,
-            None,
-            lambda client: request(client.http, "GET", f"/experiments/{args.experiment_id}/report", params=params).text,
-        )
-    )
+        try:
+            checkpoints = [int(c) for c in args.checkpoints.split(",") if c.strip()]
+        except ValueError:
+            _fail(f"--checkpoints: a comma-separated list of integers is expected, got {args.checkpoints!r}")
+    out = None if args.output is None else Path(args.output)
+    if out is not None and (out.is_dir() or not out.parent.is_dir()):
+        _fail(f"-o {out}: not a file in an existing directory")
+    fmt = REPORT_FORMATS[args.format]
+    body = with_service(args.url, None, lambda client: client.report(args.experiment_id, checkpoints, fmt))
+    text = json.dumps(body, indent=2) + "\n" if fmt == "json" else body
+    if out is None:
+        print(text, end="" if text.endswith("\n") else "\n")
+        return 0
+    try:
+        out.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        _fail(f"-o {out}: {exc}")
+    print(f"wrote {out} ({len(text.encode()) / 1e3:.0f} kB)")
     return 0
 
 
@@ -382,12 +393,18 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("--quiet", action="store_true", help="no progress bars")
     submit.set_defaults(func=cmd_submit)
 
-    report = sub.add_parser("report", help="print an experiment's report (Markdown) from a running service")
+    report = sub.add_parser("report", help="print or write an experiment's report from a running service")
     report.add_argument("experiment_id")
     report.add_argument(
         "--checkpoints", help="comma-separated episode counts (default: quarters of the stored episodes)"
     )
-    report.add_argument("--format", choices=["markdown", "json", "html"], default="markdown")
+    report.add_argument(
+        "--format",
+        choices=list(REPORT_FORMATS),
+        default="markdown",
+        help="markdown (or md, the default), json, or html: one self-contained page, figures inline",
+    )
+    report.add_argument("-o", "--output", help="the file to write, replaced if it exists (default: print it)")
     report.add_argument("--url", help=URL_HELP)
     report.set_defaults(func=cmd_report)
 

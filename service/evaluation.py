@@ -5,6 +5,7 @@ recomputed only when missing or stale (another version, or more stored episodes)
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -19,14 +20,16 @@ from engine.config import ExperimentConfig
 from engine.variants import ENCODER_CHOICES, NOVELTY_VARIANTS
 from evaluation.data import RunData, check_checkpoints, run_data_from_tables
 from evaluation.encoders import TooFewPairs, fit_shared_encoders
+from evaluation.figures import control_window, window_run
 from evaluation.models import MetricEntry, Report
-from evaluation.report import METRICS_VERSION, evaluate_experiment, run_metrics
-from service import reports
+from evaluation.report import METRICS_VERSION, FigureInputs, evaluate_experiment, run_metrics
+from service.figures import FIGURE_FORMATS, FIGURES_VERSION
+from service.figures import figures as render_figures
 from storage.catalog import Catalog, RunRecord
 from storage.states import RunStatus
 
 CHECKPOINT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # the thesis reports after 50, 100, 150, 200 of 200 episodes
-REPORT = "report"  # the name of the report among the figures' names of one experiment's results
+REPORT = "report"  # the name of the report among the figures' names ("NAME.FORMAT") of one experiment's results
 
 
 class EvaluationError(ValueError):
@@ -68,7 +71,7 @@ class MetricsKey:
 
 @dataclass(frozen=True)
 class ReportKey:
-    """One result of an experiment: its report's JSON or a figure's PNG."""
+    """One result of an experiment: its report's JSON or a figure's PNG or SVG."""
 
     experiment_id: str
     key: str
@@ -210,12 +213,21 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
 # ----------------------------------------------------------------------------- the experiment report
 
 
+def _with_control_window(catalog: Catalog, inputs: FigureInputs) -> FigureInputs:
+    """``inputs`` with the window of Figs. 4.1 and 4.2, read from the stored control steps."""
+    run = window_run(inputs.first_runs)
+    if run is None:
+        return inputs
+    table = catalog.control_steps_table(run.run_id, episode_from=0, episode_to=0)
+    return dataclasses.replace(inputs, control_window=control_window(run, table))
+
+
 def _experiment_results(
     catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, names: Sequence[str]
 ) -> tuple[list[RunRecord], dict[str, bytes]]:
     """The experiment's runs, and its results by name: REPORT (the report's JSON) or a figure's
-    name (its PNG). On a miss the runs' data is loaded once and the report and, if a figure is
-    missing, every figure computed from it."""
+    "NAME.FORMAT" (its PNG or SVG). On a miss the runs' data is loaded once and the report and,
+    for each format a missing figure has, every figure in that format computed from it."""
     runs = [r for r in catalog.list_runs(experiment_id) if r.episodes_done > 0]
     if not runs:
         raise EvaluationError("experiment", "no run of this experiment has a stored episode yet")
@@ -223,30 +235,43 @@ def _experiment_results(
     data_key, suffix = _data_key(runs), ",".join(map(str, cps))
 
     def key(name: str) -> ReportKey:
-        return ReportKey(experiment_id, f"{REPORT}:{suffix}" if name == REPORT else f"figure:{name}:{suffix}", data_key)
+        figure = f"figure:v{FIGURES_VERSION}:{name}:{suffix}"
+        return ReportKey(experiment_id, f"{REPORT}:{suffix}" if name == REPORT else figure, data_key)
+
+    keys = {key(n): n for n in names}
 
     def compute(missing: list[ReportKey]) -> dict[ReportKey, bytes]:
         evaluation = evaluate_experiment([load_run(catalog, r) for r in runs], cps)
         out = {key(REPORT): json.dumps(evaluation.report.model_dump(mode="json"), allow_nan=False).encode()}
-        if any(k != key(REPORT) for k in missing):
-            out.update({key(name): png for name, png in reports.figures(evaluation.figures).items()})
+        wanted = {keys[k].rpartition(".")[2] for k in missing if keys[k] != REPORT}
+        formats = [f for f in FIGURE_FORMATS if f in wanted]
+        if formats:
+            inputs = _with_control_window(catalog, evaluation.figures)
+            for fmt in formats:
+                out.update({key(f"{name}.{fmt}"): body for name, body in render_figures(inputs, fmt).items()})
         return out
 
     with _enough_pairs():
-        values = cached(catalog, [key(n) for n in names], compute)
-    return runs, {name: values[key(name)] for name in names}
+        values = cached(catalog, list(keys), compute)
+    return runs, {name: values[k] for k, name in keys.items()}
 
 
 def report_cached(
     catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, figures: Sequence[str] = ()
 ) -> tuple[ExperimentReport, dict[str, bytes]]:
     """The experiment's report, and the PNGs of the named figures (from the same data)."""
-    runs, values = _experiment_results(catalog, experiment_id, checkpoints, [REPORT, *figures])
+    runs, values = _experiment_results(
+        catalog, experiment_id, checkpoints, [REPORT, *(f"{name}.png" for name in figures)]
+    )
     report = Report.model_validate_json(values.pop(REPORT))
     partial = any(r.status != RunStatus.SUCCEEDED for r in runs)
-    return ExperimentReport(**dict(report), experiment_id=experiment_id, partial=partial), values
+    pngs = {name: values[f"{name}.png"] for name in figures}
+    return ExperimentReport(**dict(report), experiment_id=experiment_id, partial=partial), pngs
 
 
-def figure_cached(catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, name: str) -> bytes:
-    """A figure of the experiment's report as PNG."""
-    return _experiment_results(catalog, experiment_id, checkpoints, [name])[1][name]
+def figure_cached(
+    catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, name: str, fmt: str = "png"
+) -> bytes:
+    """A figure of the experiment's report as PNG or SVG (``fmt``)."""
+    figure = f"{name}.{fmt}"
+    return _experiment_results(catalog, experiment_id, checkpoints, [figure])[1][figure]

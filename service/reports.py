@@ -1,40 +1,20 @@
 """Rendering of an experiment report (``evaluation.report.evaluate_experiment``): GitHub Markdown,
-self-contained HTML, and the thesis' figures as PNGs (matplotlib, Agg canvas, no pyplot state).
-
-Figures: "end_effector" (Fig. 5.4), "latent_density" (Fig. 5.5), "joint_positions"
-(Figs. B.1-B.3), "autoencoder_loss" (Fig. 5.7).
+and self-contained HTML with the figures of service/figures.py inline.
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import io
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the "3d" projection)
 
-from engine.config import JOINT_LIMITS_DEG, N_JOINTS
-from engine.density import gaussian_kde_log_density
 from engine.variants import LABELS
 from evaluation.models import Comparison, Report
-from evaluation.report import FigureInputs
+from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES
 
-FIGURE_NAMES: tuple[str, ...] = ("end_effector", "latent_density", "joint_positions", "autoencoder_loss")
-FIGURE_CAPTIONS = {
-    "end_effector": "Fig. 5.4: end-effector positions (x, y, z in m) of one run per variant (rows) "
-    "over the episodes up to each checkpoint (columns), coloured by episode.",
-    "latent_density": "Fig. 5.5: KDE density of compressed dimension 3 at the last checkpoint, per variant "
-    "under its own encoder (novelty variants) or a fitted one; ticks mark the data.",
-    "joint_positions": "Figs. B.1-B.3: positions of joints 2-6 (deg) over the decision steps of one run per variant; "
-    "dashed lines are the joint limits.",
-    "autoencoder_loss": "Fig. 5.7: per-epoch loss of the autoencoder training after episodes 1, 2 and the last "
-    "checkpoint, mean (line) and standard deviation (band) over seeds.",
-}
 MEASURE_LABELS = {
     "joint_grid_cells": "joint cells (4/joint)",
     "ee_voxels": "EE voxels (5 cm)",
@@ -43,9 +23,6 @@ MEASURE_LABELS = {
     "acceleration_jumps": "max accel. jump (rad/s²)",
     "peak_jerk": "peak jerk (rad/s³)",
 }
-MAX_SCATTER_POINTS = 4000  # per end-effector panel, evenly subsampled
-LATENT_DIMENSION = 2  # Fig. 5.5 shows the third compressed dimension
-JOINTS_SHOWN = (1, 2, 3, 4, 5)  # joints 2-6 (Figs. B.1-B.3)
 
 
 # ----------------------------------------------------------------------------- formatting
@@ -356,160 +333,3 @@ def render_html(report: Report, figures: dict[str, bytes], name: str | None = No
         )
     out += ["</body>", "</html>", ""]
     return "\n".join(out)
-
-
-# ----------------------------------------------------------------------------- figures
-
-
-def _png(fig: Figure) -> bytes:
-    FigureCanvasAgg(fig)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=90)
-    return buffer.getvalue()
-
-
-def _placeholder(title: str, message: str) -> bytes:
-    fig = Figure(figsize=(6, 2.5))
-    ax = fig.add_subplot()
-    ax.axis("off")
-    ax.set_title(title)
-    ax.text(0.5, 0.5, message, ha="center", va="center", transform=ax.transAxes)
-    return _png(fig)
-
-
-def _subsample(n: int, limit: int) -> np.ndarray:
-    return np.arange(n) if n <= limit else np.unique(np.linspace(0, n - 1, limit).astype(np.int64))
-
-
-def _end_effector_figure(inputs: FigureInputs) -> bytes:
-    shown, checkpoints = inputs.first_runs, inputs.checkpoints
-    rows, cols = len(shown), len(checkpoints)
-    height = 2.8 * rows + 0.6
-    fig = Figure(figsize=(3.2 * cols, height))
-    fig.subplots_adjust(left=0.02, right=0.94, bottom=0.02, top=1 - 0.6 / height, wspace=0.15, hspace=0.2)
-    points = [run.ee[: run.rows(max(checkpoints))] for run in shown.values()]
-    allp = np.concatenate(points) if points else np.zeros((1, 3))
-    lo, hi = allp.min(axis=0), allp.max(axis=0)
-    pad = np.maximum(0.05 * (hi - lo), 1e-3)
-    for i, (variant, run) in enumerate(shown.items()):
-        for j, c in enumerate(checkpoints):
-            ax = fig.add_subplot(rows, cols, i * cols + j + 1, projection="3d")
-            k = run.rows(c)
-            idx = _subsample(k, MAX_SCATTER_POINTS)
-            p = run.ee[idx]
-            ax.scatter(
-                p[:, 0], p[:, 1], p[:, 2], c=run.episode[idx], cmap="viridis", s=2, vmin=0, vmax=max(checkpoints) - 1
-            )
-            ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
-            ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
-            ax.set_zlim(lo[2] - pad[2], hi[2] + pad[2])
-            ax.set_title(f"{LABELS.get(variant, variant)} (seed {run.seed}), {c} ep.", fontsize=8)
-            ax.tick_params(labelsize=6)
-            ax.set_xlabel("x", fontsize=7)
-            ax.set_ylabel("y", fontsize=7)
-            ax.set_zlabel("z", fontsize=7)
-    fig.suptitle("End-effector positions (Fig. 5.4)")
-    return _png(fig)
-
-
-def _latent_density_figure(inputs: FigureInputs) -> bytes:
-    c = max(inputs.checkpoints)
-    columns = inputs.latent
-    n = len(columns)
-    ncols = min(4, n)
-    nrows = -(-n // ncols)
-    fig = Figure(figsize=(3.6 * ncols, 2.8 * nrows))
-    for i, col in enumerate(columns):
-        ax = fig.add_subplot(nrows, ncols, i + 1)
-        codes = col.codes
-        dim = min(LATENT_DIMENSION, codes.shape[1] - 1)
-        x = codes[:, dim]
-        h = col.bandwidth
-        grid = np.linspace(x.min() - 3 * h, x.max() + 3 * h, 400)
-        density = np.exp(gaussian_kde_log_density(grid[:, None], x[:, None], h))
-        ax.plot(grid, density, color="tab:blue")
-        ax.plot(x, np.full_like(x, -0.04 * density.max()), "|", color="k", markersize=6, alpha=0.5)
-        ax.set_title(f"{col.column.label} (seed {col.seed})", fontsize=9)
-        ax.set_xlabel(f"compressed dimension {dim + 1}", fontsize=8)
-        ax.set_ylabel("density", fontsize=8)
-        ax.tick_params(labelsize=7)
-    fig.suptitle(f"Density of the compressed representation after {c} episodes (Fig. 5.5)")
-    fig.tight_layout()
-    return _png(fig)
-
-
-def _joint_positions_figure(inputs: FigureInputs) -> bytes:
-    shown = inputs.first_runs
-    c = max(inputs.checkpoints)
-    rows, cols = len(JOINTS_SHOWN), len(shown)
-    fig = Figure(figsize=(3.6 * cols, 1.8 * rows))
-    for j, (variant, run) in enumerate(shown.items()):
-        q = np.degrees(run.pairs[: run.rows(c), :N_JOINTS])
-        steps = np.arange(len(q))
-        for i, joint in enumerate(JOINTS_SHOWN):
-            ax = fig.add_subplot(rows, cols, i * cols + j + 1)
-            ax.plot(steps, q[:, joint], linewidth=0.7)
-            limit = JOINT_LIMITS_DEG[joint]
-            ax.axhline(limit, color="grey", linestyle="--", linewidth=0.6)
-            ax.axhline(-limit, color="grey", linestyle="--", linewidth=0.6)
-            ax.tick_params(labelsize=6)
-            if i == 0:
-                ax.set_title(f"{LABELS.get(variant, variant)} (seed {run.seed})", fontsize=9)
-            if j == 0:
-                ax.set_ylabel(f"joint {joint + 1} (deg)", fontsize=8)
-            if i == rows - 1:
-                ax.set_xlabel("decision step", fontsize=8)
-    fig.suptitle(f"Joint positions over {c} episodes (Figs. B.1-B.3)")
-    fig.tight_layout()
-    return _png(fig)
-
-
-def _loss_episodes(checkpoints: list[int]) -> list[int]:
-    out: list[int] = []
-    for e in (1, 2, max(checkpoints)):
-        if e <= max(checkpoints) and e not in out:
-            out.append(e)
-    return out
-
-
-def _autoencoder_loss_figure(inputs: FigureInputs) -> bytes:
-    ae_runs = inputs.autoencoder_runs
-    if not ae_runs:
-        return _placeholder(
-            "Autoencoder loss (Fig. 5.7)", "no autoencoder runs with training losses in this experiment"
-        )
-    episodes = _loss_episodes(inputs.checkpoints)
-    fig = Figure(figsize=(3.6 * len(episodes), 3.0))
-    for i, e in enumerate(episodes):
-        ax = fig.add_subplot(1, len(episodes), i + 1)
-        curves = [r.train_losses[e - 1] for r in ae_runs if (e - 1) in r.train_losses]
-        length = min((len(cv) for cv in curves), default=0)
-        if not curves or not length:
-            ax.text(0.5, 0.5, "no losses", ha="center", va="center", transform=ax.transAxes)
-        else:
-            losses = np.array([cv[:length] for cv in curves], dtype=np.float64)
-            epochs = np.arange(1, length + 1)
-            mean = losses.mean(axis=0)
-            ax.plot(epochs, mean, color="tab:red", label=f"mean of {len(curves)} seed(s)")
-            if len(curves) > 1:
-                std = losses.std(axis=0, ddof=1)
-                ax.fill_between(epochs, mean - std, mean + std, color="tab:red", alpha=0.25, label="± std")
-            ax.legend(fontsize=7)
-        ax.set_title(f"after episode {e}", fontsize=9)
-        ax.set_xlabel("epoch", fontsize=8)
-        ax.set_ylabel("MSE loss", fontsize=8)
-        ax.tick_params(labelsize=7)
-    fig.suptitle("Autoencoder training loss (Fig. 5.7)")
-    fig.tight_layout()
-    return _png(fig)
-
-
-def figures(inputs: FigureInputs) -> dict[str, bytes]:
-    """The four figures as PNG bytes, keyed by FIGURE_NAMES (a placeholder image where the
-    experiment lacks what a figure needs, e.g. no autoencoder run for Fig. 5.7)."""
-    return {
-        "end_effector": _end_effector_figure(inputs),
-        "latent_density": _latent_density_figure(inputs),
-        "joint_positions": _joint_positions_figure(inputs),
-        "autoencoder_loss": _autoencoder_loss_figure(inputs),
-    }

@@ -1,24 +1,40 @@
-"""service.reports: Markdown and self-contained HTML of an experiment report, and its PNG figures."""
+"""service.reports and service.figures: Markdown and self-contained HTML of an experiment report,
+its figures as PNG and SVG, their routes and `sanex report`."""
 
 from __future__ import annotations
 
 import base64
+import dataclasses
+import io
 import re
+import subprocess
+import xml.etree.ElementTree as ET
 from html.parser import HTMLParser
 
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pytest
+from PIL import Image
 
 from engine.config import ExperimentConfig
+from engine.records import CMD, DQ, Q
 from engine.runner import JobSpec, run_job
 from evaluation.data import run_data_from_results
+from evaluation.encoders import own_encoder
+from evaluation.figures import control_window, first_dimension_codes, window_run
 from evaluation.report import evaluate_experiment, experiment_report
-from service.reports import FIGURE_NAMES, figures, render_html, render_markdown
+from service.figures import FIGURE_DPI, FIGURE_NAMES, PLACEHOLDER_ID, figures, loss_episodes
+from service.reports import render_html, render_markdown
+from tests.helpers.server import SANEX, wait_experiment
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CHECKPOINTS = [1, 3]
+TRAJECTORY_FIGURES = ("unblended_trajectory", "blended_trajectory")
 
 
 def make_run(variant: str, seed: int):
+    """A tiny real run: its RunData and the control steps it produced."""
     config = ExperimentConfig(
         episodes=3,
         steps_per_episode=10,
@@ -30,12 +46,18 @@ def make_run(variant: str, seed: int):
         kde_window_episodes=2,
     )
     run_id = f"{variant}-{seed}"
-    return run_data_from_results(run_id, variant, config, run_job(JobSpec(run_id, variant, config)))
+    results = list(run_job(JobSpec(run_id, variant, config)))
+    return run_data_from_results(run_id, variant, config, results), pa.concat_tables([r.control_steps for r in results])
 
 
 @pytest.fixture(scope="module")
-def runs():
-    return [make_run(v, s) for v in ("baseline", "pca", "autoencoder", "max_speed") for s in (0, 1)]
+def made():
+    return {f"{v}-{s}": make_run(v, s) for v in ("baseline", "pca", "autoencoder", "max_speed") for s in (0, 1)}
+
+
+@pytest.fixture(scope="module")
+def runs(made):
+    return [run for run, _ in made.values()]
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +71,20 @@ def report(evaluation):
 
 
 @pytest.fixture(scope="module")
-def figs(evaluation):
-    return figures(evaluation.figures)
+def inputs(evaluation, made):
+    """The figures' inputs as the service builds them: with the window of the stored control steps."""
+    run = window_run(evaluation.figures.first_runs)
+    return dataclasses.replace(evaluation.figures, control_window=control_window(run, made[run.run_id][1]))
+
+
+@pytest.fixture(scope="module")
+def figs(inputs):
+    return figures(inputs)
+
+
+@pytest.fixture(scope="module")
+def svgs(inputs):
+    return figures(inputs, "svg")
 
 
 class Images(HTMLParser):
@@ -129,9 +163,155 @@ def test_figures_work_without_autoencoder_runs(runs):
     some = [r for r in runs if r.variant in ("baseline", "pca")]
     figs = figures(evaluate_experiment(some, [2]).figures)
     assert tuple(figs) == FIGURE_NAMES and all(f.startswith(PNG_MAGIC) for f in figs.values())
+    svgs = figures(evaluate_experiment(some, [2]).figures, "svg")
+    placeholders = {name for name, svg in svgs.items() if has_placeholder(svg)}
+    assert placeholders == {"latent_dimension_1", "autoencoder_loss", *TRAJECTORY_FIGURES}  # no AE run, no window
 
 
 def test_html_shows_the_experiments_name_as_text(report, figs):
     page = render_html(report, figs, "<script>alert(1)</script> & co")
     assert "<script>" not in page
     assert "<h1>Experiment report: &lt;script&gt;alert(1)&lt;/script&gt; &amp; co</h1>" in page
+
+
+def has_placeholder(svg: bytes) -> bool:
+    return any(e.get("id") == PLACEHOLDER_ID for e in ET.fromstring(svg).iter())
+
+
+def png_dpi(png: bytes) -> tuple[float, float]:
+    return Image.open(io.BytesIO(png)).info["dpi"]
+
+
+def assert_valid_svg(svg: bytes) -> None:
+    root = ET.fromstring(svg)
+    assert root.tag == "{http://www.w3.org/2000/svg}svg", root.tag
+    assert float(root.get("width").removesuffix("pt")) > 100
+
+
+def test_every_figure_is_a_valid_svg_and_a_png_of_200_dpi_drawn_from_the_data(figs, svgs):
+    assert tuple(svgs) == FIGURE_NAMES
+    for name in FIGURE_NAMES:
+        assert_valid_svg(svgs[name])
+        assert not has_placeholder(svgs[name]), name  # this experiment has what every figure needs
+        assert figs[name].startswith(PNG_MAGIC)
+        assert min(png_dpi(figs[name])) >= FIGURE_DPI - 0.01, name  # pHYs stores whole pixels per metre
+    with pytest.raises(ValueError, match="unknown figure format"):
+        figures(None, "gif")
+
+
+@pytest.mark.parametrize(
+    "checkpoints, episodes",
+    [
+        ([50, 100, 150, 200], [1, 2, 150, 200]),
+        ([200], [1, 2, 150, 200]),
+        ([50, 100, 150, 250], [1, 2, 150, 200]),
+        ([160, 180], [1, 2, 150, 180]),
+        ([5, 10, 15, 20], [1, 2, 20]),
+        ([1, 3], [1, 2, 3]),
+        ([2], [1, 2]),
+        ([1], [1]),
+    ],
+)
+def test_fig_5_7_shows_the_losses_after_the_episodes_nearest_1_2_150_and_200(checkpoints, episodes):
+    assert loss_episodes(checkpoints) == episodes
+
+
+def test_figs_4_1_and_4_2_show_the_stored_control_steps_of_the_first_decision_steps(inputs, made):
+    window = inputs.control_window
+    run, stored = made[window.run_id]
+    assert (window.variant, window.seed) == ("baseline", 0) and window.steps == 3
+    rows = stored.filter(pc.and_(pc.equal(stored["episode"], 0), pc.less(stored["step"], 3)))
+    per = run.config.control_steps_per_decision
+    assert rows.num_rows == 3 * per
+    for names, values in ((Q, window.position), (DQ, window.velocity), (CMD, window.commanded)):
+        np.testing.assert_array_equal(values, np.column_stack([rows.column(c).to_numpy() for c in names]))
+    np.testing.assert_array_equal(window.actions, run.pairs[:3, 14:])
+    # Eq. 4.1: each decision step's commands run from the measured velocity at its start to its action
+    np.testing.assert_allclose(window.commanded[per - 1 :: per], window.actions)
+    changes = np.abs(window.actions[0] - window.start[7:]) + np.abs(np.diff(window.actions, axis=0)).sum(axis=0)
+    assert window.joint == int(np.argmax(changes))
+
+
+def test_fig_5_1_is_dimension_1_of_the_autoencoder_run_on_its_own_encoder(evaluation, runs):
+    codes = evaluation.figures.first_dimension
+    run = next(r for r in runs if r.variant == "autoencoder" and r.seed == 0)
+    assert (codes.run_id, codes.episodes, codes.dimension) == (run.run_id, 3, 0)  # 50 episodes, or all if fewer
+    np.testing.assert_array_equal(codes.codes, own_encoder(run, 3).encode(run.data(3))[:, 0])
+    assert first_dimension_codes(evaluation.figures.first_runs, [2]).episodes == 2
+    baseline = next(r for r in runs if r.variant == "baseline")
+    assert first_dimension_codes({"baseline": baseline}, [2]) is None
+
+
+# -- through the service ---------------------------------------------------------------------------
+
+TINY = {"episodes": 3, "steps_per_episode": 6, "cma_maxiter": 3, "cma_popsize": 6, "ae_epochs": 2}
+
+
+@pytest.fixture(scope="module")
+def server(serve):
+    return serve(workers=2)
+
+
+@pytest.fixture(scope="module")
+def experiment(server):
+    with server.client() as c:
+        body = {"name": "figures", "variants": ["baseline", "autoencoder"], "seeds": [0], "config": TINY}
+        exp = wait_experiment(c, c.post("/experiments", json=body).json()["id"])
+    assert exp["status"] == "succeeded"
+    return exp
+
+
+@pytest.mark.slow  # renders every figure in both formats
+def test_the_figure_routes_serve_every_figure_as_svg_and_as_png_of_200_dpi(client, experiment):
+    base = f"/experiments/{experiment['id']}/figures"
+    for name in FIGURE_NAMES:
+        svg = client.get(f"{base}/{name}.svg")
+        assert svg.status_code == 200 and svg.headers["content-type"] == "image/svg+xml", svg.text
+        assert_valid_svg(svg.content)
+        assert not has_placeholder(svg.content), name  # Figs. 4.1, 4.2 from the control steps the service stored
+        png = client.get(f"{base}/{name}.png")
+        assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+        assert min(png_dpi(png.content)) >= FIGURE_DPI - 0.01
+        assert client.get(f"{base}/{name}.svg").content == svg.content  # served from the cache
+    for path in (f"{base}/nope.svg", f"{base}/nope.png", f"{base}/end_effector.gif"):
+        assert client.get(path).status_code == 404
+    assert client.get(f"{base}/end_effector.svg", params={"checkpoints": "9"}).status_code == 422
+
+
+class Links(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.links: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        self.links += [v for k, v in attrs if k in ("src", "href", "srcset", "data", "poster") and v is not None]
+
+
+@pytest.mark.slow  # renders every figure
+def test_sanex_report_writes_one_self_contained_html_file(server, experiment, tmp_path):
+    out = tmp_path / "report.html"
+    out.write_text("an older report")
+    command = [SANEX, "report", experiment["id"], "--format", "html", "-o", str(out), "--url", server.url]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    page = out.read_text()
+    assert page.startswith("<!DOCTYPE html>") and "Table 5.2" in page  # the older file is replaced
+    parser = Links()
+    parser.feed(page)
+    assert len(parser.links) >= len(FIGURE_NAMES)
+    assert all(link.startswith(("data:", "#")) for link in parser.links), [x[:40] for x in parser.links]
+    assert "url(" not in page and "@import" not in page
+    md = tmp_path / "report.md"
+    proc = subprocess.run([*command[:3], "--format", "md", "-o", str(md), "--url", server.url], capture_output=True)
+    assert proc.returncode == 0 and md.read_text().startswith("# ")
+
+
+def test_sanex_report_of_an_unknown_experiment_exits_2_and_writes_nothing(server, tmp_path):
+    out = tmp_path / "report.html"
+    proc = subprocess.run(
+        [SANEX, "report", "exp_nope", "--format", "html", "-o", str(out), "--url", server.url],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "exp_nope" in proc.stderr and not out.exists()

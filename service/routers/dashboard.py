@@ -23,8 +23,9 @@ from engine.variants import LABELS, VARIANTS
 from service import dashboard
 from service.client import PRESETS
 from service.deps import CatalogDep, ExperimentDep, RunDep
+from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES
 from service.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION
-from service.reports import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, format_number
+from service.reports import MEASURE_LABELS, format_number
 from service.security import COOKIE, LOGIN_PATH, token_matches
 from service.views import experiment_view, run_detail
 from storage.events import EPISODE

@@ -12,6 +12,7 @@ from engine.variants import ENCODER_CHOICES
 from service import reports
 from service.deps import CatalogDep, ExperimentDep, RunDep
 from service.evaluation import EvaluationError, RunMetrics, figure_cached, report_cached, run_metrics_cached
+from service.figures import FIGURE_FORMATS, FIGURE_NAMES
 from service.models import INVALID, NOT_FOUND
 
 router = APIRouter(tags=["evaluation"])
@@ -79,7 +80,7 @@ def get_report(
     checkpoints: Checkpoints = None,
     format: Literal["json", "markdown", "html"] = "json",
 ) -> Response:
-    figures = reports.FIGURE_NAMES if format == "html" else ()
+    figures = FIGURE_NAMES if format == "html" else ()
     report, pngs = _guard(report_cached, catalog, experiment.id, _parse(checkpoints), figures)
     if format == "markdown":
         return PlainTextResponse(reports.render_markdown(report), media_type="text/markdown")
@@ -88,17 +89,31 @@ def get_report(
     return Response(content=json.dumps(report.model_dump(mode="json")), media_type="application/json")
 
 
-@router.get(
-    "/experiments/{experiment_id}/figures/{name}.png",
-    responses={
-        200: {"description": "A figure of the report as PNG", "content": {"image/png": {}}},
+def _figure(experiment, name: str, catalog, checkpoints: str | None, fmt: str) -> Response:
+    if name not in FIGURE_NAMES:
+        raise HTTPException(404, f"no figure {name!r}; figures: {', '.join(FIGURE_NAMES)}")
+    body = _guard(figure_cached, catalog, experiment.id, _parse(checkpoints), name, fmt)
+    return Response(content=body, media_type=FIGURE_FORMATS[fmt])
+
+
+def _figure_responses(fmt: str) -> dict:
+    return {
+        200: {"description": f"A figure of the report as {fmt.upper()}", "content": {FIGURE_FORMATS[fmt]: {}}},
         **NOT_FOUND,
         **INVALID,
         **CONFLICT,
-    },
-)
+    }
+
+
+@router.get("/experiments/{experiment_id}/figures/{name}.png", responses=_figure_responses("png"))
 def get_figure(experiment: ExperimentDep, name: str, catalog: CatalogDep, checkpoints: Checkpoints = None) -> Response:
-    if name not in reports.FIGURE_NAMES:
-        raise HTTPException(404, f"no figure {name!r}; figures: {', '.join(reports.FIGURE_NAMES)}")
-    png = _guard(figure_cached, catalog, experiment.id, _parse(checkpoints), name)
-    return Response(content=png, media_type="image/png")
+    """A figure of the report as PNG."""
+    return _figure(experiment, name, catalog, checkpoints, "png")
+
+
+@router.get("/experiments/{experiment_id}/figures/{name}.svg", responses=_figure_responses("svg"))
+def get_figure_svg(
+    experiment: ExperimentDep, name: str, catalog: CatalogDep, checkpoints: Checkpoints = None
+) -> Response:
+    """A figure of the report as SVG (dense data rasterised inside it)."""
+    return _figure(experiment, name, catalog, checkpoints, "svg")
