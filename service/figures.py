@@ -6,10 +6,11 @@
 (Fig. 5.7), "joint_positions" (Figs. B.1-B.3). A figure whose data the experiment lacks is a
 placeholder image saying so (its axes carry the SVG id ``PLACEHOLDER_ID``).
 
-Dense data stays bounded per panel whatever the experiment's size, so that the figures render
-in about the same time for 20 episodes as for 200: the end-effector scatter and the marks of
-the codes are evenly subsampled and drawn rasterised, at the same dpi, inside the SVG (axes,
-ticks and text stay vectors); a joint trace is drawn as its min/max envelope.
+Dense data stays bounded per panel whatever the experiment's size, so that the figures take
+about as long for 20 episodes as for 200: the end-effector scatter and the marks of the codes
+are evenly subsampled and drawn rasterised, at the same dpi, inside the SVG (axes, ticks and
+text stay vectors); a density curve is estimated from an even subsample of the codes; a joint
+trace is drawn as its min/max envelope.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ MAX_SCATTER_POINTS = 4000  # per end-effector panel, evenly subsampled
 MAX_RUG_POINTS = 2000  # tick marks of the data under a density curve, evenly subsampled
 TRACE_BUCKETS = 1000  # a joint trace is drawn as the envelope of this many runs of decision steps
 DENSITY_GRID_POINTS = 400  # where a density curve is evaluated
+MAX_DENSITY_POINTS = 10_000  # codes a density curve is estimated from, evenly subsampled
 LATENT_DIMENSION = 2  # Fig. 5.5 shows the third compressed dimension
 JOINTS_SHOWN = (1, 2, 3, 4, 5)  # joints 2-6 (Figs. B.1-B.3)
 LOSS_EPISODES = (1, 2, 150, 200)  # Fig. 5.7's panels: the losses after these episodes
@@ -196,7 +198,10 @@ def _density_grid(values: Sequence[np.ndarray], bandwidth: float) -> np.ndarray:
 
 
 def _density(grid: np.ndarray, x: np.ndarray, bandwidth: float) -> np.ndarray:
-    return np.exp(gaussian_kde_log_density(grid[:, None], x[:, None], bandwidth))
+    """The KDE (Eq. 5.2, one dimension) of ``x`` on ``grid``, from at most MAX_DENSITY_POINTS of
+    them evenly spaced in time (consecutive decision steps lie close: the curve keeps its shape)."""
+    shown = x[_subsample(len(x), MAX_DENSITY_POINTS)]
+    return np.exp(gaussian_kde_log_density(grid[:, None], shown[:, None], bandwidth))
 
 
 def _rug(ax: Axes, x: np.ndarray, height: float, marker: str) -> None:
@@ -394,8 +399,8 @@ _RENDER: dict[str, Callable[[FigureInputs], Figure]] = {
 assert tuple(_RENDER) == FIGURE_NAMES
 
 
-def figures(inputs: FigureInputs, fmt: str = "png") -> dict[str, bytes]:
-    """Every figure in ``fmt`` ("png" or "svg"), keyed by FIGURE_NAMES, each drawn once."""
+def figures(inputs: FigureInputs, fmt: str = "png", names: Sequence[str] = FIGURE_NAMES) -> dict[str, bytes]:
+    """The named figures (default: every one, in FIGURE_NAMES order) in ``fmt`` ("png" or "svg")."""
     if fmt not in FIGURE_FORMATS:
         raise ValueError(f"unknown figure format {fmt!r}; known: {', '.join(FIGURE_FORMATS)}")
-    return {name: _save(_RENDER[name](inputs), fmt) for name in FIGURE_NAMES}
+    return {name: _save(_RENDER[name](inputs), fmt) for name in names}
