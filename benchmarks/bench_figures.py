@@ -7,7 +7,8 @@ Not a test: prints a table and writes JSON (default benchmarks/results/bench_fig
 The figures' inputs are synthetic (random pairs, end-effector positions, codes and losses in
 the shapes an experiment of every variant would give them): what a figure costs depends on
 those shapes, not on the values. The time is that of drawing and saving one figure, as the
-service does on a cache miss; loading the runs and evaluating them is bench_protocol's.
+service does on a cache miss (wall and CPU time: on a shared machine the CPU time is the steadier
+of the two); loading the runs and evaluating them is bench_protocol's.
 """
 
 from __future__ import annotations
@@ -94,14 +95,16 @@ def main() -> None:
     rows, totals = [], {}
     for fmt in figures.FIGURE_FORMATS:
         for name in figures.FIGURE_NAMES:
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             body = figures.figures(inputs, fmt, [name])[name]
-            seconds = time.perf_counter() - start
-            totals[fmt] = totals.get(fmt, 0.0) + seconds
-            rows.append({"format": fmt, "figure": name, "seconds": round(seconds, 3), "bytes": len(body)})
-            print(f"{fmt}  {name:22s} {seconds:6.2f} s  {len(body) / 1e6:6.2f} MB", flush=True)
-    for fmt, seconds in totals.items():
-        print(f"{fmt}  every figure           {seconds:6.2f} s")
+            seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+            wall, used = totals.get(fmt, (0.0, 0.0))
+            totals[fmt] = (wall + seconds, used + cpu)
+            row = {"format": fmt, "figure": name, "seconds": round(seconds, 3), "cpu_s": round(cpu, 3)}
+            rows.append({**row, "bytes": len(body)})
+            print(f"{fmt}  {name:22s} {seconds:6.2f} s ({cpu:6.2f} s CPU)  {len(body) / 1e6:6.2f} MB", flush=True)
+    for fmt, (seconds, cpu) in totals.items():
+        print(f"{fmt}  every figure           {seconds:6.2f} s ({cpu:6.2f} s CPU)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
         json.dumps(
@@ -113,7 +116,8 @@ def main() -> None:
                 "variants": len(VARIANTS),
                 "dpi": figures.FIGURE_DPI,
                 "figures": rows,
-                "totals_s": {k: round(v, 3) for k, v in totals.items()},
+                "totals_s": {k: round(wall, 3) for k, (wall, _) in totals.items()},
+                "totals_cpu_s": {k: round(cpu, 3) for k, (_, cpu) in totals.items()},
             },
             indent=2,
         )

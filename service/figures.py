@@ -62,8 +62,8 @@ _SAVE_METADATA = {"png": None, "svg": {"Date": None}}  # no date: the same figur
 
 MAX_SCATTER_POINTS = 4000  # per end-effector panel, evenly subsampled
 MAX_RUG_POINTS = 2000  # tick marks of the data under a density curve, evenly subsampled
-TRACE_BUCKETS = 1000  # a joint trace is drawn as the envelope of this many runs of decision steps
-DENSITY_GRID_POINTS = 400  # where a density curve is evaluated
+TRACE_BUCKETS = 600  # a joint trace is drawn as the envelope of this many runs of decision steps
+DENSITY_GRID_POINTS = 200  # where a density curve is evaluated (far finer than its bandwidth)
 MAX_DENSITY_POINTS = 10_000  # codes a density curve is estimated from, evenly subsampled
 LATENT_DIMENSION = 2  # Fig. 5.5 shows the third compressed dimension
 JOINTS_SHOWN = (1, 2, 3, 4, 5)  # joints 2-6 (Figs. B.1-B.3)
@@ -117,8 +117,13 @@ def _adjust(fig: Figure, left: float, right: float, bottom: float, top: float, *
 
 
 def _differences(values: np.ndarray, before: float, dt: float) -> np.ndarray:
-    """(values[k] - values[k-1]) / dt per control step, values[-1] being ``before``."""
+    """The change per second from each control step to the next, ``before`` preceding the first."""
     return np.diff(np.concatenate([[before], values])) / dt
+
+
+def _held(ax: Axes, starts: np.ndarray, values: np.ndarray, dt: float, **style) -> None:
+    """Values held from each control step's start to the next, the last one's included."""
+    ax.step(np.append(starts, starts[-1] + dt), np.append(values, values[-1]), where="post", **style)
 
 
 def _trajectory_figure(window: ControlWindow | None, blended: bool) -> Figure:
@@ -146,7 +151,7 @@ def _trajectory_figure(window: ControlWindow | None, blended: bool) -> Figure:
     axes = fig.subplots(5, 1, sharex=True)
     axes[0].plot(np.concatenate([[0.0], ends]), np.concatenate([[q0], position]), color=NEW)
     axes[0].set_ylabel("position (rad)")
-    axes[1].step(starts, velocity, where="post", color=NEW, label="commanded")
+    _held(axes[1], starts, velocity, dt, color=NEW, label="commanded")
     if blended:
         axes[1].plot(ends, window.velocity[:, j], color="k", linestyle="--", linewidth=0.8, label="measured")
     for s, a in enumerate(window.actions[:, j]):
@@ -154,12 +159,12 @@ def _trajectory_figure(window: ControlWindow | None, blended: bool) -> Figure:
     axes[1].plot([], [], color="grey", linestyle=":", label="action")
     axes[1].legend(fontsize=7, loc="best")
     axes[1].set_ylabel("velocity (rad/s)")
-    axes[2].step(starts, acceleration, where="post", color=NEW)
+    _held(axes[2], starts, acceleration, dt, color=NEW)
     axes[2].set_ylabel("acceleration (rad/s²)")
-    axes[3].step(starts, jerk, where="post", color=NEW)
+    _held(axes[3], starts, jerk, dt, color=NEW)
     axes[3].set_ylabel("jerk (rad/s³)")
-    axes[4].step(starts, 1.0 - w_new, where="post", color=OLD, label="W1 (old action)")
-    axes[4].step(starts, w_new, where="post", color=NEW, label="W2 (new action)")
+    _held(axes[4], starts, 1.0 - w_new, dt, color=OLD, label="W1 (old action)")
+    _held(axes[4], starts, w_new, dt, color=NEW, label="W2 (new action)")
     axes[4].set_ylim(-0.05, 1.05)
     axes[4].set_ylabel("weight")
     axes[4].legend(fontsize=7, loc="center right")
@@ -286,7 +291,14 @@ def _end_effector_figure(inputs: FigureInputs) -> Figure:
             idx = _subsample(run.rows(c), MAX_SCATTER_POINTS)
             p = run.ee[idx]
             ax.scatter(
-                p[:, 0], p[:, 1], p[:, 2], c=colours.to_rgba(run.episode[idx] + 1), s=2, linewidths=0, rasterized=True
+                p[:, 0],
+                p[:, 1],
+                p[:, 2],
+                c=colours.to_rgba(run.episode[idx] + 1),
+                s=2,
+                linewidths=0,
+                depthshade=False,  # depth shading would change the colours that tell the episode
+                rasterized=True,
             )
             for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
                 axis.set_major_locator(MaxNLocator(AXIS_TICKS))

@@ -263,6 +263,7 @@ def test_schemathesis_finds_no_server_error_and_no_response_contradicting_the_sc
         "/experiments/{exp}/report",
         "/experiments/{exp}/recording.rrd",
         "/experiments/{exp}/figures/end_effector.png",
+        "/experiments/{exp}/figures/end_effector.svg",
     ],
 )
 def test_results_of_a_run_with_no_stored_episode_are_409(client, path):

@@ -12,6 +12,7 @@ from urllib.parse import urlsplit
 import pytest
 from playwright.sync_api import expect, sync_playwright
 
+from service.figures import FIGURE_NAMES
 from tests.helpers.server import wait_for
 
 pytestmark = pytest.mark.skipif(
@@ -135,7 +136,7 @@ def test_the_demo_preset_runs_to_100_percent_live_and_opens_its_report_figures_c
 
     page.click("#report-link")
     expect(page.locator("h1")).to_have_text("Experiment report: demo")
-    expect(page.locator("figure img")).to_have_count(4)
+    expect(page.locator("figure img")).to_have_count(len(FIGURE_NAMES))
     page.goto(experiment_page)
     with page.expect_navigation() as figure:
         page.locator("a.figure-link").first.click()
