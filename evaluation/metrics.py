@@ -145,17 +145,8 @@ def reconstruction_mse(inputs: np.ndarray, reconstructions: np.ndarray) -> float
     return float(np.mean((inputs - reconstructions) ** 2))
 
 
-def joint_grid_cells(
-    joint_positions: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    bins: int = JOINT_GRID_BINS,
-) -> int:
-    """Number of occupied cells of a ``bins``-per-joint grid over the box [lower, upper].
-
-    Positions on the upper edge go into the last bin; positions outside the box are
-    clipped into the edge cells.
-    """
+def _grid_cells(joint_positions: np.ndarray, lower: np.ndarray, upper: np.ndarray, bins: int) -> np.ndarray:
+    """Each row's cell of a ``bins``-per-joint grid over the box [lower, upper], (n, joints)."""
     q = np.asarray(joint_positions, dtype=np.float64)
     if q.ndim == 1:
         q = q[None, :]
@@ -167,11 +158,39 @@ def joint_grid_cells(
         raise ValueError("lower and upper must have one entry per joint")
     if not np.all(upper > lower):
         raise ValueError("every joint needs upper > lower")
-    if q.shape[0] == 0:
-        return 0
     fraction = (np.clip(q, lower, upper) - lower) / (upper - lower)
-    cells = np.minimum(np.floor(fraction * bins).astype(np.int64), bins - 1)
-    return int(np.unique(cells, axis=0).shape[0])
+    return np.minimum(np.floor(fraction * bins).astype(np.int64), bins - 1)
+
+
+def joint_grid_cells(
+    joint_positions: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    bins: int = JOINT_GRID_BINS,
+) -> int:
+    """Number of occupied cells of a ``bins``-per-joint grid over the box [lower, upper].
+
+    Positions on the upper edge go into the last bin; positions outside the box are
+    clipped into the edge cells.
+    """
+    cells = _grid_cells(joint_positions, lower, upper, bins)
+    return int(np.unique(cells, axis=0).shape[0]) if len(cells) else 0
+
+
+def joint_grid_cells_over_time(
+    joint_positions: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    ends: np.ndarray,
+    bins: int = JOINT_GRID_BINS,
+) -> np.ndarray:
+    """``joint_grid_cells`` of the first e rows for each e in ``ends`` (e.g. every episode's end),
+    in one pass: a cell counts from the first row that occupies it."""
+    cells = _grid_cells(joint_positions, lower, upper, bins)
+    if not len(cells):
+        return np.zeros(len(ends), dtype=np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    return np.searchsorted(np.sort(first), np.asarray(ends), side="left").astype(np.int64)
 
 
 def workspace_voxels(positions: np.ndarray, voxel_size: float = VOXEL_SIZE) -> int:

@@ -70,6 +70,7 @@ from evaluation.metrics import (
     acceleration_jumps,
     entropy_per_dimension,
     joint_grid_cells,
+    joint_grid_cells_over_time,
     knn_entropy,
     mean_kde_density,
     peak_jerk,
@@ -432,6 +433,19 @@ def _coverage_row(by: dict[str, dict[int, RunData]], memo: _Memo, c: int) -> Cov
     )
 
 
+def _coverage_over_episodes(
+    runs_in: dict[str, list[RunData]], episodes: int, lower: np.ndarray, upper: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Per variant, (seeds, episodes): each run's occupied joint-grid cells after each of its first
+    ``episodes`` episodes (the report's headline figure)."""
+
+    def curve(run: RunData) -> np.ndarray:
+        q = run.pairs[: run.rows(episodes), :N_JOINTS]
+        return joint_grid_cells_over_time(q, lower, upper, [run.rows(e) for e in range(1, episodes + 1)])
+
+    return {v: np.stack([curve(r) for r in runs]) for v, runs in runs_in.items()}
+
+
 @dataclass(frozen=True)
 class LatentColumn:
     """One Table 5.2 column for Fig. 5.5: the codes (n, d) of data[:c] of its run of the lowest
@@ -452,6 +466,7 @@ class FigureInputs:
     first_runs: dict[str, RunData]  # one run per variant, the lowest seed (Figs. 5.4, B.1-B.3)
     latent: list[LatentColumn]  # every Table 5.2 column at the last checkpoint (Fig. 5.5)
     autoencoder_runs: list[RunData]  # the autoencoder runs with training losses (Fig. 5.7)
+    coverage: dict[str, np.ndarray] | None = None  # variant -> (seeds, episodes) joint-grid cells after each episode
     first_dimension: DimensionCodes | None = None  # Fig. 5.1; None without an autoencoder run
     control_window: ControlWindow | None = None  # Figs. 4.1, 4.2: from the stored control steps (the caller's)
 
@@ -573,6 +588,7 @@ def evaluate_experiment(
         first_runs=shown,
         latent=latent,
         autoencoder_runs=[r for r in runs if r.variant == "autoencoder" and r.train_losses],
+        coverage=_coverage_over_episodes(runs_in, max(cps), memo.lower, memo.upper),
         first_dimension=first_dimension_codes(shown, cps),
     )
     return ExperimentEvaluation(report, figures)

@@ -1,7 +1,8 @@
 """The report's figures, from ``evaluation.report.FigureInputs``, as PNG (``FIGURE_DPI``) or SVG
 (matplotlib, Agg canvas, no pyplot state).
 
-"unblended_trajectory" (Fig. 4.1), "blended_trajectory" (Fig. 4.2), "latent_dimension_1"
+"coverage" (the report's headline: joint-grid coverage over the episodes), "unblended_trajectory"
+(Fig. 4.1), "blended_trajectory" (Fig. 4.2), "latent_dimension_1"
 (Fig. 5.1), "end_effector" (Fig. 5.4), "latent_density" (Fig. 5.5), "autoencoder_loss"
 (Fig. 5.7), "joint_positions" (Figs. B.1-B.3). A figure whose data the experiment lacks is a
 placeholder image saying so (its axes carry the SVG id ``PLACEHOLDER_ID``).
@@ -35,6 +36,8 @@ from evaluation.figures import ControlWindow
 from evaluation.report import FigureInputs
 
 FIGURE_CAPTIONS = {
+    "coverage": "Coverage over the episodes: occupied cells of the 4-per-joint grid over the joint limits after each "
+    "episode, per strategy, the mean over seeds (line) and ± one sample standard deviation (band).",
     "unblended_trajectory": "Fig. 4.1: position (rad), velocity (rad/s), acceleration (rad/s²) and jerk (rad/s³) of "
     "one joint over the first decision steps of one run, had each stored action been commanded at once (no "
     "blending; position integrated from the stored start), and the weights of the old (W1) and new (W2) action: "
@@ -56,7 +59,7 @@ FIGURE_CAPTIONS = {
 FIGURE_NAMES: tuple[str, ...] = tuple(FIGURE_CAPTIONS)
 FIGURE_FORMATS = {"png": "image/png", "svg": "image/svg+xml"}  # format -> media type
 FIGURE_DPI = 200
-FIGURES_VERSION = "2"  # part of the figures' cache key: bump on any change of how a figure looks
+FIGURES_VERSION = "3"  # part of the figures' cache key: bump on any change of how a figure looks
 PLACEHOLDER_ID = "placeholder"
 _SAVE_METADATA = {"png": None, "svg": {"Date": None}}  # no date: the same figure, the same SVG
 
@@ -401,7 +404,30 @@ def _episodes(c: int) -> str:
     return f"{c} episode" if c == 1 else f"{c} episodes"
 
 
+def _coverage_figure(inputs: FigureInputs) -> Figure:
+    curves = inputs.coverage or {}
+    if not curves:
+        return _placeholder("Coverage over the episodes", "no runs")
+    fig = Figure(figsize=(7.0, 4.0))
+    ax = fig.add_subplot()
+    for variant, cells in curves.items():
+        episodes = np.arange(1, cells.shape[1] + 1)
+        mean = cells.mean(axis=0)
+        (line,) = ax.plot(episodes, mean, label=f"{LABELS.get(variant, variant)} (n = {len(cells)})")
+        if len(cells) > 1:
+            sd = cells.std(axis=0, ddof=1)
+            ax.fill_between(episodes, mean - sd, mean + sd, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("occupied joint-grid cells (4 per joint)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.legend(fontsize=8, loc="upper left")
+    fig.suptitle("Coverage over the episodes")
+    fig.tight_layout()
+    return fig
+
+
 _RENDER: dict[str, Callable[[FigureInputs], Figure]] = {
+    "coverage": _coverage_figure,
     "unblended_trajectory": _unblended_trajectory_figure,
     "blended_trajectory": _blended_trajectory_figure,
     "latent_dimension_1": _first_dimension_figure,

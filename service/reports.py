@@ -17,6 +17,14 @@ from evaluation.models import Comparison, Report, ReportHeader, SeedStat
 from evaluation.verdicts import ALPHA
 from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES
 
+# Figures shown beside the tables they illustrate (after the last table whose title starts so);
+# the others follow the tables.
+FIGURES_BESIDE: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("Verdicts", ("coverage",)),
+    ("Table 5.2", ("latent_dimension_1", "latent_density")),
+    ("Table 5.6", ("autoencoder_loss",)),
+    ("Coverage", ("end_effector", "joint_positions")),
+)
 MEASURE_LABELS = {
     "joint_grid_cells": "joint cells (4/joint)",
     "ee_voxels": "EE voxels (5 cm)",
@@ -85,7 +93,6 @@ class _Table:
     rows: list[list[_Cell]]
     caption: str = ""
     notes: list[str] = field(default_factory=list)
-    thesis: bool = False  # copies a thesis table: its spread may be shown as the thesis' variance
 
 
 def _stat_cell(stat: SeedStat, index: int | None = None, spread: Spread = "sd") -> _Cell:
@@ -159,7 +166,6 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
                 f"Entropy (1000 bins over each dimension's own range), {thesis_words}. Novelty data on its own "
                 "encoder; other data on the encoder of that kind of the same seed's novelty run (fitted on the "
                 "data itself without one). Best (highest) in bold.",
-                thesis=True,
             )
         )
 
@@ -183,7 +189,6 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
                 rows,
                 f"Mean KDE density (bandwidth 0.5) of the codes, {thesis_words}. Best (lowest) in bold.",
                 [f"{label}: {source}" for label, source in sources.items()],
-                thesis=True,
             )
         )
 
@@ -200,7 +205,6 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
                 rows,
                 f"Reconstruction MSE of each novelty variant's own encoder on its data, {thesis_words}. "
                 "Best (lowest) in bold.",
-                thesis=True,
             )
         )
 
@@ -413,8 +417,9 @@ figcaption, .caption { color: #555; font-size: 0.9em; }
 def render_html(
     report: Report, figures: dict[str, bytes], header: ReportHeader | None = None, spread: Spread = "sd"
 ) -> str:
-    """A self-contained HTML page: what render_markdown shows and every figure inline (base64
-    PNG); the experiment's name as text, whatever it holds."""
+    """A self-contained HTML page: what render_markdown shows, every figure inline (base64 PNG)
+    beside the table it illustrates (FIGURES_BESIDE), the rest after the tables; the
+    experiment's name as text, whatever it holds."""
     e = html.escape
     title = _title(header)
     out = [
@@ -431,7 +436,18 @@ def render_html(
     out += [f"<p>{e(line)}</p>" for line in _preamble(report, header)]
     out += ["<details><summary>Choices</summary><ul>"]
     out += [f"<li>{e(k)}: {e(v)}</li>" for k, v in report.choices.items()] + ["</ul></details>"]
-    for table in _tables(report, spread):
+
+    def figure(name: str) -> str:
+        caption = FIGURE_CAPTIONS.get(name, name)
+        data = base64.b64encode(figures[name]).decode("ascii")
+        return (
+            f'<figure id="{e(name)}"><img src="data:image/png;base64,{data}" alt="{e(caption)}">'
+            f"<figcaption>{e(caption)}</figcaption></figure>"
+        )
+
+    placed: set[str] = set()
+    tables = _tables(report, spread)
+    for i, table in enumerate(tables):
         out.append(f"<h2>{e(table.title)}</h2>")
         if table.caption:
             out.append(f'<p class="caption">{e(table.caption)}</p>')
@@ -447,15 +463,16 @@ def render_html(
         out.append("</tbody></table>")
         if table.notes:
             out.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in table.notes) + "</ul>")
-    names = [n for n in FIGURE_NAMES if n in figures] + [n for n in figures if n not in FIGURE_NAMES]
-    if names:
+        following = tables[i + 1].title if i + 1 < len(tables) else ""
+        for prefix, names in FIGURES_BESIDE:  # after the last table of its kind
+            if table.title.startswith(prefix) and not following.startswith(prefix):
+                beside = [n for n in names if n in figures and n not in placed]
+                out += [figure(n) for n in beside]
+                placed.update(beside)
+    rest = [n for n in FIGURE_NAMES if n in figures and n not in placed]
+    rest += [n for n in figures if n not in FIGURE_NAMES and n not in placed]
+    if rest:
         out.append("<h2>Figures</h2>")
-    for name in names:
-        caption = FIGURE_CAPTIONS.get(name, name)
-        data = base64.b64encode(figures[name]).decode("ascii")
-        out.append(
-            f'<figure id="{e(name)}"><img src="data:image/png;base64,{data}" alt="{e(caption)}">'
-            f"<figcaption>{e(caption)}</figcaption></figure>"
-        )
+    out += [figure(n) for n in rest]
     out += ["</body>", "</html>", ""]
     return "\n".join(out)

@@ -12,6 +12,7 @@ from evaluation.metrics import (
     entropy_bits,
     entropy_per_dimension,
     joint_grid_cells,
+    joint_grid_cells_over_time,
     knn_entropy,
     mean_kde_density,
     peak_jerk,
@@ -145,6 +146,17 @@ def test_joint_grid_cells_hand_placed_points():
     assert joint_grid_cells(along, lower, upper, bins=2) == 2
     assert joint_grid_cells(along, lower, upper, bins=1) == 1
     assert joint_grid_cells(np.empty((0, 3)), lower, upper) == 0
+
+
+def test_joint_grid_cells_over_time_counts_each_cell_from_its_first_visit():
+    lower, upper = np.zeros(2), np.ones(2)
+    # 2 bins a joint: (0,0), (0,0) again, (1,0), (0,0) again, (1,1).
+    q = np.array([[0.1, 0.1], [0.2, 0.2], [0.9, 0.1], [0.1, 0.1], [0.9, 0.9]])
+    ends = np.array([0, 1, 2, 3, 4, 5])
+    assert joint_grid_cells_over_time(q, lower, upper, ends, bins=2).tolist() == [0, 1, 1, 2, 2, 3]
+    for e in ends[1:]:  # the same as counting the first e rows afresh
+        assert joint_grid_cells_over_time(q, lower, upper, [e], bins=2)[0] == joint_grid_cells(q[:e], lower, upper, 2)
+    assert joint_grid_cells_over_time(np.empty((0, 2)), lower, upper, [0, 3]).tolist() == [0, 0]
 
 
 def test_workspace_voxels_same_and_next_voxel():

@@ -352,3 +352,29 @@ def test_sanex_report_of_an_unknown_experiment_exits_2_and_writes_nothing(server
         timeout=60,
     )
     assert proc.returncode == 2 and "exp_nope" in proc.stderr and not out.exists()
+
+
+def test_the_headline_figure_is_each_runs_coverage_after_each_episode(evaluation, runs):
+    from evaluation.data import default_joint_limits
+    from evaluation.metrics import joint_grid_cells
+
+    lower, upper = default_joint_limits()
+    curves = evaluation.figures.coverage
+    assert list(curves) == list(evaluation.report.variants)
+    run = next(r for r in runs if r.variant == "pca" and r.seed == 1)
+    by_hand = [joint_grid_cells(run.pairs[: run.rows(e), :7], lower, upper) for e in range(1, max(CHECKPOINTS) + 1)]
+    assert curves["pca"][1].tolist() == by_hand  # seeds in order: 0, 1
+
+
+def test_html_places_figures_beside_the_tables_they_illustrate(report, figs):
+    page = render_html(report, figs)
+    figures_at = {m.group(1): m.start() for m in re.finditer(r'<figure id="([^"]*)"', page)}
+    headings = {m.group(1): m.start() for m in re.finditer(r"<h2>([^<]*)</h2>", page)}
+    assert min(headings.values()) == headings["Verdicts"]
+    first_table = min(pos for title, pos in headings.items() if title.startswith("Table 5.2"))
+    assert headings["Verdicts"] < figures_at["coverage"] < first_table  # the headline, before the thesis' tables
+    shared = headings[next(t for t in headings if t.startswith("Shared encoder"))]
+    table_56 = headings[next(t for t in headings if t.startswith("Table 5.6"))]
+    assert table_56 < figures_at["autoencoder_loss"] < shared
+    assert figures_at["latent_density"] < table_56
+    assert set(figures_at) == set(FIGURE_NAMES)  # every figure once
