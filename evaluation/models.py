@@ -8,9 +8,11 @@ lists the header's class last among its bases: pydantic puts the fields of the l
 
 from __future__ import annotations
 
-from typing import Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel
+from pydantic import BaseModel, model_serializer
+
+from engine.grid import GridMode
 
 T = TypeVar("T")
 
@@ -235,6 +237,59 @@ class CoverageTable(BaseModel):
     rows: list[CoverageRow]
 
 
+# ----------------------------------------------------------------------------- sweeps
+
+
+class SweepSpec(BaseModel):
+    """An experiment's grid as the evaluation reads it: the swept fields, how the grid was
+    spanned (engine.grid), every run's grid point, and the point whose runs the thesis' tables
+    are of (one_at_a_time: the default point {}; product: the first point)."""
+
+    fields: list[str]
+    mode: GridMode
+    points: dict[str, dict[str, Any]]  # run id -> its grid point
+    reference_point: dict[str, Any]
+
+
+# The thesis' measures a sweep shows beside the coverage measures: Eq. 5.1 (averaged over the
+# compressed dimensions, whose number may be swept), Eq. 5.2 and Eq. 5.3.
+SWEEP_THESIS_MEASURES: tuple[str, ...] = ("entropy", "mean_density", "reconstruction_mse")
+
+
+class SweepStat(SeedStat):
+    """A seed stat with the sample standard deviation (ddof=1; None with fewer than two values)."""
+
+    sd: float | None
+
+
+class SweepPoint(BaseModel):
+    """One swept value of a field: each measure over the runs at it."""
+
+    value: Any
+    measures: dict[str, SweepStat]  # measure -> stat over the runs (seeds; in a product, other fields too)
+
+
+class SweepCurve(BaseModel):
+    """One swept field of one variant, value by value."""
+
+    field: str
+    variant: str
+    points: list[SweepPoint]
+
+
+class SweepSection(BaseModel):
+    """Each measure against each swept value, per field and variant, at one checkpoint."""
+
+    title: str = "Sweep: each measure against each swept value"
+    checkpoint: int
+    mode: GridMode
+    fields: list[str]
+    measures: list[str]
+    reference_point: dict[str, Any]  # the thesis' tables and figures above are of its runs
+    choices: dict[str, str]
+    curves: list[SweepCurve]
+
+
 # ----------------------------------------------------------------------------- the report
 
 
@@ -253,3 +308,12 @@ class Report(BaseModel):
     shared_encoder: SharedEncoderTable
     coverage: CoverageTable
     runs: dict[str, list[MetricEntry]]  # run id -> every entry the tables used
+    sweep: SweepSection | None = None  # only for an experiment with a grid
+
+    @model_serializer(mode="wrap")
+    def _without_absent_sweep(self, handler: Any) -> dict[str, Any]:
+        # A report without a grid is the JSON it was before sweeps existed: no "sweep" key.
+        data = handler(self)
+        if self.sweep is None:
+            data.pop("sweep", None)
+        return data

@@ -23,13 +23,16 @@ Choices where the thesis is silent (also in ``CHOICES``, which every report carr
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from engine.config import N_JOINTS
 from engine.density import gaussian_kde_log_density
+from engine.grid import GridMode
 from engine.variants import (
     ABBREVIATIONS,
     CONTROL_VARIANTS,
@@ -71,6 +74,7 @@ from evaluation.metrics import (
 from evaluation.models import (
     COVERAGE_MEASURES,
     EXPLORATION_MEASURES,
+    SWEEP_THESIS_MEASURES,
     CodeMetrics,
     Column,
     Comparison,
@@ -92,6 +96,11 @@ from evaluation.models import (
     Smoothness,
     Speeds,
     StatRow,
+    SweepCurve,
+    SweepPoint,
+    SweepSection,
+    SweepSpec,
+    SweepStat,
     Table52,
     Table53,
     Table56,
@@ -366,18 +375,24 @@ def _stat(entries: Sequence[MetricEntry], values: Iterable) -> SeedStat:
     return seed_stat(list(values), [e.run_id for e in entries])
 
 
+def _coverage_values(cv: CoverageMetrics) -> dict[str, int | float | None]:
+    """Every coverage measure of one run, smoothness flattened (None where not available)."""
+    smooth = cv.smoothness
+    return {
+        "joint_grid_cells": cv.joint_grid_cells,
+        "ee_voxels": cv.ee_voxels,
+        "knn_entropy": cv.knn_entropy,
+        "mean_abs_action_deg_s": cv.mean_abs_action_deg_s,
+        "acceleration_jumps": None if smooth is None else smooth.acceleration_jumps,
+        "peak_jerk": None if smooth is None else smooth.peak_jerk,
+    }
+
+
 def _coverage_stats(runs: Sequence[RunData], covs: Sequence[CoverageMetrics]) -> CoverageMeasures[SeedStat]:
     """The seed stats of every coverage measure (smoothness flattened) over the runs of one variant."""
     ids = [r.run_id for r in runs]
-    smooth = [cv.smoothness for cv in covs]
-    return CoverageMeasures[SeedStat](
-        joint_grid_cells=seed_stat([cv.joint_grid_cells for cv in covs], ids),
-        ee_voxels=seed_stat([cv.ee_voxels for cv in covs], ids),
-        knn_entropy=seed_stat([cv.knn_entropy for cv in covs], ids),
-        mean_abs_action_deg_s=seed_stat([cv.mean_abs_action_deg_s for cv in covs], ids),
-        acceleration_jumps=seed_stat([None if s is None else s.acceleration_jumps for s in smooth], ids),
-        peak_jerk=seed_stat([None if s is None else s.peak_jerk for s in smooth], ids),
-    )
+    values = [_coverage_values(cv) for cv in covs]
+    return CoverageMeasures[SeedStat](**{m: seed_stat([v[m] for v in values], ids) for m in COVERAGE_MEASURES})
 
 
 def _coverage_row(by: dict[str, dict[int, RunData]], memo: _Memo, c: int) -> CoverageRow:
@@ -419,6 +434,84 @@ def _coverage_row(by: dict[str, dict[int, RunData]], memo: _Memo, c: int) -> Cov
     )
 
 
+# ----------------------------------------------------------------------------- sweeps
+
+SWEEP_MEASURES: tuple[str, ...] = COVERAGE_MEASURES + SWEEP_THESIS_MEASURES
+SWEEP_ENCODER_KIND = "pca"  # for the runs without an encoder of their own: deterministic, as the shared one
+SWEEP_MEMBERS = {
+    GridMode.PRODUCT: "every run of the variant, grouped by the field's value: the other fields' values pooled "
+    "(a main effect), so n counts seeds x the other fields' combinations",
+    GridMode.ONE_AT_A_TIME: "the runs of the default point (the field at the config's value) and of the points "
+    "changing this field alone, grouped by its value; n counts seeds",
+}
+
+
+def _sweep_choices(mode: GridMode) -> dict[str, str]:
+    return {
+        "checkpoint": "the report's last checkpoint",
+        "members": SWEEP_MEMBERS[mode],
+        "config": "each run measured with its own config (latent_dim, standardize, kde_bandwidth, windows...), "
+        "so a measure against a swept encoder setting shows the setting's effect on the measure too",
+        "encoder": "a pca or autoencoder run's own encoder; other variants a PCA fitted on data[:c]",
+        "entropy": "Eq. 5.1 averaged over the compressed dimensions",
+        "spread": "mean ± sample standard deviation (ddof=1) over the runs at a value; None with one run",
+    }
+
+
+def _sweep_measures(memo: _Memo, run: RunData, c: int) -> dict[str, int | float | None]:
+    """Every measure of a sweep for one run at checkpoint c, under the run's own config."""
+    entry = memo.entry(run, c, "own" if run.variant in NOVELTY_VARIANTS else SWEEP_ENCODER_KIND)
+    return {
+        **_coverage_values(memo.coverage(run, c)),
+        "entropy": float(np.mean(entry.entropy)),
+        "mean_density": entry.mean_density,
+        "reconstruction_mse": entry.reconstruction_mse,
+    }
+
+
+def _sweep_stat(values: Sequence[Any], run_ids: Sequence[str]) -> SweepStat:
+    stat = seed_stat(values, run_ids)
+    return SweepStat(**dict(stat), sd=None if stat.variance is None else math.sqrt(stat.variance))
+
+
+def _in_order(values: Iterable[Any]) -> list[Any]:
+    """The distinct values: ascending where all are numbers, else in the order first met."""
+    distinct = list(dict.fromkeys(values))
+    numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in distinct)
+    return sorted(distinct) if numbers else distinct
+
+
+def sweep_section(runs: Sequence[RunData], sweep: SweepSpec, c: int, memo: _Memo | None = None) -> SweepSection:
+    """Each measure (SWEEP_MEASURES) against each value of each swept field, per variant, at
+    checkpoint c: mean ± sample sd over the runs at the value (``SWEEP_MEMBERS[sweep.mode]``)."""
+    memo = memo or _Memo(None, None)
+    measured = {r.run_id: _sweep_measures(memo, r, c) for r in sorted(runs, key=run_order)}
+    curves = []
+    for field in sweep.fields:
+        for variant in (v for v in VARIANTS if any(r.variant == v for r in runs)):
+            members = [
+                r
+                for r in sorted(runs, key=run_order)
+                if r.variant == variant and (sweep.mode == GridMode.PRODUCT or set(sweep.points[r.run_id]) <= {field})
+            ]
+            points = []
+            for value in _in_order(getattr(r.config, field) for r in members):
+                at = [r for r in members if getattr(r.config, field) == value]
+                ids = [r.run_id for r in at]
+                stats = {m: _sweep_stat([measured[i][m] for i in ids], ids) for m in SWEEP_MEASURES}
+                points.append(SweepPoint(value=value, measures=stats))
+            curves.append(SweepCurve(field=field, variant=variant, points=points))
+    return SweepSection(
+        checkpoint=c,
+        mode=sweep.mode,
+        fields=list(sweep.fields),
+        measures=list(SWEEP_MEASURES),
+        reference_point=dict(sweep.reference_point),
+        choices=_sweep_choices(sweep.mode),
+        curves=curves,
+    )
+
+
 @dataclass(frozen=True)
 class LatentColumn:
     """One Table 5.2 column for Fig. 5.5: the codes (n, d) of data[:c] of its run of the lowest
@@ -439,6 +532,7 @@ class FigureInputs:
     first_runs: dict[str, RunData]  # one run per variant, the lowest seed (Figs. 5.4, B.1-B.3)
     latent: list[LatentColumn]  # every Table 5.2 column at the last checkpoint (Fig. 5.5)
     autoencoder_runs: list[RunData]  # the autoencoder runs with training losses (Fig. 5.7)
+    sweep: SweepSection | None = None  # the sweep's figure, of an experiment with a grid
 
 
 @dataclass(frozen=True)
@@ -452,12 +546,17 @@ def evaluate_experiment(
     checkpoints: Iterable[int],
     joint_lower: np.ndarray | None = None,
     joint_upper: np.ndarray | None = None,
+    sweep: SweepSpec | None = None,
 ) -> ExperimentEvaluation:
     """The report of one experiment (all runs, all variants present, any seeds): Tables 5.2, 5.3,
     5.6, a shared-encoder table, coverage comparisons and the per-run metrics; and its figures'
-    inputs, each encoder fitted once for both."""
-    by = runs_by_variant(runs)
+    inputs, each encoder fitted once for both. With a ``sweep``, the tables and figures are of
+    the runs at its reference point and the sweep section of every run."""
     cps = check_runs_checkpoints(runs, checkpoints)
+    every_run = list(runs)
+    if sweep is not None:
+        runs = [r for r in runs if sweep.points[r.run_id] == sweep.reference_point]
+    by = runs_by_variant(runs)
     check_compatible(runs)
     memo = _Memo(joint_lower, joint_upper)
     shared = fit_shared_encoders(runs, cps)
@@ -529,6 +628,7 @@ def evaluate_experiment(
         enc = memo.own(run, last) if col.encoder == "own" else memo.fitted(run, col.encoder, last)
         latent.append(LatentColumn(col, run.run_id, run.seed, enc.encode(run.data(last)), run.config.kde_bandwidth))
 
+    section = None if sweep is None else sweep_section(every_run, sweep, last, memo)
     report = Report(
         metrics_version=METRICS_VERSION,
         checkpoints=cps,
@@ -546,13 +646,15 @@ def evaluate_experiment(
             spread_factor=SPREAD_FACTOR,
             rows=rows_cov,
         ),
-        runs=memo.entries(runs),
+        runs=memo.entries(every_run),
+        sweep=section,
     )
     figures = FigureInputs(
         checkpoints=cps,
         first_runs=first_runs(runs),
         latent=latent,
         autoencoder_runs=[r for r in runs if r.variant == "autoencoder" and r.train_losses],
+        sweep=section,
     )
     return ExperimentEvaluation(report, figures)
 
@@ -562,6 +664,7 @@ def experiment_report(
     checkpoints: Iterable[int],
     joint_lower: np.ndarray | None = None,
     joint_upper: np.ndarray | None = None,
+    sweep: SweepSpec | None = None,
 ) -> Report:
     """The report of evaluate_experiment, without the figures' inputs."""
-    return evaluate_experiment(runs, checkpoints, joint_lower, joint_upper).report
+    return evaluate_experiment(runs, checkpoints, joint_lower, joint_upper, sweep).report

@@ -10,16 +10,17 @@ import json
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import pyarrow as pa
 from pydantic import BaseModel, Field
 
 from engine.config import ExperimentConfig
+from engine.grid import GridMode, grid_points
 from engine.variants import ENCODER_CHOICES, NOVELTY_VARIANTS
 from evaluation.data import RunData, check_checkpoints, run_data_from_tables
 from evaluation.encoders import TooFewPairs, fit_shared_encoders
-from evaluation.models import MetricEntry, Report
+from evaluation.models import MetricEntry, Report, SweepSpec
 from evaluation.report import METRICS_VERSION, evaluate_experiment, run_metrics
 from service import reports
 from storage.catalog import Catalog, RunRecord
@@ -210,6 +211,22 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
 # ----------------------------------------------------------------------------- the experiment report
 
 
+def sweep_spec(spec: dict[str, Any], runs: Sequence[RunRecord]) -> SweepSpec | None:
+    """The grid of an experiment's specification as the evaluation reads it; None without one.
+    The thesis' tables are of the runs at the grid's first point (one_at_a_time: the default)."""
+    grid = spec.get("grid")
+    if not grid:
+        return None
+    mode = GridMode(spec["grid_mode"])
+    base = ExperimentConfig(**spec["config"]).model_dump(mode="json")
+    return SweepSpec(
+        fields=list(grid),
+        mode=mode,
+        points={r.id: r.grid_point for r in runs},
+        reference_point=grid_points(grid, mode, base)[0],
+    )
+
+
 def _experiment_results(
     catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, names: Sequence[str]
 ) -> tuple[list[RunRecord], dict[str, bytes]]:
@@ -219,6 +236,12 @@ def _experiment_results(
     runs = [r for r in catalog.list_runs(experiment_id) if r.episodes_done > 0]
     if not runs:
         raise EvaluationError("experiment", "no run of this experiment has a stored episode yet")
+    experiment = catalog.get_experiment(experiment_id)
+    sweep = None if experiment is None else sweep_spec(experiment.spec, runs)
+    if sweep is not None and not any(r.grid_point == sweep.reference_point for r in runs):
+        raise EvaluationError(
+            "experiment", f"no run of the grid point {sweep.reference_point} (the tables') has a stored episode yet"
+        )
     cps = _checkpoints(checkpoints, min(r.episodes_done for r in runs))
     data_key, suffix = _data_key(runs), ",".join(map(str, cps))
 
@@ -226,7 +249,7 @@ def _experiment_results(
         return ReportKey(experiment_id, f"{REPORT}:{suffix}" if name == REPORT else f"figure:{name}:{suffix}", data_key)
 
     def compute(missing: list[ReportKey]) -> dict[ReportKey, bytes]:
-        evaluation = evaluate_experiment([load_run(catalog, r) for r in runs], cps)
+        evaluation = evaluate_experiment([load_run(catalog, r) for r in runs], cps, sweep=sweep)
         out = {key(REPORT): json.dumps(evaluation.report.model_dump(mode="json"), allow_nan=False).encode()}
         if any(k != key(REPORT) for k in missing):
             out.update({key(name): png for name, png in reports.figures(evaluation.figures).items()})

@@ -2,7 +2,8 @@
 self-contained HTML, and the thesis' figures as PNGs (matplotlib, Agg canvas, no pyplot state).
 
 Figures: "end_effector" (Fig. 5.4), "latent_density" (Fig. 5.5), "joint_positions"
-(Figs. B.1-B.3), "autoencoder_loss" (Fig. 5.7).
+(Figs. B.1-B.3), "autoencoder_loss" (Fig. 5.7); and "sweep" (each measure against each swept
+value, a band over the seeds) for an experiment with a grid.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,10 +23,11 @@ from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the "3d" proje
 from engine.config import JOINT_LIMITS_DEG, N_JOINTS
 from engine.density import gaussian_kde_log_density
 from engine.variants import LABELS
-from evaluation.models import Comparison, Report
+from evaluation.models import Comparison, Report, SweepSection, SweepStat
 from evaluation.report import FigureInputs
 
 FIGURE_NAMES: tuple[str, ...] = ("end_effector", "latent_density", "joint_positions", "autoencoder_loss")
+SWEEP_FIGURE = "sweep"  # only an experiment with a grid has it
 FIGURE_CAPTIONS = {
     "end_effector": "Fig. 5.4: end-effector positions (x, y, z in m) of one run per variant (rows) "
     "over the episodes up to each checkpoint (columns), coloured by episode.",
@@ -34,7 +37,16 @@ FIGURE_CAPTIONS = {
     "dashed lines are the joint limits.",
     "autoencoder_loss": "Fig. 5.7: per-epoch loss of the autoencoder training after episodes 1, 2 and the last "
     "checkpoint, mean (line) and standard deviation (band) over seeds.",
+    SWEEP_FIGURE: "Sweep: each measure (columns) against each value of each swept field (rows) at the last "
+    "checkpoint, per variant: mean (line) and sample standard deviation (band) over the runs at a value.",
 }
+
+
+def figure_names(spec: dict[str, Any]) -> tuple[str, ...]:
+    """The figures of an experiment of this specification: the thesis', and the sweep's with a grid."""
+    return (*FIGURE_NAMES, SWEEP_FIGURE) if spec.get("grid") else FIGURE_NAMES
+
+
 MEASURE_LABELS = {
     "joint_grid_cells": "joint cells (4/joint)",
     "ee_voxels": "EE voxels (5 cm)",
@@ -42,6 +54,9 @@ MEASURE_LABELS = {
     "mean_abs_action_deg_s": "mean |a| (deg/s)",
     "acceleration_jumps": "max accel. jump (rad/s²)",
     "peak_jerk": "peak jerk (rad/s³)",
+    "entropy": "entropy, mean over dims (bits)",
+    "mean_density": "mean density (Eq. 5.2)",
+    "reconstruction_mse": "reconstruction MSE (Eq. 5.3)",
 }
 MAX_SCATTER_POINTS = 4000  # per end-effector panel, evenly subsampled
 LATENT_DIMENSION = 2  # Fig. 5.5 shows the third compressed dimension
@@ -244,6 +259,45 @@ def _tables(report: Report) -> list[_Table]:
                     "Novelty variants against the uniform and max-speed controls, with both mean |a| beside.",
                 )
             )
+    if report.sweep is not None:
+        tables += _sweep_tables(report.sweep)
+    return tables
+
+
+def format_sweep_stat(stat: SweepStat) -> str:
+    """mean ± sample sd (n) over the runs at a swept value; "n/a" where not available."""
+    return f"{format_number(stat.mean)} ± {format_variance(stat.sd)} (n={stat.n})"
+
+
+def format_value(value: Any) -> str:
+    """A swept value as its JSON says it (true, 0.25, "lean", [0, 0.1, ...])."""
+    return json.dumps(value)
+
+
+def _point(point: dict[str, Any]) -> str:
+    return ", ".join(f"{k} = {format_value(v)}" for k, v in point.items()) or "the config itself"
+
+
+def _sweep_tables(sweep: SweepSection) -> list[_Table]:
+    tables = []
+    for swept in sweep.fields:
+        rows = []
+        for curve in (c for c in sweep.curves if c.field == swept):
+            for point in curve.points:
+                rows.append(
+                    [_Cell(LABELS.get(curve.variant, curve.variant)), _Cell(format_value(point.value))]
+                    + [_Cell(format_sweep_stat(point.measures[m])) for m in sweep.measures]
+                )
+        tables.append(
+            _Table(
+                f"Sweep of {swept} after {_episodes(sweep.checkpoint)}",
+                ["Variant", swept] + [MEASURE_LABELS[m] for m in sweep.measures],
+                rows,
+                f"Mean ± sample standard deviation (n runs) at each value of {swept} ({sweep.mode}: "
+                f"{sweep.choices['members']}).",
+                [] if tables else [f"{k}: {v}" for k, v in sweep.choices.items() if k != "members"],
+            )
+        )
     return tables
 
 
@@ -265,6 +319,11 @@ def _preamble(report: Report) -> tuple[str, list[str]]:
         f"Metrics version {report.metrics_version}; checkpoints (episodes): "
         f"{', '.join(str(c) for c in report.checkpoints)}; variants: {seeds}.",
     ]
+    if report.sweep is not None:
+        lines.append(
+            f"A sweep of {', '.join(report.sweep.fields)} ({report.sweep.mode}): the thesis' tables are of the runs "
+            f"at grid point {_point(report.sweep.reference_point)}; the sweep's tables of every run."
+        )
     choices = [f"{k}: {v}" for k, v in report.choices.items()]
     return " ".join(lines), choices
 
@@ -344,7 +403,8 @@ def render_html(report: Report, figures: dict[str, bytes], name: str | None = No
         out.append("</tbody></table>")
         if table.notes:
             out.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in table.notes) + "</ul>")
-    names = [n for n in FIGURE_NAMES if n in figures] + [n for n in figures if n not in FIGURE_NAMES]
+    names = [n for n in (*FIGURE_NAMES, SWEEP_FIGURE) if n in figures]
+    names += [n for n in figures if n not in names]
     if names:
         out.append("<h2>Figures</h2>")
     for name in names:
@@ -504,12 +564,49 @@ def _autoencoder_loss_figure(inputs: FigureInputs) -> bytes:
     return _png(fig)
 
 
+def _sweep_figure(sweep: SweepSection) -> bytes:
+    """A panel per (swept field, measure): per variant the mean over the runs at each value and a
+    band of ± one sample standard deviation. Numbers are placed by value, other values
+    (booleans, choices) evenly in their order."""
+    rows, cols = len(sweep.fields), len(sweep.measures)
+    fig = Figure(figsize=(2.8 * cols, 2.3 * rows + 0.6))
+    for i, swept in enumerate(sweep.fields):
+        curves = [c for c in sweep.curves if c.field == swept]
+        for j, measure in enumerate(sweep.measures):
+            ax = fig.add_subplot(rows, cols, i * cols + j + 1)
+            for k, curve in enumerate(curves):
+                values = [p.value for p in curve.points]
+                numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+                x = np.array(values if numeric else range(len(values)), dtype=np.float64)
+                stats = [p.measures[measure] for p in curve.points]
+                mean = np.array([np.nan if s.mean is None else s.mean for s in stats], dtype=np.float64)
+                sd = np.array([np.nan if s.sd is None else s.sd for s in stats], dtype=np.float64)
+                color = f"C{k}"
+                ax.plot(x, mean, marker="o", markersize=3, color=color, label=LABELS.get(curve.variant, curve.variant))
+                ax.fill_between(x, mean - sd, mean + sd, color=color, alpha=0.2)
+                if not numeric:
+                    ax.set_xticks(x, [format_value(v) for v in values])
+            ax.tick_params(labelsize=6)
+            if i == 0:
+                ax.set_title(MEASURE_LABELS[measure], fontsize=8)
+            if j == 0:
+                ax.set_ylabel(swept, fontsize=8)
+                ax.legend(fontsize=6)
+    fig.suptitle(f"Sweep after {_episodes(sweep.checkpoint)} ({sweep.mode}): mean ± sd over the runs at each value")
+    fig.tight_layout()
+    return _png(fig)
+
+
 def figures(inputs: FigureInputs) -> dict[str, bytes]:
     """The four figures as PNG bytes, keyed by FIGURE_NAMES (a placeholder image where the
-    experiment lacks what a figure needs, e.g. no autoencoder run for Fig. 5.7)."""
-    return {
+    experiment lacks what a figure needs, e.g. no autoencoder run for Fig. 5.7), and the
+    sweep's (SWEEP_FIGURE) for an experiment with a grid."""
+    out = {
         "end_effector": _end_effector_figure(inputs),
         "latent_density": _latent_density_figure(inputs),
         "joint_positions": _joint_positions_figure(inputs),
         "autoencoder_loss": _autoencoder_loss_figure(inputs),
     }
+    if inputs.sweep is not None:
+        out[SWEEP_FIGURE] = _sweep_figure(inputs.sweep)
+    return out

@@ -7,19 +7,25 @@ from __future__ import annotations
 import itertools
 import json
 import re
+import statistics
 import subprocess
 
 import duckdb
 import httpx
+import numpy as np
 import pytest
 
 from engine.config import ExperimentConfig
-from engine.grid import GridMode
+from engine.grid import GridMode, grid_points
+from evaluation.data import RunData
+from evaluation.models import SweepSpec
+from evaluation.report import coverage_metrics, evaluate_experiment
 from service.client import PRESETS
 from service.models import MAX_RUNS, ExperimentCreate
+from service.reports import SWEEP_FIGURE, figures, format_number, format_variance, render_markdown
 from service.routers.experiments import spec_of
 from storage.catalog import Catalog, NewRun
-from tests.helpers.server import SANEX
+from tests.helpers.server import SANEX, wait_experiment
 
 CAP = 5000  # decision steps per experiment on this server
 TINY = {"episodes": 2, "steps_per_episode": 2}
@@ -261,3 +267,179 @@ def test_the_ablation_preset_sweeps_each_knob_alone_around_the_defaults():
     for _, config, point in runs:
         assert all(getattr(config, knob) == value for knob, value in point.items())
         assert (config.episodes, config.steps_per_episode) == (30, 50)
+
+
+# -- the report's sweep section, over real runs -----------------------------------------------------
+SWEPT = {"episodes": 3, "steps_per_episode": 8, "cma_maxiter": 4, "cma_popsize": 8, "search": "lean"}
+SWEEP_GRID = {"latent_dim": [3, 5], "cma_popsize": [4]}  # latent_dim 5 and cma_popsize 8: the default point
+
+
+@pytest.fixture(scope="module")
+def running(serve):
+    return serve(workers=2)
+
+
+@pytest.fixture(scope="module")
+def swept(running):
+    """A one-at-a-time sweep and the same experiment without a grid, both run to their end."""
+    with running.client() as client:
+        spec = {"variants": ["pca", "baseline"], "seeds": [0, 1], "config": SWEPT}
+        grid = client.post(
+            "/experiments", json={**spec, "name": "sweep", "grid": SWEEP_GRID, "grid_mode": "one_at_a_time"}
+        ).json()
+        plain = client.post("/experiments", json={**spec, "name": "no sweep"}).json()
+        return wait_experiment(client, grid["id"], 300), wait_experiment(client, plain["id"], 300)
+
+
+def without_ids(value):
+    """A report's part without the run ids (two experiments' runs of the same configs compare equal)."""
+    if isinstance(value, dict):
+        return {k: without_ids(v) for k, v in value.items() if k not in ("run_ids", "encoder_runs", "encoder_source")}
+    if isinstance(value, list):
+        return [without_ids(v) for v in value]
+    return value
+
+
+@pytest.mark.slow
+def test_the_sweep_section_shows_each_measure_against_each_value_from_the_runs_own_metrics(running, swept):
+    exp, _ = swept
+    assert exp["status"] == "succeeded" and len(exp["runs"]) == 2 * 2 * 3
+    with running.client() as client:
+        report = client.get(f"/experiments/{exp['id']}/report").json()
+        sweep = report["sweep"]
+        assert (sweep["fields"], sweep["mode"], sweep["reference_point"]) == (
+            ["latent_dim", "cma_popsize"],
+            "one_at_a_time",
+            {},
+        )
+        c = sweep["checkpoint"]
+        assert c == max(report["checkpoints"]) == SWEPT["episodes"]
+        measured = {}
+        for run in exp["runs"]:
+            encoder = "own" if run["variant"] == "pca" else "pca"
+            response = client.get(f"/runs/{run['id']}/metrics", params={"checkpoints": c, "encoder": encoder})
+            (entry,) = response.json()["checkpoints"]
+            assert len(entry["entropy"]) == run["config"]["latent_dim"]  # encoded with the run's own config
+            smooth = entry["smoothness"] or {}
+            measured[run["id"]] = {
+                **{m: entry[m] for m in ("joint_grid_cells", "ee_voxels", "knn_entropy", "mean_abs_action_deg_s")},
+                "acceleration_jumps": smooth.get("acceleration_jumps"),
+                "peak_jerk": smooth.get("peak_jerk"),
+                "entropy": statistics.mean(entry["entropy"]),
+                "mean_density": entry["mean_density"],
+                "reconstruction_mse": entry["reconstruction_mse"],
+            }
+        markdown = client.get(f"/experiments/{exp['id']}/report", params={"format": "markdown"}).text
+        html = client.get(f"/experiments/{exp['id']}/report", params={"format": "html"}).text
+        png = client.get(f"/experiments/{exp['id']}/figures/sweep.png")
+    assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+    assert 'id="sweep"' in html and "Sweep of latent_dim after 3 episodes" in html
+    assert [(cv["field"], cv["variant"]) for cv in sweep["curves"]] == [
+        (f, v) for f in ("latent_dim", "cma_popsize") for v in ("baseline", "pca")
+    ]
+    expected_values = {"latent_dim": [3, 5], "cma_popsize": [4, 8]}
+    for curve in sweep["curves"]:
+        field, variant = curve["field"], curve["variant"]
+        assert [p["value"] for p in curve["points"]] == expected_values[field]
+        for point in curve["points"]:
+            at = [
+                r["id"]
+                for r in exp["runs"]
+                if r["variant"] == variant and r["config"][field] == point["value"] and set(r["grid_point"]) <= {field}
+            ]
+            assert len(at) == 2  # the two seeds; the default point's runs serve both fields
+            for measure in sweep["measures"]:
+                values = [measured[i][measure] for i in at if measured[i][measure] is not None]
+                stat = point["measures"][measure]
+                assert sorted(stat["run_ids"]) == sorted(at) and stat["n"] == len(values)
+                if not values:
+                    continue
+                mean = statistics.mean(values)
+                sd = statistics.stdev(values) if len(values) > 1 else None
+                assert stat["mean"] == pytest.approx(mean, rel=1e-9, abs=1e-12)
+                assert stat["sd"] == (None if sd is None else pytest.approx(sd, rel=1e-9, abs=1e-12))
+                row = f"{format_number(mean)} ± {format_variance(sd)} (n={len(values)})"
+                assert row in markdown and row in html
+    assert "## Sweep of latent_dim after 3 episodes" in markdown
+    assert "## Sweep of cma_popsize after 3 episodes" in markdown
+    default = {
+        v: sorted(r["id"] for r in exp["runs"] if r["variant"] == v and not r["grid_point"])
+        for v in ("pca", "baseline")
+    }
+    assert {v: sorted(ids) for v, ids in report["run_ids"].items()} == default  # the tables: of the default point
+    assert set(report["runs"]) == {r["id"] for r in exp["runs"]}  # the per-run entries: every run
+
+
+@pytest.mark.slow
+def test_without_a_grid_the_report_is_what_it_was_and_has_no_sweep(running, swept):
+    grid, plain = swept
+    with running.client() as client:
+        report = client.get(f"/experiments/{plain['id']}/report").json()
+        swept_report = client.get(f"/experiments/{grid['id']}/report").json()
+        markdown = client.get(f"/experiments/{plain['id']}/report", params={"format": "markdown"}).text
+        html = client.get(f"/experiments/{plain['id']}/report", params={"format": "html"}).text
+        figure = client.get(f"/experiments/{plain['id']}/figures/sweep.png")
+    assert "sweep" not in report and "Sweep" not in markdown and 'id="sweep"' not in html
+    assert figure.status_code == 404 and "sweep" in figure.json()["detail"]
+    # The same configs and seeds: the thesis' tables of the sweep's default point are this report's.
+    for table in ("table_5_2", "table_5_3", "table_5_6", "shared_encoder", "coverage"):
+        assert without_ids(swept_report[table]) == without_ids(report[table]), table
+
+
+def synthetic_run(run_id: str, seed: int, point: dict) -> RunData:
+    """A baseline run of random pairs (the evaluation only reads arrays), under its grid point."""
+    config = ExperimentConfig(**{**TINY, "episodes": 4, "steps_per_episode": 10, **point, "seed": seed})
+    rng = np.random.default_rng([seed, len(run_id)])
+    n = config.episodes * config.steps_per_episode
+    return RunData(
+        run_id,
+        "baseline",
+        seed,
+        config,
+        rng.normal(0, 0.5, (n, 21)),
+        rng.normal(0, 0.3, (n, 3)),
+        np.repeat(np.arange(config.episodes), config.steps_per_episode),
+    )
+
+
+def test_a_products_sweep_pools_the_other_fields_values_and_its_tables_are_of_the_first_point():
+    grid = {"kde_bandwidth": [0.25, 1.0], "standardize": [False, True]}
+    points = grid_points(grid, GridMode.PRODUCT, ExperimentConfig().model_dump())
+    runs = [synthetic_run(f"run-{i}-{s}", s, p) for i, p in enumerate(points) for s in (0, 1)]
+    spec = SweepSpec(
+        fields=list(grid),
+        mode=GridMode.PRODUCT,
+        points={r.run_id: p for r, p in zip(runs, [p for p in points for _ in (0, 1)], strict=True)},
+        reference_point=points[0],
+    )
+    evaluation = evaluate_experiment(runs, [2, 4], sweep=spec)
+    report = evaluation.report
+    assert report.run_ids == {"baseline": ["run-0-0", "run-0-1"]}  # the tables: the first point's runs
+    assert set(report.runs) == {r.run_id for r in runs}
+    for curve in report.sweep.curves:
+        assert [p.value for p in curve.points] == grid[curve.field]
+        for point in curve.points:
+            at = [r for r in runs if getattr(r.config, curve.field) == point.value]
+            assert len(at) == 4  # 2 seeds x both values of the other field
+            entropy = [
+                float(np.mean(e.entropy))
+                for r in at
+                for e in report.runs[r.run_id]
+                if e.checkpoint == 4 and e.encoder == "pca"
+            ]
+            stat = point.measures["entropy"]
+            assert sorted(stat.run_ids) == sorted(r.run_id for r in at) and stat.n == 4
+            assert stat.mean == pytest.approx(statistics.mean(entropy))
+            assert stat.sd == pytest.approx(statistics.stdev(entropy))
+            voxels = [memo_free_voxels(r) for r in at]
+            assert point.measures["ee_voxels"].mean == pytest.approx(statistics.mean(voxels))
+    pngs = figures(evaluation.figures)
+    assert pngs[SWEEP_FIGURE].startswith(b"\x89PNG")
+    assert "Sweep of standardize after 4 episodes" in render_markdown(report)
+    assert "sweep" in report.model_dump(mode="json")
+    plain = evaluate_experiment([r for r in runs if spec.points[r.run_id] == points[0]], [2, 4]).report
+    assert "sweep" not in plain.model_dump(mode="json")
+
+
+def memo_free_voxels(run: RunData) -> int:
+    return coverage_metrics(run, run.episodes_available).ee_voxels

@@ -24,7 +24,7 @@ from service import dashboard
 from service.client import PRESETS
 from service.deps import CatalogDep, ExperimentDep, RunDep
 from service.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION
-from service.reports import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, format_number
+from service.reports import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, figure_names, format_number
 from service.security import COOKIE, LOGIN_PATH, token_matches
 from service.views import experiment_view, run_detail
 from storage.events import EPISODE
@@ -95,6 +95,7 @@ def experiment_page(experiment: ExperimentDep, catalog: CatalogDep) -> HTMLRespo
         "experiment.html",
         experiment=experiment_view(catalog, experiment),
         metrics={run_id: e.data for run_id, e in catalog.latest_events(experiment.id, EPISODE).items()},
+        figure_names=figure_names(experiment.spec),
     )
 
 

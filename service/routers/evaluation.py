@@ -79,7 +79,7 @@ def get_report(
     checkpoints: Checkpoints = None,
     format: Literal["json", "markdown", "html"] = "json",
 ) -> Response:
-    figures = reports.FIGURE_NAMES if format == "html" else ()
+    figures = reports.figure_names(experiment.spec) if format == "html" else ()
     report, pngs = _guard(report_cached, catalog, experiment.id, _parse(checkpoints), figures)
     if format == "markdown":
         return PlainTextResponse(reports.render_markdown(report), media_type="text/markdown")
@@ -98,7 +98,8 @@ def get_report(
     },
 )
 def get_figure(experiment: ExperimentDep, name: str, catalog: CatalogDep, checkpoints: Checkpoints = None) -> Response:
-    if name not in reports.FIGURE_NAMES:
-        raise HTTPException(404, f"no figure {name!r}; figures: {', '.join(reports.FIGURE_NAMES)}")
+    names = reports.figure_names(experiment.spec)
+    if name not in names:
+        raise HTTPException(404, f"no figure {name!r}; this experiment's figures: {', '.join(names)}")
     png = _guard(figure_cached, catalog, experiment.id, _parse(checkpoints), name)
     return Response(content=png, media_type="image/png")
