@@ -104,6 +104,11 @@ def request(client: httpx.Client, method: str, path: str, **kwargs) -> Any:
     return response
 
 
+def _point_label(run: dict[str, Any]) -> str:
+    """A run's grid point as its progress bar names it (nothing without one)."""
+    return "".join(f" {field}={value}" for field, value in run.get("grid_point", {}).items())
+
+
 def submit(client: httpx.Client, body: dict[str, Any]) -> tuple[dict, bool]:
     response = request(client, "POST", "/experiments", json=body)
     return response.json(), response.status_code == 201
@@ -180,7 +185,7 @@ def follow(client: httpx.Client, experiment_id: str, show_progress: bool = True)
                         r["id"],
                         tqdm(
                             total=r["episodes_total"],
-                            desc=f"{r['variant']:>11} seed {r['seed']}",
+                            desc=f"{r['variant']:>11} seed {r['seed']}{_point_label(r)}",
                             unit="ep",
                             position=i,
                             leave=True,

@@ -443,3 +443,17 @@ def test_a_products_sweep_pools_the_other_fields_values_and_its_tables_are_of_th
 
 def memo_free_voxels(run: RunData) -> int:
     return coverage_metrics(run, run.episodes_available).ee_voxels
+
+
+def test_submit_follows_a_sweep_with_a_progress_bar_per_grid_point(running, tmp_path):
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY))
+    proc = subprocess.run(
+        [SANEX, "submit", "--url", running.url, "--variants", "baseline", "--seeds", "0", "--config", str(config)]
+        + ["--grid", "cma_popsize=4,32", "--name", "followed sweep"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "baseline seed 0 cma_popsize=4" in proc.stderr and "baseline seed 0 cma_popsize=32" in proc.stderr
