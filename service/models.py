@@ -23,12 +23,12 @@ from engine.variants import VARIANTS, Variant
 from storage.states import RunStatus
 from workers.protocol import Error
 
-# An experiment's labels (PATCH /experiments/{id}): at most MAX_TAGS distinct tags of 1..TAG_CHARS
-# characters, and notes of at most NOTES_CHARS.
 # No experiment holds more runs than the largest one without a grid could: every variant x 1000 seeds.
 MAX_SEEDS = 1000
 MAX_RUNS = len(VARIANTS) * MAX_SEEDS
 MAX_GRID_VALUES = 100  # values of one swept field: a knob's sweep, not a search over all its values
+# An experiment's labels (PATCH /experiments/{id}): at most MAX_TAGS distinct tags of 1..TAG_CHARS
+# characters, and notes of at most NOTES_CHARS.
 MAX_TAGS = 20
 TAG_CHARS = 40
 NOTES_CHARS = 10_000
