@@ -17,6 +17,7 @@ trace is drawn as its min/max envelope.
 from __future__ import annotations
 
 import io
+import json
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -56,7 +57,25 @@ FIGURE_CAPTIONS = {
     "joint_positions": "Figs. B.1-B.3: positions of joints 2-6 (deg) over the decision steps of one run per variant; "
     "dashed lines are the joint limits.",
 }
-FIGURE_NAMES: tuple[str, ...] = tuple(FIGURE_CAPTIONS)
+SWEEP_FIGURE = "sweep"  # only an experiment with a grid has it
+SWEEP_CAPTION = (
+    "Sweep: each measure (columns) against each value of each swept field (rows) at the last checkpoint, per "
+    "variant: mean (line) and sample standard deviation (band) over the runs at a value."
+)
+FIGURE_NAMES: tuple[str, ...] = tuple(FIGURE_CAPTIONS)  # every experiment's
+FIGURE_CAPTIONS[SWEEP_FIGURE] = SWEEP_CAPTION
+MEASURE_LABELS = {
+    "joint_grid_cells": "joint cells (4/joint)",
+    "ee_voxels": "EE voxels (5 cm)",
+    "knn_entropy": "k-NN entropy (nats)",
+    "mean_abs_action_deg_s": "mean |a| (deg/s)",
+    "acceleration_jumps": "max accel. jump (rad/s²)",
+    "peak_jerk": "peak jerk (rad/s³)",
+    "entropy": "entropy, mean over dims (bits)",
+    "mean_density": "mean density (Eq. 5.2)",
+    "reconstruction_mse": "reconstruction MSE (Eq. 5.3)",
+}
+
 FIGURE_FORMATS = {"png": "image/png", "svg": "image/svg+xml"}  # format -> media type
 FIGURE_DPI = 200
 FIGURES_VERSION = "3"  # part of the figures' cache key: bump on any change of how a figure looks
@@ -426,6 +445,42 @@ def _coverage_figure(inputs: FigureInputs) -> Figure:
     return fig
 
 
+def _sweep_figure(inputs: FigureInputs) -> Figure:
+    """A panel per (swept field, measure): per variant the mean over the runs at each value and a
+    band of ± one sample standard deviation. Numbers are placed by value, other values
+    (booleans, choices) evenly in their order."""
+    sweep = inputs.sweep
+    if sweep is None:
+        return _placeholder("Sweep", "no grid in this experiment")
+    rows, cols = len(sweep.fields), len(sweep.measures)
+    fig = Figure(figsize=(2.8 * cols, 2.3 * rows + 0.6))
+    for i, swept in enumerate(sweep.fields):
+        curves = [c for c in sweep.curves if c.field == swept]
+        for j, measure in enumerate(sweep.measures):
+            ax = fig.add_subplot(rows, cols, i * cols + j + 1)
+            for k, curve in enumerate(curves):
+                values = [p.value for p in curve.points]
+                numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+                x = np.array(values if numeric else range(len(values)), dtype=np.float64)
+                stats = [p.measures[measure] for p in curve.points]
+                mean = np.array([np.nan if s.mean is None else s.mean for s in stats], dtype=np.float64)
+                sd = np.array([np.nan if s.sd is None else s.sd for s in stats], dtype=np.float64)
+                color = f"C{k}"
+                ax.plot(x, mean, marker="o", markersize=3, color=color, label=LABELS.get(curve.variant, curve.variant))
+                ax.fill_between(x, mean - sd, mean + sd, color=color, alpha=0.2)
+                if not numeric:
+                    ax.set_xticks(x, [json.dumps(v) for v in values])
+            ax.tick_params(labelsize=6)
+            if i == 0:
+                ax.set_title(MEASURE_LABELS[measure], fontsize=8)
+            if j == 0:
+                ax.set_ylabel(swept, fontsize=8)
+                ax.legend(fontsize=6)
+    fig.suptitle(f"Sweep after {_episodes(sweep.checkpoint)} ({sweep.mode}): mean ± sd over the runs at each value")
+    fig.tight_layout()
+    return fig
+
+
 _RENDER: dict[str, Callable[[FigureInputs], Figure]] = {
     "coverage": _coverage_figure,
     "unblended_trajectory": _unblended_trajectory_figure,
@@ -435,12 +490,20 @@ _RENDER: dict[str, Callable[[FigureInputs], Figure]] = {
     "latent_density": _latent_density_figure,
     "autoencoder_loss": _autoencoder_loss_figure,
     "joint_positions": _joint_positions_figure,
+    SWEEP_FIGURE: _sweep_figure,
 }
-assert tuple(_RENDER) == FIGURE_NAMES
+assert tuple(_RENDER) == (*FIGURE_NAMES, SWEEP_FIGURE)
 
 
-def figures(inputs: FigureInputs, fmt: str = "png", names: Sequence[str] = FIGURE_NAMES) -> dict[str, bytes]:
-    """The named figures (default: every one, in FIGURE_NAMES order) in ``fmt`` ("png" or "svg")."""
+def figure_names(grid: bool) -> tuple[str, ...]:
+    """The figures of an experiment: every experiment's, and the sweep's with a grid."""
+    return (*FIGURE_NAMES, SWEEP_FIGURE) if grid else FIGURE_NAMES
+
+
+def figures(inputs: FigureInputs, fmt: str = "png", names: Sequence[str] | None = None) -> dict[str, bytes]:
+    """The named figures (default: every one the experiment has, ``figure_names``) in ``fmt``
+    ("png" or "svg")."""
     if fmt not in FIGURE_FORMATS:
         raise ValueError(f"unknown figure format {fmt!r}; known: {', '.join(FIGURE_FORMATS)}")
+    names = figure_names(inputs.sweep is not None) if names is None else names
     return {name: _save(_RENDER[name](inputs), fmt) for name in names}

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -13,9 +14,9 @@ from typing import Any, Literal
 import numpy as np
 
 from engine.variants import LABELS
-from evaluation.models import Comparison, Report, ReportHeader, SeedStat
+from evaluation.models import Comparison, Report, ReportHeader, SeedStat, SweepSection
 from evaluation.verdicts import ALPHA
-from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES
+from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, SWEEP_FIGURE
 
 # Figures shown beside the tables they illustrate (after the last table whose title starts so);
 # the others follow the tables.
@@ -24,17 +25,8 @@ FIGURES_BESIDE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Table 5.2", ("latent_dimension_1", "latent_density")),
     ("Table 5.6", ("autoencoder_loss",)),
     ("Coverage", ("end_effector", "joint_positions")),
+    ("Sweep of", (SWEEP_FIGURE,)),
 )
-MEASURE_LABELS = {
-    "joint_grid_cells": "joint cells (4/joint)",
-    "ee_voxels": "EE voxels (5 cm)",
-    "knn_entropy": "k-NN entropy (nats)",
-    "mean_abs_action_deg_s": "mean |a| (deg/s)",
-    "acceleration_jumps": "max accel. jump (rad/s²)",
-    "peak_jerk": "peak jerk (rad/s³)",
-}
-
-
 # ----------------------------------------------------------------------------- formatting
 
 SIGNIFICANT_DIGITS = 3  # of a table column's largest value; the column's other values get its decimals
@@ -287,9 +279,43 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
                     "Novelty variants against the speed and noise controls, with both mean |a| beside.",
                 )
             )
+    if report.sweep is not None:
+        tables += _sweep_tables(report.sweep)
     seeds = max(_seed_counts(report), default=1)
     for table in tables:
         _format_columns(table, seeds)
+    return tables
+
+
+def format_value(value: Any) -> str:
+    """A swept value as its JSON says it (true, 0.25, "lean", [0, 0.1, ...])."""
+    return json.dumps(value)
+
+
+def _point(point: dict[str, Any]) -> str:
+    return ", ".join(f"{k} = {format_value(v)}" for k, v in point.items()) or "the config itself"
+
+
+def _sweep_tables(sweep: SweepSection) -> list[_Table]:
+    tables = []
+    for swept in sweep.fields:
+        rows = []
+        for curve in (c for c in sweep.curves if c.field == swept):
+            for point in curve.points:
+                rows.append(
+                    [_Cell(LABELS.get(curve.variant, curve.variant)), _Cell(format_value(point.value))]
+                    + [_stat_cell(point.measures[m]) for m in sweep.measures]
+                )
+        tables.append(
+            _Table(
+                f"Sweep of {swept} after {_episodes(sweep.checkpoint)}",
+                ["Variant", swept] + [MEASURE_LABELS[m] for m in sweep.measures],
+                rows,
+                f"Mean ± sample standard deviation over the runs at each value of {swept} ({sweep.mode}: "
+                f"{sweep.choices['members']}).",
+                [] if tables else [f"{k}: {v}" for k, v in sweep.choices.items() if k != "members"],
+            )
+        )
     return tables
 
 
@@ -357,6 +383,11 @@ def _preamble(report: Report, header: ReportHeader | None) -> list[str]:
     if _seed_counts(report) == [1]:
         lines.append("n = 1: one seed per variant, so no spread over seeds is shown.")
     lines.append(f"Checkpoints (episodes): {', '.join(str(c) for c in report.checkpoints)}.")
+    if report.sweep is not None:
+        lines.append(
+            f"A sweep of {', '.join(report.sweep.fields)} ({report.sweep.mode}): the thesis' tables are of the runs "
+            f"at grid point {_point(report.sweep.reference_point)}; the sweep's tables of every run."
+        )
     if header is not None:
         changes = ", ".join(f"{k} = {v}" for k, v in header.config_changes.items())
         lines.append(f"Config: the thesis' defaults{', except ' + changes if changes else ''}.")

@@ -12,7 +12,7 @@ from engine.variants import ENCODER_CHOICES
 from service import reports
 from service.deps import CatalogDep, ExperimentDep, RunDep
 from service.evaluation import EvaluationError, RunMetrics, figure_cached, report_cached, run_metrics_cached
-from service.figures import FIGURE_FORMATS, FIGURE_NAMES
+from service.figures import FIGURE_FORMATS, figure_names
 from service.models import INVALID, NOT_FOUND
 
 router = APIRouter(tags=["evaluation"])
@@ -84,7 +84,7 @@ def get_report(
         Query(description="markdown and html: what follows ± in the thesis' tables (variance: the thesis' form)"),
     ] = "sd",
 ) -> Response:
-    figures = FIGURE_NAMES if format == "html" else ()
+    figures = figure_names(bool(experiment.spec.get("grid"))) if format == "html" else ()
     report, pngs = _guard(report_cached, catalog, experiment.id, _parse(checkpoints), figures)
     if format == "markdown":
         return PlainTextResponse(reports.render_markdown(report, report.header, spread), media_type="text/markdown")
@@ -94,8 +94,9 @@ def get_report(
 
 
 def _figure(experiment, name: str, catalog, checkpoints: str | None, fmt: str) -> Response:
-    if name not in FIGURE_NAMES:
-        raise HTTPException(404, f"no figure {name!r}; figures: {', '.join(FIGURE_NAMES)}")
+    names = figure_names(bool(experiment.spec.get("grid")))
+    if name not in names:
+        raise HTTPException(404, f"no figure {name!r}; this experiment's figures: {', '.join(names)}")
     body = _guard(figure_cached, catalog, experiment.id, _parse(checkpoints), name, fmt)
     return Response(content=body, media_type=FIGURE_FORMATS[fmt])
 
