@@ -262,24 +262,12 @@ def cmd_record(args: argparse.Namespace) -> int:
                 if run is None
                 else f"run_id: {args.run_id} has no episode yet"
             )
-        body = run_rrd(catalog, run, args.control_stride)
+        with out.open("wb") as f:
+            for piece in run_rrd(catalog, run, args.control_stride):
+                f.write(piece)
     else:
-        from service.client import request
-
-        body = with_service(
-            args.url,
-            None,
-            lambda client: (
-                request(
-                    client.http,
-                    "GET",
-                    f"/runs/{args.run_id}/recording.rrd",
-                    params={"control_stride": args.control_stride},
-                ).content
-            ),
-        )
-    out.write_bytes(body)
-    print(f"wrote {out} ({len(body) / 1e6:.1f} MB): open it with `rerun {out}`")
+        with_service(args.url, None, lambda client: client.recording(args.run_id, out, args.control_stride))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): open it with `rerun {out}`")
     return 0
 
 

@@ -231,11 +231,13 @@ class Client:
         )
         return response.json() if format == "json" else response.text
 
-    def recording(self, some_id: str, path: str | Path) -> Path:
-        """The .rrd of a run or an experiment, streamed into ``path``."""
+    def recording(self, some_id: str, path: str | Path, control_stride: int | None = None) -> Path:
+        """The .rrd of a run or an experiment, streamed into ``path``; ``control_stride`` keeps
+        every n-th control step."""
         kind = "runs" if _is_run(some_id) else "experiments"
         path = Path(path)
-        with self.http.stream("GET", f"/{kind}/{some_id}/recording.rrd") as response:
+        params = _given({"control_stride": control_stride})
+        with self.http.stream("GET", f"/{kind}/{some_id}/recording.rrd", params=params) as response:
             if response.status_code >= 400:
                 response.read()
                 raise ServiceError(response.status_code, _detail(response))

@@ -127,15 +127,24 @@ def default_checkpoints(episodes: int) -> list[int]:
 
 
 def load_run(
-    catalog: Catalog, run: RunRecord, pairs: pa.Table | None = None, control_steps: pa.Table | None = None
+    catalog: Catalog,
+    run: RunRecord,
+    pairs: pa.Table | None = None,
+    control_steps: pa.Table | None = None,
+    *,
+    commanded: bool = True,
 ) -> RunData:
-    """A run's stored data as arrays; tables the caller has loaded already are not read again."""
+    """A run's stored data as arrays; tables the caller has loaded already are not read again.
+    ``commanded=False`` leaves out the commanded velocities (the control steps: most of the
+    rows) for a caller that needs none of the measures computed from them."""
+    if commanded and control_steps is None:
+        control_steps = catalog.commanded_velocity_table(run.id)
     return run_data_from_tables(
         run.id,
         run.variant,
         ExperimentConfig(**run.config),
         catalog.pairs_table(run.id) if pairs is None else pairs,
-        catalog.commanded_velocity_table(run.id) if control_steps is None else control_steps,
+        control_steps if commanded else None,
         catalog.checkpoints(run.id) if run.variant == "autoencoder" else None,
         {e["episode"]: list(e["train_losses"]) for e in catalog.episodes(run.id) if e["train_losses"]},
     )

@@ -28,10 +28,13 @@ prefix, so several robots do not share (and fight over) one set of frame names.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import tempfile
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -48,7 +51,8 @@ from engine.records import EE, A, Q
 APP_RUN = "sanex-run"
 APP_EXPERIMENT = "sanex-experiment"
 TIMELINES = ("sim_time", "step", "episode")
-CONTROL_BLOCK_ROWS = 100_000
+CONTROL_BLOCK_ROWS = 100_000  # control steps logged at a time: bounds the SDK's temporary memory
+READ_BYTES = 1 << 20  # the largest piece a streamed recording is read in
 N_JOINTS = len(Q)
 
 
@@ -89,7 +93,8 @@ class RunInfo:
         )
 
 
-RunData = tuple[RunInfo, pa.Table, pa.Table, "np.ndarray | None", "np.ndarray | None", "list[dict] | None"]
+ControlSteps = pa.Table | Iterable[pa.RecordBatch]  # one table, or its record batches as DuckDB reads them
+RunData = tuple[RunInfo, pa.Table, ControlSteps, "np.ndarray | None", "np.ndarray | None", "list[dict] | None"]
 
 
 # ----------------------------------------------------------------------------- public API
@@ -98,74 +103,77 @@ RunData = tuple[RunInfo, pa.Table, pa.Table, "np.ndarray | None", "np.ndarray | 
 def run_recording(
     run: RunInfo,
     pairs: pa.Table,
-    control_steps: pa.Table,
+    control_steps: ControlSteps,
     latent: np.ndarray | None,
     latent_density: np.ndarray | None,
     episode_metrics: list[dict] | None = None,
     *,
     control_stride: int = 1,
-) -> bytes:
-    """One run as the bytes of one valid .rrd file (entities at the root, blueprint included).
+) -> Iterator[bytes]:
+    """One run as one valid .rrd file (entities at the root, blueprint included), its bytes
+    yielded piece by piece as they are encoded (see ``_streamed``).
 
-    ``pairs``/``control_steps``: the run's tables (engine.records), all episodes concatenated.
+    ``pairs``: the run's pairs (engine.records), all episodes concatenated; ``control_steps``:
+    its control steps, as one table or as record batches in any number (a DuckDB reader).
     ``latent``: (n, d) compressed pairs, ``latent_density``: (n,) their density (either may be
     None). ``episode_metrics``: [{"episode": e, "<name>": value, ...}, ...]."""
-    rec = _new_stream(APP_RUN, run.run_id)
-    memory = rec.memory_recording()
-    rec.send_recording_name(f"{run.variant} seed {run.seed} ({run.run_id})")
-    log_run(
-        rec,
-        run,
-        pairs,
-        control_steps,
-        latent,
-        latent_density,
-        episode_metrics,
-        prefix="",
-        control_stride=control_stride,
-    )
-    rec.send_blueprint(run_blueprint(""))
-    return _finish(rec, memory)
+
+    def log(rec: rr.RecordingStream) -> Iterator[None]:
+        rec.send_recording_name(f"{run.variant} seed {run.seed} ({run.run_id})")
+        yield from _log_run(rec, run, pairs, control_steps, latent, latent_density, episode_metrics, "", control_stride)
+        rec.send_blueprint(run_blueprint(""))
+
+    return _streamed(APP_RUN, run.run_id, log)
 
 
-def experiment_recording(runs: Sequence[RunData], *, control_stride: int = 1) -> bytes:
-    """All runs in one .rrd, each under ``<variant>/seed_<seed>/``, side by side in a Grid."""
-    if not runs:
-        raise ValueError("an experiment recording needs at least one run")
-    prefixes = [run[0].prefix for run in runs]
-    if len(set(prefixes)) != len(prefixes):
-        raise ValueError(f"two runs share an entity path prefix: {prefixes}")
-    experiment_id = runs[0][0].experiment_id or "+".join(run[0].run_id for run in runs)
-    rec = _new_stream(APP_EXPERIMENT, experiment_id)
-    memory = rec.memory_recording()
-    rec.send_recording_name(f"experiment {experiment_id}")
-    for run, pairs, control_steps, latent, density, metrics in runs:
-        log_run(
-            rec, run, pairs, control_steps, latent, density, metrics, prefix=run.prefix, control_stride=control_stride
-        )
-    rec.send_blueprint(experiment_blueprint(prefixes))
-    return _finish(rec, memory)
+def experiment_recording(
+    runs: Iterable[RunData], *, experiment_id: str | None = None, control_stride: int = 1
+) -> Iterator[bytes]:
+    """All runs in one .rrd, each under ``<variant>/seed_<seed>/``, side by side in a Grid,
+    streamed as ``run_recording``. ``runs`` is taken one run at a time as the recording is
+    built, so a lazy iterable holds no more than one run in memory. ``experiment_id``: the
+    recording's id (default: the first run's experiment)."""
+
+    def log(rec: rr.RecordingStream) -> Iterator[None]:
+        rec.send_recording_name(f"experiment {recording_id}")
+        prefixes: list[str] = []
+        for run, pairs, control_steps, latent, density, metrics in runs:
+            if run.prefix in prefixes:
+                raise ValueError(f"two runs share the entity path prefix {run.prefix}")
+            prefixes.append(run.prefix)
+            yield from _log_run(rec, run, pairs, control_steps, latent, density, metrics, run.prefix, control_stride)
+        if not prefixes:
+            raise ValueError("an experiment recording needs at least one run")
+        rec.send_blueprint(experiment_blueprint(prefixes))
+
+    recording_id = experiment_id
+    if recording_id is None:
+        runs = list(runs)
+        recording_id = (runs[0][0].experiment_id if runs else None) or "+".join(run[0].run_id for run in runs)
+    return _streamed(APP_EXPERIMENT, recording_id, log)
 
 
-def log_run(
+def _log_run(
     rec: rr.RecordingStream,
     run: RunInfo,
     pairs: pa.Table,
-    control_steps: pa.Table,
+    control_steps: ControlSteps,
     latent: np.ndarray | None,
     latent_density: np.ndarray | None,
-    episode_metrics: list[dict] | None = None,
-    prefix: str = "",
-    *,
-    control_stride: int = 1,
-) -> None:
-    """Everything of one run into ``rec`` under ``prefix`` (the one per-run logging path)."""
+    episode_metrics: list[dict] | None,
+    prefix: str,
+    control_stride: int,
+) -> Iterator[None]:
+    """Everything of one run into ``rec`` under ``prefix`` (the one per-run logging path),
+    yielding after each block of logged data."""
     log_robot_model(rec, prefix)
-    append_episodes(rec, run, pairs, control_steps, prefix, control_stride=control_stride)
+    yield
+    yield from _episode_blocks(rec, run, pairs, control_steps, prefix, control_stride)
     if latent is not None:
         log_latent(rec, latent, latent_density, prefix)
     if episode_metrics:
         log_metrics(rec, run, episode_metrics, prefix)
+    yield
 
 
 def log_robot_model(rec: rr.RecordingStream, prefix: str = "") -> None:
@@ -191,7 +199,7 @@ def append_episodes(
     rec: rr.RecordingStream,
     run: RunInfo,
     pairs: pa.Table,
-    control_steps: pa.Table,
+    control_steps: ControlSteps,
     prefix: str = "",
     *,
     control_stride: int = 1,
@@ -204,6 +212,21 @@ def append_episodes(
     ``LiveRecording.log_episode`` calls this for each stored episode. ``control_stride`` > 1
     keeps every stride-th control step of a decision step (always its last one), to thin
     very long runs; 1 (the default) keeps them all."""
+    for _ in _episode_blocks(rec, run, pairs, control_steps, prefix, control_stride):
+        pass
+
+
+def _episode_blocks(
+    rec: rr.RecordingStream,
+    run: RunInfo,
+    pairs: pa.Table,
+    control_steps: ControlSteps,
+    prefix: str,
+    control_stride: int,
+) -> Iterator[None]:
+    """``append_episodes``, yielding after the pairs and after each block of control steps."""
+    if control_stride < 1:
+        raise ValueError("control_stride must be at least 1")
     if pairs.num_rows:
         episode = _ints(pairs, "episode")
         step = episode * run.steps_per_episode + _ints(pairs, "step")
@@ -222,10 +245,13 @@ def append_episodes(
                 indexes=times,
                 columns=rr.Scalars.columns(scalars=_floats(pairs, name)),
             )
-    control_steps = _thin(control_steps, run.control_steps_per_decision, control_stride)
+        yield
     joints = _revolute_joints(_urdf_tree(prefix))
-    for start in range(0, control_steps.num_rows, CONTROL_BLOCK_ROWS):
-        block = control_steps.slice(start, CONTROL_BLOCK_ROWS)  # bounds the SDK's temporary memory
+    batches = control_steps.to_batches(CONTROL_BLOCK_ROWS) if isinstance(control_steps, pa.Table) else control_steps
+    for batch in batches:  # blocks bound the SDK's temporary memory
+        block = _thin(pa.Table.from_batches([batch]), run.control_steps_per_decision, control_stride)
+        if not block.num_rows:
+            continue
         episode = _ints(block, "episode")
         step = episode * run.steps_per_episode + _ints(block, "step")
         times = _time_columns(_floats(block, "t"), step, episode)
@@ -245,6 +271,7 @@ def append_episodes(
                 indexes=times,
                 columns=rr.Scalars.columns(scalars=_floats(block, f"dq{k}")),
             )
+        yield
 
 
 def log_latent(rec: rr.RecordingStream, latent: np.ndarray, density: np.ndarray | None, prefix: str = "") -> None:
@@ -542,11 +569,52 @@ def _new_stream(app_id: str, recording_id: str) -> rr.RecordingStream:
     return rr.RecordingStream(app_id, recording_id=recording_id)
 
 
-def _finish(rec: rr.RecordingStream, memory: rr.MemoryRecording) -> bytes:
-    rec.flush()
-    data = memory.drain_as_bytes()
-    rec.disconnect()
-    return data
+def _streamed(app_id: str, recording_id: str, log: Callable[[rr.RecordingStream], Iterator[None]]) -> Iterator[bytes]:
+    """The .rrd that ``log`` writes into a new RecordingStream, yielded piece by piece as the
+    SDK encodes it, never whole in memory.
+
+    ``log`` runs in a thread of its own into a stream whose file sink is a named pipe that this
+    generator reads (one file, one footer: what ``rec.save`` writes). After each block ``log``
+    yields, the stream is flushed, which waits until the reader has taken what did not fit in
+    the pipe: a slow reader holds up the logging, so no more than a block waits in memory.
+    Closing the generator early (a client that went away) stops ``log`` after its current
+    block; an error in ``log`` is raised here once the bytes written before it are read."""
+    with tempfile.TemporaryDirectory(prefix="sanex-rrd-") as directory:
+        pipe = os.path.join(directory, "recording.rrd")
+        os.mkfifo(pipe, 0o600)
+        fd = os.open(pipe, os.O_RDONLY | os.O_NONBLOCK)  # a reader first, so the sink's open does not block
+        opened, stop, failures = threading.Event(), threading.Event(), []
+
+        def build() -> None:
+            rec = _new_stream(app_id, recording_id)
+            try:
+                rec.save(pipe)
+                opened.set()
+                for _ in log(rec):
+                    rec.flush()
+                    if stop.is_set():
+                        break
+            except Exception as exc:  # raised to the reader
+                failures.append(exc)
+            finally:
+                opened.set()
+                rec.disconnect()  # writes the footer and closes the pipe: the reader's end of file
+
+        builder = threading.Thread(target=build, name=f"rrd-{recording_id}", daemon=True)
+        builder.start()
+        try:
+            opened.wait()
+            os.set_blocking(fd, True)
+            while piece := os.read(fd, READ_BYTES):
+                yield piece
+        finally:
+            stop.set()
+            while os.read(fd, READ_BYTES):  # the builder's last block and footer, so that it can end
+                pass
+            os.close(fd)
+            builder.join()
+    if failures:
+        raise failures[0]
 
 
 def _path(prefix: str, path: str) -> str:
@@ -576,8 +644,6 @@ def _revolute_joints(tree: rru.UrdfTree) -> list:
 
 
 def _thin(control_steps: pa.Table, per_decision: int, stride: int) -> pa.Table:
-    if stride < 1:
-        raise ValueError("control_stride must be at least 1")
     if stride == 1 or not control_steps.num_rows:
         return control_steps
     k = _ints(control_steps, "control_step")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import socket
 import threading
+from collections.abc import Iterator
 
 import numpy as np
 import pyarrow as pa
@@ -17,7 +18,14 @@ from evaluation.encoders import fit_encoder, own_encoder
 from evaluation.metrics import entropy_per_dimension
 from evaluation.progress import episode_progress
 from service.evaluation import load_run
-from service.recording import LiveRecording, RunInfo, experiment_recording, run_recording
+from service.recording import (
+    CONTROL_BLOCK_ROWS,
+    LiveRecording,
+    RunInfo,
+    experiment_recording,
+    run_recording,
+)
+from service.recording import RunData as RecordingData
 from storage.catalog import Catalog, RunRecord
 from storage.states import TERMINAL
 
@@ -55,29 +63,34 @@ def episode_metrics(data: RunData, codes: np.ndarray, pairs: pa.Table) -> list[d
     return out
 
 
-def _run_parts(
-    catalog: Catalog, run: RunRecord
-) -> tuple[RunInfo, pa.Table, pa.Table, np.ndarray, np.ndarray, list[dict]]:
+def _run_parts(catalog: Catalog, run: RunRecord) -> RecordingData:
+    """What a recording of ``run`` needs: its pairs and what is computed from them in memory,
+    its control steps (by far the most rows) as a DuckDB reader taken block by block."""
     config = ExperimentConfig(**run.config)
-    pairs, control = catalog.pairs_table(run.id), catalog.control_steps_table(run.id)
-    data = load_run(catalog, run, pairs, control)
+    pairs = catalog.pairs_table(run.id)
+    data = load_run(catalog, run, pairs, commanded=False)
     codes, density = latent_view(data)
     return (
         RunInfo.from_config(run.id, run.variant, config, run.experiment_id),
         pairs,
-        control,
+        catalog.control_steps_reader(run.id, batch_rows=CONTROL_BLOCK_ROWS),
         codes,
         density,
         episode_metrics(data, codes, pairs),
     )
 
 
-def run_rrd(catalog: Catalog, run: RunRecord, control_stride: int = 1) -> bytes:
+def run_rrd(catalog: Catalog, run: RunRecord, control_stride: int = 1) -> Iterator[bytes]:
+    """A run's .rrd, streamed as it is built."""
     return run_recording(*_run_parts(catalog, run), control_stride=control_stride)
 
 
-def experiment_rrd(catalog: Catalog, runs: list[RunRecord], control_stride: int = 1) -> bytes:
-    return experiment_recording([_run_parts(catalog, r) for r in runs], control_stride=control_stride)
+def experiment_rrd(
+    catalog: Catalog, experiment_id: str, runs: list[RunRecord], control_stride: int = 1
+) -> Iterator[bytes]:
+    """An experiment's .rrd, streamed as it is built, reading one run at a time."""
+    parts = (_run_parts(catalog, r) for r in runs)
+    return experiment_recording(parts, experiment_id=experiment_id, control_stride=control_stride)
 
 
 def free_port(host: str) -> int:

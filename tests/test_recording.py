@@ -11,10 +11,12 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
+import threading
 import time
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pytest
 from rerun.chunk import RrdReader
 
@@ -158,7 +160,7 @@ def _check_run(grouped, prefix: str, d: dict) -> None:
 
 def test_run_recording_holds_the_run(baseline, tmp_path, rerun_env):
     path = tmp_path / "run.rrd"
-    path.write_bytes(run_recording(*_args(baseline)))
+    path.write_bytes(b"".join(run_recording(*_args(baseline))))
     reader = RrdReader(path)
     [recording] = reader.recordings()
     assert (recording.application_id, recording.recording_id) == ("sanex-run", "r1")
@@ -172,7 +174,7 @@ def test_robot_in_the_recording_is_where_the_simulation_put_it(baseline, tmp_pat
     the end of a decision step gives the end-effector position PyBullet reports for the next
     decision step's state."""
     path = tmp_path / "run.rrd"
-    path.write_bytes(run_recording(*_args(baseline)))
+    path.write_bytes(b"".join(run_recording(*_args(baseline))))
     grouped = rrd.by_entity(rrd.chunks(path))
     translations = {j: rrd.column(grouped, f"/robot/joints/{j}", "Transform3D:translation") for j in JOINTS}
     quaternions = {j: rrd.column(grouped, f"/robot/joints/{j}", "Transform3D:quaternion") for j in JOINTS}
@@ -207,7 +209,7 @@ def _matrix(translation, xyzw) -> np.ndarray:
 
 def test_experiment_recording_lays_runs_side_by_side(baseline, pca, tmp_path, rerun_env):
     path = tmp_path / "experiment.rrd"
-    path.write_bytes(experiment_recording([_args(baseline), _args(pca)]))
+    path.write_bytes(b"".join(experiment_recording([_args(baseline), _args(pca)])))
     reader = RrdReader(path)
     [recording] = reader.recordings()
     assert (recording.application_id, recording.recording_id) == ("sanex-experiment", "exp1")
@@ -245,12 +247,70 @@ def test_experiment_recording_lays_runs_side_by_side(baseline, pca, tmp_path, re
 def test_control_stride_thins_only_the_control_steps(baseline, tmp_path):
     per = baseline["run"].control_steps_per_decision
     path = tmp_path / "thin.rrd"
-    path.write_bytes(run_recording(*_args(baseline), control_stride=per))
+    path.write_bytes(b"".join(run_recording(*_args(baseline), control_stride=per)))
     grouped = rrd.by_entity(rrd.chunks(path))
     assert rrd.rows(grouped, "/end_effector/trail") == baseline["pairs"].num_rows
     # one control step (the last) per decision step
     assert rrd.rows(grouped, f"/robot/joints/{JOINTS[0]}") == baseline["pairs"].num_rows
     assert rrd.rows(grouped, "/joints/j1/measured") == baseline["pairs"].num_rows
+
+
+def _long_control(d: dict, copies: int) -> list[pa.Table]:
+    """The run's control steps repeated as ``copies`` later episodes each: one block a copy."""
+    control = d["control"]
+    episodes = pc.max(control["episode"]).as_py() + 1
+    return [
+        control.set_column(1, "episode", pc.add(control["episode"], pa.scalar(k * episodes, pa.int32())))
+        for k in range(copies)
+    ]
+
+
+def test_a_recording_is_streamed_as_it_is_built(baseline, tmp_path, rerun_env):
+    """The first bytes arrive while most blocks of control steps are still to be read: the
+    builder waits on its reader (one file sink into a pipe), so the recording is never whole
+    in memory; the pieces still make one valid .rrd holding every row."""
+    blocks = _long_control(baseline, 12)
+    taken = []
+
+    def control():
+        for block in blocks:
+            taken.append(block.num_rows)
+            yield from block.to_batches()
+
+    run, pairs, _, latent, density, metrics = _args(baseline)
+    pieces = run_recording(run, pairs, control(), latent, density, metrics)
+    first = next(pieces)
+    assert first and len(taken) < len(blocks)
+    rest = list(pieces)
+    assert len(rest) > 1 and len(taken) == len(blocks)
+    path = tmp_path / "streamed.rrd"
+    path.write_bytes(first + b"".join(rest))
+    rrd.verify(path, rerun_env)
+    grouped = rrd.by_entity(rrd.chunks(path))
+    assert rrd.rows(grouped, f"/robot/joints/{JOINTS[0]}") == sum(b.num_rows for b in blocks)
+    assert rrd.rows(grouped, "/end_effector/trail") == pairs.num_rows
+
+
+def test_a_recording_closed_early_stops_its_builder(baseline):
+    blocks = _long_control(baseline, 12)
+    taken = []
+
+    def control():
+        for block in blocks:
+            taken.append(block.num_rows)
+            yield from block.to_batches()
+
+    run, pairs, _, latent, density, metrics = _args(baseline)
+    pieces = run_recording(run, pairs, control(), latent, density, metrics)
+    next(pieces)
+    pieces.close()  # a client that went away
+    assert len(taken) < len(blocks)
+    assert not [t for t in threading.enumerate() if t.name.startswith("rrd-")]
+
+
+def test_an_error_while_building_is_raised_to_the_reader():
+    with pytest.raises(ValueError, match="at least one run"):
+        b"".join(experiment_recording([], experiment_id="exp1"))
 
 
 def test_live_recording_is_followed_episode_by_episode(baseline, tmp_path, rerun_env):

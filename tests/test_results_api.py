@@ -256,6 +256,8 @@ def test_a_run_recording_holds_what_duckdb_holds(client, server, experiment, tmp
     path = tmp_path / "run.rrd"
     response = client.get(f"/runs/{run['id']}/recording.rrd")
     assert response.status_code == 200 and response.headers["content-type"] == "application/vnd.rerun.rrd"
+    # streamed as it is built: its length is not known before the end
+    assert response.headers["transfer-encoding"] == "chunked" and "content-length" not in response.headers
     path.write_bytes(response.content)
     rrd.verify(path, rerun_env)
     grouped = rrd.by_entity(rrd.chunks(path))
@@ -279,7 +281,9 @@ def test_a_run_recording_holds_what_duckdb_holds(client, server, experiment, tmp
 
 def test_an_experiment_recording_puts_each_run_under_its_own_path(client, experiment, tmp_path, rerun_env):
     path = tmp_path / "exp.rrd"
-    path.write_bytes(client.get(f"/experiments/{experiment['id']}/recording.rrd").content)
+    response = client.get(f"/experiments/{experiment['id']}/recording.rrd")
+    assert response.headers["transfer-encoding"] == "chunked" and "content-length" not in response.headers
+    path.write_bytes(response.content)
     rrd.verify(path, rerun_env)
     grouped = rrd.by_entity(rrd.chunks(path))
     for variant in VARIANTS:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import AsyncIterator, Iterator
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request
-from fastapi.responses import Response
+from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
+from starlette.concurrency import iterate_in_threadpool, run_in_threadpool
 
 from service.deps import CatalogDep, Digits, ExperimentDep, RunDep
 from service.models import INVALID, NOT_FOUND
@@ -35,8 +37,21 @@ class LiveView(BaseModel):
     episodes_done: int
 
 
-def _rrd(body: bytes, name: str) -> Response:
-    return Response(content=body, media_type=RRD, headers={"Content-Disposition": f'attachment; filename="{name}.rrd"'})
+def _rrd(pieces: Iterator[bytes], name: str) -> StreamingResponse:
+    """The recording sent as it is built (chunked: its length is known only at its end)."""
+    return StreamingResponse(
+        _closing(pieces), media_type=RRD, headers={"Content-Disposition": f'attachment; filename="{name}.rrd"'}
+    )
+
+
+async def _closing(pieces: Iterator[bytes]) -> AsyncIterator[bytes]:
+    """``pieces`` taken in the thread pool, and closed there however the response ends: a
+    client that goes away stops the recording's builder rather than leaving it blocked."""
+    try:
+        async for piece in iterate_in_threadpool(pieces):
+            yield piece
+    finally:
+        await run_in_threadpool(pieces.close)
 
 
 @router.get(
@@ -48,7 +63,7 @@ def _rrd(body: bytes, name: str) -> Response:
         **NOTHING_STORED,
     },
 )
-def run_recording(run: RunDep, catalog: CatalogDep, control_stride: Stride = 1) -> Response:
+def run_recording(run: RunDep, catalog: CatalogDep, control_stride: Stride = 1) -> StreamingResponse:
     if run.episodes_done == 0:
         raise HTTPException(409, f"run {run.id} has no stored episode yet; watch it live at /runs/{run.id}/live")
     return _rrd(run_rrd(catalog, run, control_stride), run.id)
@@ -66,11 +81,13 @@ def run_recording(run: RunDep, catalog: CatalogDep, control_stride: Stride = 1) 
         **NOTHING_STORED,
     },
 )
-def experiment_recording(experiment: ExperimentDep, catalog: CatalogDep, control_stride: Stride = 1) -> Response:
+def experiment_recording(
+    experiment: ExperimentDep, catalog: CatalogDep, control_stride: Stride = 1
+) -> StreamingResponse:
     runs = [r for r in catalog.list_runs(experiment.id) if r.episodes_done > 0]
     if not runs:
         raise HTTPException(409, f"no run of experiment {experiment.id} has a stored episode yet")
-    return _rrd(experiment_rrd(catalog, runs, control_stride), experiment.id)
+    return _rrd(experiment_rrd(catalog, experiment.id, runs, control_stride), experiment.id)
 
 
 @router.get("/runs/{run_id}/live", response_model=LiveView, responses={**NOT_FOUND, **NOTHING_STORED})
