@@ -117,7 +117,11 @@ class JobManager:
     def _execute(self, claim: Claim) -> None:
         run, attempt = claim.run, claim.attempt
         spec = JobSpec(run.id, run.variant, ExperimentConfig(**run.config))
-        handle = self.executor.submit(spec, self.resume_state(run.id))
+        try:
+            handle = self.executor.submit(spec, self.resume_state(run.id))
+        except Exception as exc:  # no worker took it: the attempt ends now, not when its lease expires
+            self.finish(run.id, attempt, Outcome.LOST, f"no worker took the job: {exc!r}")
+            raise
         self.catalog.set_worker(run.id, attempt, handle.worker)
         with self._lock:
             self._handles[run.id] = handle

@@ -185,9 +185,16 @@ class LocalPoolExecutor(Executor):
             self._add(proc.index)
 
     def submit(self, spec: JobSpec, resume: ResumeState | None) -> JobHandle:
-        proc = self._idle.get(timeout=60.0)
+        while True:
+            proc = self._idle.get(timeout=60.0)
+            try:
+                if proc.process.is_alive():
+                    proc.conn.send((spec, resume))
+                    break
+            except (BrokenPipeError, OSError):
+                pass
+            self._release(proc, alive=False)  # it died while idle: replaced, and the job goes to another
         proc.run_id = spec.run_id
-        proc.conn.send((spec, resume))
         return _LocalHandle(self, proc)
 
     def workers(self) -> list[dict]:
