@@ -56,7 +56,15 @@ def _joint(limit_deg: float):
     return Annotated[float, Interval(ge=-bound, le=bound), BeforeValidator(_reject_bool)]
 
 
-JointPositions = tuple[tuple(_joint(limit) for limit in JOINT_LIMITS_DEG)]  # type: ignore[misc]
+def _array_as_tuple(value: object) -> object:
+    # JSON has arrays, not tuples: an array of joint positions is the tuple, in strict mode too.
+    return tuple(value) if isinstance(value, list) else value
+
+
+JointPositions = Annotated[
+    tuple[tuple(_joint(limit) for limit in JOINT_LIMITS_DEG)],  # type: ignore[misc]
+    BeforeValidator(_array_as_tuple),
+]
 
 
 class ExperimentConfig(BaseModel):

@@ -74,6 +74,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.variant not in VARIANTS:
         _fail(f"variant: unknown variant {args.variant!r}; known: {', '.join(VARIANTS)}")
     overrides = load_config_file(args.config)
+    try:  # the file is as strict as an HTTP body: "3" is no number, 1 no boolean
+        ExperimentConfig.model_validate(overrides, strict=True)
+    except ValidationError as exc:
+        _fail(f"--config {args.config}: {_validation_message(exc)}")
     for field, value in (
         ("episodes", args.episodes),
         ("steps_per_episode", args.steps),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from pydantic.json_schema import SkipJsonSchema
 
 from engine.config import ExperimentConfig, Seed
@@ -40,16 +40,12 @@ class ExperimentSettings(ExperimentConfig):
     """The experiment config without its seed: each run's seed comes from ``seeds``.
 
     Strict, as every request body: a string is never a number, a number never a boolean. What
-    JSON cannot say otherwise is taken as JSON says it: an array for the joint positions' tuple."""
+    JSON cannot say otherwise is taken as JSON says it: an array for the joint positions' tuple
+    (engine.config.JointPositions)."""
 
     model_config = ConfigDict(strict=True)
 
     seed: SkipJsonSchema[None] = Field(None, exclude=True)  # type: ignore[assignment]
-
-    @field_validator("initial_joint_positions", mode="before")
-    @classmethod
-    def _array_as_tuple(cls, value: Any) -> Any:
-        return tuple(value) if isinstance(value, list) else value
 
 
 class ExperimentCreate(BaseModel):

@@ -370,6 +370,13 @@ def test_experiments_and_runs_are_filtered_and_paged_with_their_total(client):
     assert listed("/runs", experiment_id=exp_id, status="cancelled")[1] == 0
 
 
+def test_a_list_of_runs_is_paged_by_default_as_experiments_are(client):
+    many = submit(client, "Many runs", seeds=list(range(101)))
+    response = client.get("/runs", params={"experiment_id": many["id"]})
+    assert response.status_code == 200 and int(response.headers["X-Total-Count"]) == 101
+    assert [r["id"] for r in response.json()] == [r["id"] for r in many["runs"][:100]]
+
+
 @pytest.mark.parametrize(
     "path, params, field",
     [

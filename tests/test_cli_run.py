@@ -118,6 +118,9 @@ def test_bad_input_exits_2_naming_the_field_and_writes_nothing(tmp_path, sanex_c
         ({"noise_beta": 4}, "noise_beta"),
         ({"ou_theta": "slow"}, "ou_theta"),
         ({"ou_dt": 0}, "ou_dt"),
+        ({"episodes": "3"}, "episodes"),  # strict, as an HTTP body: a string is no number
+        ({"kde_bandwidth": "0.5"}, "kde_bandwidth"),
+        ({"standardize": 1}, "standardize"),  # nor a number a boolean
     ],
 )
 def test_a_bad_config_file_exits_2(tmp_path, sanex_cmd, config, field):

@@ -51,7 +51,7 @@ def list_runs(
     status: Annotated[RunStatus, Query(description="only runs of this status")] = None,
     variant: Annotated[Variant, Query(description="only runs of this variant")] = None,
     seed: Annotated[int, Query(ge=0, le=SEED_MAX, description="only runs of this seed"), Digits] = None,
-    limit: Annotated[int, Query(ge=1, le=10_000, description="runs per page"), Digits] = 1000,
+    limit: Annotated[int, Query(ge=1, le=10_000, description="runs per page"), Digits] = 100,
     offset: Offset = 0,
 ) -> list[Run]:
     """In queue order, one page of them; the total over all pages is in `X-Total-Count`."""
