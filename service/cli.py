@@ -347,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--workers", type=int, help="embedded worker processes (default: one per core)")
     serve.add_argument("--executor", help="local (default) or ray")
     serve.add_argument("--ray-address", help="the Ray cluster to run jobs on, with --executor ray")
-    serve.add_argument("--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 2GiB (default 1GiB)")
+    serve.add_argument("--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 1GiB (default 512MiB)")
     serve.add_argument("--log-format", choices=["text", "json"], help="json: one JSON object per log line")
     serve.set_defaults(func=cmd_serve)
 

@@ -51,7 +51,7 @@ from engine.records import EE, A, Q
 APP_RUN = "sanex-run"
 APP_EXPERIMENT = "sanex-experiment"
 TIMELINES = ("sim_time", "step", "episode")
-CONTROL_BLOCK_ROWS = 100_000  # control steps logged at a time: bounds the SDK's temporary memory
+CONTROL_BLOCK_ROWS = 20_000  # control steps logged (and read from DuckDB) at a time: bounds the working memory
 READ_BYTES = 1 << 20  # the largest piece a streamed recording is read in
 N_JOINTS = len(Q)
 

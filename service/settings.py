@@ -27,8 +27,10 @@ _SIZE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*(" + "|".join(_UNITS) + r")$")  # 
 # an experiment at this floor.
 MIN_DUCKDB_MEMORY = 64 * 2**20
 # The default cap: DuckDB's own default (80 % of the RAM) lets the one writer's process grow over a
-# protocol's file far beyond what serving it needs.
-DEFAULT_DUCKDB_MEMORY = "1GiB"
+# protocol's file far beyond what serving it needs. DuckDB keeps what it read up to its cap, on
+# top of the process's own few hundred MiB (its imports, a recording's working memory): the cap
+# keeps the whole within 1.5 GiB while a protocol's recording is served (docs/design.md).
+DEFAULT_DUCKDB_MEMORY = "512MiB"
 # An episode's upload from a standalone worker is the largest legitimate body: the thesis' 200
 # decision steps x 20 control steps take about 1 MB as base64 Arrow (docs/design.md); the cap
 # leaves room for episodes some 60 times that, and refuses what no episode needs.

@@ -239,8 +239,8 @@ def test_a_sigkilled_service_loses_no_stored_episode(serve, tmp_path):
         server.stop()
 
 
-def test_the_catalogs_duckdb_memory_cap_defaults_to_one_gib_not_duckdbs_share_of_the_ram(client):
-    assert client.get("/health").json()["duckdb_memory_limit"] == "1.0 GiB"
+def test_the_catalogs_duckdb_memory_cap_defaults_to_512_mib_not_duckdbs_share_of_the_ram(client):
+    assert client.get("/health").json()["duckdb_memory_limit"] == "512.0 MiB"
 
 
 @pytest.mark.slow
