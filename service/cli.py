@@ -123,6 +123,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.variant not in VARIANTS:
         _fail(f"variant: unknown variant {args.variant!r}; known: {', '.join(VARIANTS)}")
     overrides = load_config_file(args.config)
+    try:  # the file is as strict as an HTTP body: "3" is no number, 1 no boolean
+        ExperimentConfig.model_validate(overrides, strict=True)
+    except ValidationError as exc:
+        _fail(f"--config {args.config}: {_validation_message(exc)}")
     for field, value in (
         ("episodes", args.episodes),
         ("steps_per_episode", args.steps),
@@ -326,24 +330,12 @@ def cmd_record(args: argparse.Namespace) -> int:
                 if run is None
                 else f"run_id: {args.run_id} has no episode yet"
             )
-        body = run_rrd(catalog, run, args.control_stride)
+        with out.open("wb") as f:
+            for piece in run_rrd(catalog, run, args.control_stride):
+                f.write(piece)
     else:
-        from service.client import request
-
-        body = with_service(
-            args.url,
-            None,
-            lambda client: (
-                request(
-                    client.http,
-                    "GET",
-                    f"/runs/{args.run_id}/recording.rrd",
-                    params={"control_stride": args.control_stride},
-                ).content
-            ),
-        )
-    out.write_bytes(body)
-    print(f"wrote {out} ({len(body) / 1e6:.1f} MB): open it with `rerun {out}`")
+        with_service(args.url, None, lambda client: client.recording(args.run_id, out, args.control_stride))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): open it with `rerun {out}`")
     return 0
 
 
@@ -517,7 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--workers", type=int, help="embedded worker processes (default: one per core)")
     serve.add_argument("--executor", help="local (default) or ray")
     serve.add_argument("--ray-address", help="the Ray cluster to run jobs on, with --executor ray")
-    serve.add_argument("--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 2GiB (default 1GiB)")
+    serve.add_argument("--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 1GiB (default 512MiB)")
     serve.add_argument("--log-format", choices=["text", "json"], help="json: one JSON object per log line")
     serve.set_defaults(func=cmd_serve)
 

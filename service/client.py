@@ -265,10 +265,11 @@ class Client:
         )
         return response.json() if format == "json" else response.text
 
-    def recording(self, some_id: str, path: str | Path) -> Path:
-        """The .rrd of a run or an experiment, streamed into ``path``."""
+    def recording(self, some_id: str, path: str | Path, control_stride: int | None = None) -> Path:
+        """The .rrd of a run or an experiment, streamed into ``path``; ``control_stride`` keeps
+        every n-th control step."""
         kind = "runs" if _is_run(some_id) else "experiments"
-        return self._download(f"/{kind}/{some_id}/recording.rrd", path)
+        return self._download(f"/{kind}/{some_id}/recording.rrd", path, **_given({"control_stride": control_stride}))
 
     def dataset(self, run_id: str, format: str, path: str | Path) -> Path:
         """A run's dataset (``format`` "minari" or "hf"; service/export.py), a zip of its

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Any, Literal, get_origin
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     AfterValidator,
     BaseModel,
-    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
     create_model,
-    field_validator,
 )
 from pydantic.json_schema import SkipJsonSchema
 
@@ -54,20 +52,12 @@ class ExperimentSettings(ExperimentConfig):
     """The experiment config without its seed: each run's seed comes from ``seeds``.
 
     Strict, as every request body: a string is never a number, a number never a boolean. What
-    JSON cannot say otherwise is taken as JSON says it: an array for the joint positions' tuple."""
+    JSON cannot say otherwise is taken as JSON says it: an array for the joint positions' tuple
+    (engine.config.JointPositions)."""
 
     model_config = ConfigDict(strict=True)
 
     seed: SkipJsonSchema[None] = Field(None, exclude=True)  # type: ignore[assignment]
-
-    @field_validator("initial_joint_positions", mode="before")
-    @classmethod
-    def _array_as_tuple(cls, value: Any) -> Any:
-        return _array_as_tuple(value)
-
-
-def _array_as_tuple(value: Any) -> Any:
-    return tuple(value) if isinstance(value, list) else value
 
 
 def _no_defaults(schema: dict[str, Any]) -> None:
@@ -77,11 +67,10 @@ def _no_defaults(schema: dict[str, Any]) -> None:
 
 def _grid_field(name: str) -> tuple[Any, Any]:
     """The values of one config field in a grid: a list of 1..MAX_GRID_VALUES distinct values,
-    each valid for the field as its ``config`` entry would be."""
+    each valid for the field as its ``config`` entry would be (a JSON array for a tuple too:
+    engine.config.JointPositions takes one)."""
     info = ExperimentSettings.model_fields[name]
     item: Any = Annotated[(info.annotation, *info.metadata)] if info.metadata else info.annotation
-    if get_origin(info.annotation) is tuple:  # JSON's array for a tuple, as ExperimentSettings takes it
-        item = Annotated[item, BeforeValidator(_array_as_tuple)]
     return (
         distinct_list(item, 1, MAX_GRID_VALUES),
         Field(None, description=f"values of `config.{name}`: {info.description}"),
