@@ -46,7 +46,7 @@ def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         catalog = Catalog(settings.database, memory_limit=settings.duckdb_memory_limit)
-        live = LiveHub(catalog, settings.host)
+        live = LiveHub(catalog)
         jobs = JobManager(catalog, make_executor(settings), settings.lease_seconds, listeners=[live])
         app.state.settings, app.state.catalog, app.state.jobs, app.state.live = settings, catalog, jobs, live
         app.state.web_viewer = WebViewerFiles(settings.data_dir)

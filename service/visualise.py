@@ -99,11 +99,15 @@ def free_port(host: str) -> int:
         return s.getsockname()[1]
 
 
+LIVE_BIND_IP = "127.0.0.1"  # a live stream asks for no token: it never listens beyond this host
+
+
 class LiveHub:
     """One live recording per watched run, fed with each episode as it is stored; closed when
-    the run ends. A listener of the job manager."""
+    the run ends. A listener of the job manager. Its gRPC servers listen on loopback only,
+    whatever the service binds to: they cannot check the service's token."""
 
-    def __init__(self, catalog: Catalog, bind_ip: str) -> None:
+    def __init__(self, catalog: Catalog, bind_ip: str = LIVE_BIND_IP) -> None:
         self.catalog, self.bind_ip = catalog, bind_ip
         self._live: dict[str, LiveRecording] = {}
         self._lock = threading.Lock()

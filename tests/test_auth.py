@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import os
 import subprocess
+from urllib.parse import urlsplit
 
 import httpx
 import pytest
 
-from tests.helpers.server import SANEX, free_port, wait_experiment
+from tests.helpers.server import SANEX, free_port, wait_experiment, wait_for
 
 TOKEN = "a-test-token-0123456789abcdef"
 TINY = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 1, "steps_per_episode": 8}}
@@ -20,6 +21,12 @@ BODY_CAP = 4096
 @pytest.fixture(scope="module")
 def server(serve):
     return serve(workers=0, env={"SANEX_TOKEN": TOKEN})
+
+
+@pytest.fixture(scope="module")
+def beyond(serve):
+    """A service bound beyond loopback, as compose runs it, with a token and one worker."""
+    return serve(workers=1, env={"SANEX_TOKEN": TOKEN}, extra_args=["--host", "0.0.0.0"])
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +130,21 @@ def test_a_short_token_is_refused_naming_the_field(tmp_path):
         env={**os.environ, "SANEX_TOKEN": "short"},
     )
     assert proc.returncode == 2 and "token" in proc.stderr
+
+
+def test_beyond_loopback_a_live_stream_listens_on_loopback_only(beyond):
+    """The live Rerun server of a running run cannot check the token, so it never listens where
+    the service does: its URL and its listening socket are 127.0.0.1's."""
+    import psutil
+
+    config = {"episodes": 30, "steps_per_episode": 15}
+    with beyond.client() as client:
+        body = {"name": "live beyond", "variants": ["pca"], "seeds": [0], "config": config}
+        run_id = client.post("/experiments", json=body).json()["runs"][0]["id"]
+        wait_for(lambda: client.get(f"/runs/{run_id}").json()["episodes_done"] >= 1, what="a first episode")
+        url = urlsplit(client.get(f"/runs/{run_id}/live").json()["url"])
+        listening = [
+            c.laddr.ip for c in psutil.net_connections(kind="tcp") if c.status == "LISTEN" and c.laddr.port == url.port
+        ]
+        client.post(f"/runs/{run_id}/cancel")
+    assert url.hostname == "127.0.0.1" and listening and set(listening) == {"127.0.0.1"}
