@@ -62,6 +62,7 @@ def test_fast_engine_and_naive_reference_choose_the_same_actions(variant, kde_re
         cma_maxiter=50,
         kde_window_episodes=windows,
         pca_window_episodes=2 * windows,
+        search="cma",  # the engine with pycma, as the naive reference
     )
     fast = make_strategy(variant, config, np.random.default_rng(config.seed))
     naive = make_naive_strategy(variant, config, np.random.default_rng(config.seed), kde_refit)
