@@ -73,6 +73,15 @@ class Equivalence:
     equivalent: bool
 
 
+def welch(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """mean(y) - mean(x), its standard error with unequal variances, and the Welch-Satterthwaite
+    degrees of freedom (nan with no spread at all); two or more values a side."""
+    va, vb = x.var(ddof=1) / x.size, y.var(ddof=1) / y.size
+    se2 = va + vb
+    df = se2**2 / (va**2 / (x.size - 1) + vb**2 / (y.size - 1)) if se2 > 0 else math.nan
+    return float(y.mean() - x.mean()), math.sqrt(se2), df
+
+
 def equivalence(a: Sequence[float], b: Sequence[float], margin: float, alpha: float = 0.05) -> Equivalence:
     """TOST for independent samples ``a`` and ``b`` (at least two each) with unequal variances."""
     from scipy import stats  # only a caller of this test pays for scipy's import
@@ -80,13 +89,10 @@ def equivalence(a: Sequence[float], b: Sequence[float], margin: float, alpha: fl
     x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if min(x.size, y.size) < 2 or not margin > 0:
         raise ValueError("needs two or more values per sample and a positive margin")
-    difference = float(y.mean() - x.mean())
-    va, vb = x.var(ddof=1) / x.size, y.var(ddof=1) / y.size
-    se = math.sqrt(va + vb)
+    difference, se, df = welch(x, y)
     if se == 0.0:  # no spread at all: the interval is the point
         inside = abs(difference) < margin
         return Equivalence(difference, difference, difference, margin, 0.0 if inside else 1.0, inside)
-    df = (va + vb) ** 2 / (va**2 / (x.size - 1) + vb**2 / (y.size - 1))  # Welch-Satterthwaite
     half = float(stats.t.ppf(1 - alpha, df)) * se
     p_lower = float(stats.t.sf((difference + margin) / se, df))  # H0: difference <= -margin
     p_upper = float(stats.t.cdf((difference - margin) / se, df))  # H0: difference >= margin

@@ -20,6 +20,7 @@ import numpy as np
 
 from engine.variants import LABELS, NOVELTY_VARIANTS
 from evaluation.models import EXPLORATION_MEASURES, Evidence, Report, SeedStat, Verdict
+from evaluation.statistics import welch
 
 ALPHA = 0.05  # one-sided level of each comparison
 THESIS_RANGE, SHARED_RANGE, ENCODER_FREE = "thesis (own range)", "shared range", "encoder-independent"
@@ -44,13 +45,11 @@ def compare_seeds(
     va, vb = x.var(ddof=1), y.var(ddof=1)
     pooled = math.sqrt(((x.size - 1) * va + (y.size - 1) * vb) / (x.size + y.size - 2))
     correction = 1 - 3 / (4 * (x.size + y.size) - 9)  # Hedges' small-sample factor
-    se2 = va / x.size + vb / y.size
-    if se2 == 0.0:
+    _, se, df = welch(y, x)  # mean(x) - mean(y)
+    if se == 0.0:
         g = math.copysign(math.inf, difference) if difference else 0.0
         return difference, g, (0.0 if difference > 0 else 1.0), [difference, difference]
     g = difference / pooled * correction if pooled > 0 else math.copysign(math.inf, difference)
-    se = math.sqrt(se2)
-    df = se2**2 / ((va / x.size) ** 2 / (x.size - 1) + (vb / y.size) ** 2 / (y.size - 1))
     half = float(stats.t.ppf(0.975, df)) * se
     return difference, float(g), float(stats.t.sf(difference / se, df)), [difference - half, difference + half]
 

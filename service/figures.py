@@ -251,7 +251,7 @@ def _first_dimension_figure(inputs: FigureInputs) -> Figure:
     ax.set_xlabel(f"compressed dimension {codes.dimension + 1}")
     ax.set_ylabel("density")
     ax.set_title(
-        f"Autoencoder data on its own autoencoder (seed {codes.seed}) after {_episodes(codes.episodes)} (Fig. 5.1)",
+        f"Autoencoder data on its own autoencoder (seed {codes.seed}) after {episodes_text(codes.episodes)} (Fig. 5.1)",
         fontsize=10,
     )
     fig.tight_layout()
@@ -288,7 +288,7 @@ def _latent_density_figure(inputs: FigureInputs) -> Figure:
         bottom.set_xlabel(f"compressed dimension {dim + 1}", fontsize=8)
     for ax in axes[:, 0]:
         ax.set_ylabel("density", fontsize=8)
-    fig.suptitle(f"Density of compressed dimension {dim + 1} after {_episodes(c)}, shared axes (Fig. 5.5)")
+    fig.suptitle(f"Density of compressed dimension {dim + 1} after {episodes_text(c)}, shared axes (Fig. 5.5)")
     _adjust(fig, left=0.7, right=0.15, bottom=0.5, top=0.7, wspace=0.08, hspace=0.3)
     return fig
 
@@ -333,7 +333,7 @@ def _end_effector_figure(inputs: FigureInputs) -> Figure:
             ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
             ax.set_zlim(lo[2] - pad[2], hi[2] + pad[2])
             ax.tick_params(labelsize=7, pad=0)
-            ax.set_title(f"{LABELS.get(variant, variant)} (seed {run.seed}), after {_episodes(c)}", fontsize=9)
+            ax.set_title(f"{LABELS.get(variant, variant)} (seed {run.seed}), after {episodes_text(c)}", fontsize=9)
     bar = fig.colorbar(colours, cax=fig.add_axes((right + 0.25 * (1 - right), 0.1, 0.2 * (1 - right), 0.8)))
     bar.set_label("episode", fontsize=9)
     bar.locator = MaxNLocator(integer=True)
@@ -363,7 +363,7 @@ def _joint_positions_figure(inputs: FigureInputs) -> Figure:
                 ax.set_ylabel(f"joint {joint + 1} (deg)", fontsize=8)
             if i == rows - 1:
                 ax.set_xlabel("decision step", fontsize=8)
-    fig.suptitle(f"Joint positions over {_episodes(c)} (Figs. B.1-B.3)")
+    fig.suptitle(f"Joint positions over {episodes_text(c)} (Figs. B.1-B.3)")
     _adjust(fig, left=0.7, right=0.15, bottom=0.5, top=0.75, wspace=0.25, hspace=0.3)
     return fig
 
@@ -419,7 +419,8 @@ def _autoencoder_loss_figure(inputs: FigureInputs) -> Figure:
 # ----------------------------------------------------------------------------- all figures
 
 
-def _episodes(c: int) -> str:
+def episodes_text(c: int) -> str:
+    """ "1 episode", "c episodes": the report's and the figures' words for a checkpoint."""
     return f"{c} episode" if c == 1 else f"{c} episodes"
 
 
@@ -476,7 +477,7 @@ def _sweep_figure(inputs: FigureInputs) -> Figure:
             if j == 0:
                 ax.set_ylabel(swept, fontsize=8)
                 ax.legend(fontsize=6)
-    fig.suptitle(f"Sweep after {_episodes(sweep.checkpoint)} ({sweep.mode}): mean ± sd over the runs at each value")
+    fig.suptitle(f"Sweep after {episodes_text(sweep.checkpoint)} ({sweep.mode}): mean ± sd over the runs at each value")
     fig.tight_layout()
     return fig
 

@@ -16,7 +16,7 @@ import numpy as np
 from engine.variants import LABELS
 from evaluation.models import Comparison, Report, ReportHeader, SeedStat, SweepSection
 from evaluation.verdicts import ALPHA
-from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, SWEEP_FIGURE
+from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, SWEEP_FIGURE, episodes_text
 
 # Figures shown beside the tables they illustrate (after the last table whose title starts so);
 # the others follow the tables.
@@ -237,7 +237,7 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
         )
         tables.append(
             _Table(
-                f"Coverage after {_episodes(c)}",
+                f"Coverage after {episodes_text(c)}",
                 ["Variant"] + [MEASURE_LABELS[m] for m in measures],
                 body,
                 f"Encoder-independent measures, {coverage_words}.",
@@ -253,7 +253,7 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
                 )
             tables.append(
                 _Table(
-                    f"Coverage after {_episodes(c)}: each variant against the baseline",
+                    f"Coverage after {episodes_text(c)}: each variant against the baseline",
                     ["Comparison"] + [MEASURE_LABELS[m] for m in measures],
                     body,
                     f"Difference of means (verdict: beyond {cov.spread_factor:g} × pooled standard deviation of the "
@@ -273,7 +273,7 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
                     )
             tables.append(
                 _Table(
-                    f"Coverage after {_episodes(c)}: smarter or only faster?",
+                    f"Coverage after {episodes_text(c)}: smarter or only faster?",
                     ["Comparison"] + [MEASURE_LABELS[m] for m in explore] + ["mean |a| (deg/s)"],
                     body,
                     "Novelty variants against the speed and noise controls, with both mean |a| beside.",
@@ -308,7 +308,7 @@ def _sweep_tables(sweep: SweepSection) -> list[_Table]:
                 )
         tables.append(
             _Table(
-                f"Sweep of {swept} after {_episodes(sweep.checkpoint)}",
+                f"Sweep of {swept} after {episodes_text(sweep.checkpoint)}",
                 ["Variant", swept] + [MEASURE_LABELS[m] for m in sweep.measures],
                 rows,
                 f"Mean ± sample standard deviation over the runs at each value of {swept} ({sweep.mode}: "
@@ -349,10 +349,6 @@ def _verdict_table(report: Report) -> _Table:
         f"run) and the encoder-independent coverage. Holds: every comparison the claimed way with p < {ALPHA:g}; in "
         "direction only: every one the claimed way, not all significant; mixed; does not hold: none the claimed way.",
     )
-
-
-def _episodes(c: int) -> str:
-    return f"{c} episode" if c == 1 else f"{c} episodes"
 
 
 def _significant(x: float | None, sign: bool = False) -> str:

@@ -265,11 +265,8 @@ def _long_control(d: dict, copies: int) -> list[pa.Table]:
     ]
 
 
-def test_a_recording_is_streamed_as_it_is_built(baseline, tmp_path, rerun_env):
-    """The first bytes arrive while most blocks of control steps are still to be read: the
-    builder waits on its reader (one file sink into a pipe), so the recording is never whole
-    in memory; the pieces still make one valid .rrd holding every row."""
-    blocks = _long_control(baseline, 12)
+def _counted(blocks):
+    """The control steps of ``blocks`` batch by batch, and the list of the blocks' rows taken so far."""
     taken = []
 
     def control():
@@ -277,8 +274,17 @@ def test_a_recording_is_streamed_as_it_is_built(baseline, tmp_path, rerun_env):
             taken.append(block.num_rows)
             yield from block.to_batches()
 
+    return control(), taken
+
+
+def test_a_recording_is_streamed_as_it_is_built(baseline, tmp_path, rerun_env):
+    """The first bytes arrive while most blocks of control steps are still to be read: the
+    builder waits on its reader (one file sink into a pipe), so the recording is never whole
+    in memory; the pieces still make one valid .rrd holding every row."""
+    blocks = _long_control(baseline, 12)
+    control, taken = _counted(blocks)
     run, pairs, _, latent, density, metrics = _args(baseline)
-    pieces = run_recording(run, pairs, control(), latent, density, metrics)
+    pieces = run_recording(run, pairs, control, latent, density, metrics)
     first = next(pieces)
     assert first and len(taken) < len(blocks)
     rest = list(pieces)
@@ -293,15 +299,9 @@ def test_a_recording_is_streamed_as_it_is_built(baseline, tmp_path, rerun_env):
 
 def test_a_recording_closed_early_stops_its_builder(baseline):
     blocks = _long_control(baseline, 12)
-    taken = []
-
-    def control():
-        for block in blocks:
-            taken.append(block.num_rows)
-            yield from block.to_batches()
-
+    control, taken = _counted(blocks)
     run, pairs, _, latent, density, metrics = _args(baseline)
-    pieces = run_recording(run, pairs, control(), latent, density, metrics)
+    pieces = run_recording(run, pairs, control, latent, density, metrics)
     next(pieces)
     pieces.close()  # a client that went away
     assert len(taken) < len(blocks)
