@@ -30,16 +30,27 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from engine.kernels import LOG_KERNEL_FLOOR, TINY, augment_queries, distances, near_log_density
+from engine.kernels import (
+    LOG_KERNEL_FLOOR,
+    TINY,
+    augment_queries,
+    distances,
+    near_log_density,
+    upper_kernel_sums,
+)
 
 RTOL = 1e-12  # the largest relative change of a density that leaving out far points may cause
 # Log kernels are raised to at least LOG_KERNEL_FLOOR (-700) before exp: exp of -708..-745
 # (subnormal results) takes a slow microcode path on x86, and novelty candidates sit far from
 # most points. A raised term adds at most n e^-700 ~ 4e-301 to a sum that is >= TINY (1e-280;
 # a smaller sum has lost digits to underflow and is redone shifted): a relative change below 1e-20.
+_SELF_BLOCK = 1024  # points per column block of mean_self_density: a block's columns stay in cache
 _BLOCK_ELEMENTS = 4_000_000  # queries x points of one block of the kernel matrix (32 MB)
 
 
@@ -186,6 +197,39 @@ class GaussianKDE:
                 log_sum[low] = peak[:, 0] + np.log(np.exp(lk - peak).sum(axis=1))
         out -= self._log_norm
         return out
+
+    def mean_self_density(self, threads: int | None = None) -> float:
+        """(1/n) sum_i f_h(x_i) over this KDE's own points (Eq. 5.2 averaged over the data, as
+        section 5.2 evaluates it): the sum of the whole kernel matrix over n^2 (2 pi h^2)^(d/2).
+        The matrix is symmetric with ones on its diagonal, so only the kernels above it are
+        computed, compiled, their rows split among ``threads`` (default: the CPUs this process
+        may use). Each row is summed in a fixed order and the rows' sums then in index order:
+        the result does not depend on the number of threads."""
+        n, d = self._points.shape
+        augmented = np.empty((n, d + 2))
+        augment_queries(self._points, np.zeros(d), np.zeros(d), augmented)  # [p, |p|^2, 1], centred
+        row_sums = np.zeros(n)
+        block = min(n, _SELF_BLOCK)
+        columns = self._augmented_t
+        on_threads(
+            n,
+            threads,
+            lambda start, step: upper_kernel_sums(
+                columns, augmented, start, step, block, np.empty((2, block)), row_sums
+            ),
+        )
+        total = n + 2.0 * float(np.sum(row_sums))
+        return total / n * math.exp(-self._log_norm)
+
+
+def on_threads(rows: int, threads: int | None, kernel: Callable[[int, int], None]) -> None:
+    """Calls ``kernel(start, step)`` for start = 0 .. step - 1 on ``step`` threads (default: the
+    CPUs this process may use, at most ``rows``): a compiled kernel that releases the GIL and
+    takes the rows start, start + step, ... of a row-by-row computation."""
+    step = max(1, min(threads or len(os.sched_getaffinity(0)), rows))
+    with ThreadPoolExecutor(step) as pool:
+        for done in [pool.submit(kernel, start, step) for start in range(step)]:
+            done.result()
 
 
 def gaussian_kde_log_density(queries: np.ndarray, points: np.ndarray, bandwidth: float) -> np.ndarray:

@@ -387,8 +387,9 @@ _SHIFTER_BITS = int(np.array([_SHIFTER]).view(np.int64)[0])
 
 
 @numba.njit(cache=True, fastmath={"contract"})
-def _sum_of_kernels(augmented_row, columns, k, work):
-    """sum_j exp(max(l_j, LOG_KERNEL_FLOOR)) over the first k columns, l = augmented_row . columns.
+def _sum_of_kernels(augmented_row, columns, first, k, work):
+    """sum_j exp(max(l_j, LOG_KERNEL_FLOOR)) over the k columns from ``first`` on,
+    l = augmented_row . columns.
 
     exp as 2^n p(r), x = n ln 2 + r, |r| <= ln 2 / 2, p the degree-13 Taylor polynomial
     (relative error 2.2e-16 over [-700, 0]), written so that the loops vectorise: numpy's exp
@@ -396,11 +397,11 @@ def _sum_of_kernels(augmented_row, columns, k, work):
     log_kernel, scale = work[0], work[1]
     a0 = augmented_row[0]
     for j in range(k):
-        log_kernel[j] = a0 * columns[0, j]
+        log_kernel[j] = a0 * columns[0, first + j]
     for t in range(1, augmented_row.size):
         at = augmented_row[t]
         for j in range(k):
-            log_kernel[j] += at * columns[t, j]
+            log_kernel[j] += at * columns[t, first + j]
     for j in range(k):
         x = max(log_kernel[j], LOG_KERNEL_FLOOR)
         shifted = x * _LOG2E + _SHIFTER
@@ -436,6 +437,21 @@ def _sum_of_kernels(augmented_row, columns, k, work):
     return (s0 + s1) + (s2 + s3)
 
 
+@numba.njit(cache=True, nogil=True)
+def upper_kernel_sums(columns, augmented, start, step, block, work, out):
+    """Adds to out[i], for the rows i = start, start + step, ... of the points, the sum over j > i
+    of the kernel exp(augmented[i] . columns[:, j]) (GaussianKDE's augmented form, floored as
+    _sum_of_kernels does): half of the symmetric kernel matrix. The columns are taken ``block``
+    at a time, so that a block stays in cache while every row passes over it; a row's sum is
+    its blocks' sums in block order, whichever thread computes it."""
+    n = columns.shape[1]
+    for j0 in range(0, n, block):
+        j1 = min(j0 + block, n)
+        for i in range(start, j1 - 1, step):
+            first = max(j0, i + 1)
+            out[i] += _sum_of_kernels(augmented[i], columns, first, j1 - first, work)
+
+
 @numba.njit(cache=True)
 def near_log_density(queries, centre, reference, columns, distance, margin2, log_norm, work, out):
     """log f_h of each query into ``out``, summed over the points of ``columns`` (ordered by
@@ -449,7 +465,7 @@ def near_log_density(queries, centre, reference, columns, distance, margin2, log
     reach = rho + math.sqrt((distance[0] + rho) ** 2 + margin2)
     k = np.searchsorted(distance, reach, side="right")
     for i in range(m):
-        total = _sum_of_kernels(augmented[i], columns, k, work)
+        total = _sum_of_kernels(augmented[i], columns, 0, k, work)
         if total >= TINY:
             out[i] = math.log(total) - log_norm
         else:  # log-sum-exp shifted by the row maximum, for the far-away queries

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.density import gaussian_kde_log_density
+from engine.density import GaussianKDE, gaussian_kde_log_density
 
 ENTROPY_BINS = 1000  # section 5.1: "the data was discretized ... 1000" -> max log2(1000) = 9.966
 KDE_BANDWIDTH = 0.5  # Table A.6: Gaussian kernel, bandwidth 0.5
@@ -130,6 +130,8 @@ def mean_kde_density(
         raise ValueError("codes and reference must have the same number of columns")
     if not bandwidth > 0:
         raise ValueError("bandwidth must be positive")
+    if reference is codes:  # the whole kernel matrix's sum, half of it computed (GaussianKDE)
+        return GaussianKDE(codes, bandwidth).mean_self_density()
     log_density = gaussian_kde_log_density(codes, reference, bandwidth)
     return float(np.mean(np.exp(log_density)))
 
@@ -243,7 +245,7 @@ def knn_entropy(samples: np.ndarray, k: int = KNN_K) -> float:
     from scipy.spatial import cKDTree
     from scipy.special import digamma, gammaln
 
-    distances, _ = cKDTree(x).query(x, k=k + 1)
+    distances, _ = cKDTree(x).query(x, k=k + 1, workers=-1)  # the queries on every CPU, each exact
     eps = distances[:, k]
     log_unit_ball = 0.5 * d * np.log(np.pi) - gammaln(0.5 * d + 1.0)
     return float(digamma(n) - digamma(k) + log_unit_ball + d * np.mean(np.log(eps)))

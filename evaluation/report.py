@@ -36,7 +36,6 @@ from typing import Any
 import numpy as np
 
 from engine.config import N_JOINTS
-from engine.density import gaussian_kde_log_density
 from engine.grid import GridMode
 from engine.variants import (
     ABBREVIATIONS,
@@ -134,23 +133,7 @@ CHOICES = {
     "coverage only: no encoder can be fitted on it",
 }
 
-_DENSITY_BLOCK = 4_000_000  # queries x points per KDE call: bounds the (queries, points) matrix
-
-
 # ----------------------------------------------------------------------------- metrics of one run
-
-
-def _mean_density(codes: np.ndarray, bandwidth: float) -> float:
-    """mean_kde_density(codes, bandwidth), the queries taken a block at a time (bounded memory)."""
-    codes = np.asarray(codes, dtype=np.float64)
-    n = codes.shape[0]
-    if n * n <= _DENSITY_BLOCK:
-        return mean_kde_density(codes, bandwidth)
-    block = max(1, _DENSITY_BLOCK // n)
-    log_density = np.concatenate(
-        [gaussian_kde_log_density(codes[i : i + block], codes, bandwidth) for i in range(0, n, block)]
-    )
-    return float(np.mean(np.exp(log_density)))
 
 
 def code_metrics(
@@ -167,7 +150,7 @@ def code_metrics(
         entropy_shared_range=None
         if value_ranges is None
         else entropy_per_dimension(codes, value_ranges=value_ranges).tolist(),
-        mean_density=_mean_density(codes, bandwidth),
+        mean_density=mean_kde_density(codes, bandwidth),
         reconstruction_mse=None if reconstruction_mse_value is None else float(reconstruction_mse_value),
     )
 

@@ -157,3 +157,25 @@ def test_a_kde_refitted_in_place_as_its_window_slides_equals_the_definition():
         np.testing.assert_array_equal(got, fresh_view.log_density(cluster))
         np.testing.assert_allclose(got, reference_log_density(cluster, window, 0.5), rtol=1e-15, atol=2 * density.RTOL)
         assert kde.n == len(window) and view.kernel_evaluations <= 16 * len(window)
+
+
+def test_the_mean_density_of_two_points_by_hand():
+    # (1/2) sum_i f(x_i) = (1 + e^{-1/(2 h^2)}) / (2 (2 pi h^2)^{d/2}) for two points 1 apart
+    kde = GaussianKDE(np.array([[0.0, 0.0], [1.0, 0.0]]), bandwidth=0.5)
+    assert kde.mean_self_density() == pytest.approx((1 + math.exp(-2.0)) / (2 * 2 * math.pi * 0.25), rel=1e-15)
+
+
+@pytest.mark.parametrize("n, d", [(1, 3), (2, 1), (7, 5), (1500, 5), (1100, 8)])
+def test_the_mean_density_over_its_own_points_equals_the_definition_on_any_threads(monkeypatch, n, d):
+    """Half of the symmetric kernel matrix in column blocks (here of 512, so several), rows
+    split among threads: the definition, and the same bits whatever the thread count; a far
+    cluster's cross kernels all underflow."""
+    monkeypatch.setattr(density, "_SELF_BLOCK", 512)
+    rng = np.random.default_rng(n)
+    points = rng.normal(size=(n, d)) * 1.5 + 2.0
+    points[: n // 3] += 40.0
+    expected = float(np.mean(np.exp(reference_log_density(points, points, 0.5))))
+    kde = GaussianKDE(points, bandwidth=0.5)
+    got = [kde.mean_self_density(threads) for threads in (1, 2, 3)]
+    assert got[0] == pytest.approx(expected, rel=1e-12)
+    assert got[0] == got[1] == got[2]
