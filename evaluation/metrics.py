@@ -23,13 +23,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.density import GaussianKDE, gaussian_kde_log_density
+from engine.density import GaussianKDE, gaussian_kde_log_density, on_threads
+from evaluation.kernels import nearest_candidates
 
 ENTROPY_BINS = 1000  # section 5.1: "the data was discretized ... 1000" -> max log2(1000) = 9.966
 KDE_BANDWIDTH = 0.5  # Table A.6: Gaussian kernel, bandwidth 0.5
 JOINT_GRID_BINS = 4  # coarse: with 10 bins per joint in 7-D every sample gets its own cell
 VOXEL_SIZE = 0.05  # metres, edge of a workspace voxel
 KNN_K = 3  # k-th nearest neighbour of the Kozachenko-Leonenko estimator
+KNN_BLOCK = 512  # rows per block of the Gram matrix of kth_neighbour_distances
+KNN_SPARE = 8  # candidates beyond the row itself and its k nearest, measured exactly: a margin for near ties
+KNN_ROUNDING = 2.0 * float(np.finfo(np.float32).eps)  # per term of a float32 dot product, with room
 CONTROL_DT = 0.05  # seconds per control step
 STEPS_PER_DECISION = 20  # control steps per decision (action) step
 
@@ -210,6 +214,39 @@ def workspace_voxels(positions: np.ndarray, voxel_size: float = VOXEL_SIZE) -> i
     return int(np.unique(voxels, axis=0).shape[0])
 
 
+def kth_neighbour_distances(x: np.ndarray, k: int) -> np.ndarray:
+    """The distance from each row of ``x`` (n, d; distinct rows, n > k) to its k-th nearest
+    other row, exactly, by brute force. The candidates come from a float32 Gram matrix, a
+    block of rows at a time (BLAS; evaluation.kernels picks each row's nearest, the blocks on
+    every CPU); their distances are then computed directly in float64. The float32 expansion
+    of |x_i - x_j|^2 is off by at most KNN_ROUNDING (|x_i|^2 + |x_j|^2), so a row whose k-th
+    distance lies below every other row's expansion minus that bound has its k nearest among
+    the candidates; any other row (near ties at the edge) is measured against every row."""
+    n, d = x.shape
+    norms = np.einsum("ij,ij->i", x, x)
+    x32, norms32 = x.astype(np.float32), norms.astype(np.float32)
+    candidates = np.empty((n, min(n, k + 1 + KNN_SPARE)), dtype=np.int64)
+    edge = np.empty(n)
+
+    def blocks(start: int, step: int) -> None:
+        for first in range(start * KNN_BLOCK, n, step * KNN_BLOCK):
+            rows = slice(first, first + KNN_BLOCK)
+            nearest_candidates(x32[rows] @ x32.T, first, norms32, candidates[rows], edge[rows])
+
+    on_threads(-(-n // KNN_BLOCK), None, blocks)
+    diff = x[candidates] - x[:, None, :]
+    d2 = np.einsum("nkd,nkd->nk", diff, diff)
+    d2[candidates == np.arange(n)[:, None]] = np.inf  # the row itself
+    kth = np.sort(d2, axis=1)[:, k - 1]
+    slack = KNN_ROUNDING * (d + 4) * (norms + norms.max())
+    if candidates.shape[1] < n:
+        for i in np.flatnonzero(kth >= edge - slack):
+            others = np.einsum("nd,nd->n", x - x[i], x - x[i])
+            others[i] = np.inf
+            kth[i] = np.partition(others, k - 1)[k - 1]
+    return np.sqrt(kth)
+
+
 def knn_entropy(samples: np.ndarray, k: int = KNN_K) -> float:
     """Kozachenko-Leonenko k-NN differential entropy estimate in nats of standardised samples.
 
@@ -241,12 +278,9 @@ def knn_entropy(samples: np.ndarray, k: int = KNN_K) -> float:
     n, d = x.shape
     if n <= k:
         raise ValueError(f"need more than k={k} distinct samples, got {n}")
-    # k + 1 neighbours: the nearest is the point itself (distance 0, no duplicates left).
-    from scipy.spatial import cKDTree
     from scipy.special import digamma, gammaln
 
-    distances, _ = cKDTree(x).query(x, k=k + 1, workers=-1)  # the queries on every CPU, each exact
-    eps = distances[:, k]
+    eps = kth_neighbour_distances(x, k)
     log_unit_ball = 0.5 * d * np.log(np.pi) - gammaln(0.5 * d + 1.0)
     return float(digamma(n) - digamma(k) + log_unit_ball + d * np.mean(np.log(eps)))
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from evaluation import metrics
 from evaluation.metrics import (
     acceleration_jumps,
     entropy_bits,
@@ -275,3 +276,31 @@ def test_peak_jerk_hand_example():
     w[5:, 6] = 0.1
     assert peak_jerk(w) == pytest.approx(40.0)
     assert peak_jerk(np.tile(np.arange(7.0), (10, 1))) == 0.0
+
+
+@pytest.mark.parametrize("shape", [(1300, 21), (900, 3), (7, 2)])
+def test_kth_neighbour_distances_are_the_brute_force_ones_in_blocks_on_threads(monkeypatch, shape):
+    """Gram blocks of 100 rows (several per thread), float32 candidates measured in float64."""
+    monkeypatch.setattr(metrics, "KNN_BLOCK", 100)
+    rng = np.random.default_rng(shape[0])
+    x = rng.standard_normal(shape) + 3.0  # off the origin: the expansion's rounding grows with |x|
+    d2 = ((x[:, None, :] - x[None, :, :]) ** 2).sum(axis=-1)
+    np.fill_diagonal(d2, np.inf)
+    for k in (1, 3):
+        expected = np.sqrt(np.sort(d2, axis=1)[:, k - 1])
+        np.testing.assert_allclose(metrics.kth_neighbour_distances(x, k), expected, rtol=1e-13, atol=0)
+
+
+def test_kth_neighbour_distances_of_ties_at_the_edge_are_measured_against_every_row(monkeypatch):
+    """A lattice: every row has more equidistant neighbours than candidates, so its k-th
+    distance equals the edge and the row is measured against all."""
+    measured = []
+    partition = np.partition
+    monkeypatch.setattr(metrics.np, "partition", lambda *a, **kw: measured.append(1) or partition(*a, **kw))
+    monkeypatch.setattr(metrics, "KNN_SPARE", 0)
+    x = np.stack(np.meshgrid(*[np.arange(5.0)] * 3), axis=-1).reshape(-1, 3)
+    d2 = ((x[:, None, :] - x[None, :, :]) ** 2).sum(axis=-1)
+    np.fill_diagonal(d2, np.inf)
+    expected = np.sqrt(np.sort(d2, axis=1)[:, 2])
+    np.testing.assert_array_equal(metrics.kth_neighbour_distances(x, 3), expected)
+    assert len(measured) > 0
