@@ -278,8 +278,9 @@ def _experiment_results(
     catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, names: Sequence[str]
 ) -> tuple[list[RunRecord], dict[str, bytes]]:
     """The experiment's runs, and its results by name: REPORT (the report's JSON) or a figure's
-    "NAME.FORMAT" (its PNG or SVG). On a miss the runs' data is loaded once and the report and,
-    for each format a missing figure has, every figure in that format computed from it."""
+    "NAME.FORMAT" (its PNG or SVG). On a miss the runs' data is loaded once, and the report and
+    every figure in every format are computed from it and stored: the evaluation is the cost,
+    so whichever result is asked for next (the HTML after the JSON, an SVG) is stored already."""
     runs = [r for r in catalog.list_runs(experiment_id) if r.episodes_done > 0]
     if not runs:
         raise EvaluationError("experiment", "no run of this experiment has a stored episode yet")
@@ -301,12 +302,9 @@ def _experiment_results(
     def compute(missing: list[ReportKey]) -> dict[ReportKey, bytes]:
         evaluation = evaluate_experiment([load_run(catalog, r) for r in runs], cps, sweep=sweep)
         out = {key(REPORT): json.dumps(evaluation.report.model_dump(mode="json"), allow_nan=False).encode()}
-        wanted = {keys[k].rpartition(".")[2] for k in missing if keys[k] != REPORT}
-        formats = [f for f in FIGURE_FORMATS if f in wanted]
-        if formats:
-            inputs = _with_control_window(catalog, evaluation.figures)
-            for fmt in formats:
-                out.update({key(f"{name}.{fmt}"): body for name, body in render_figures(inputs, fmt).items()})
+        inputs = _with_control_window(catalog, evaluation.figures)
+        for fmt in FIGURE_FORMATS:
+            out.update({key(f"{name}.{fmt}"): body for name, body in render_figures(inputs, fmt).items()})
         return out
 
     values = cached(catalog, list(keys), compute)

@@ -378,3 +378,43 @@ def test_html_places_figures_beside_the_tables_they_illustrate(report, figs):
     assert table_56 < figures_at["autoencoder_loss"] < shared
     assert figures_at["latent_density"] < table_56
     assert set(figures_at) == set(FIGURE_NAMES)  # every figure once
+
+
+def test_one_evaluation_stores_the_report_and_every_figure_in_both_formats(tmp_path, monkeypatch):
+    """The evaluation is what a first report costs: the JSON's computes every figure as PNG
+    and SVG too, so the HTML and any figure after it come from the store, not a second one."""
+    from service import evaluation
+    from storage.catalog import Catalog
+    from storage.queue import NewRun
+    from storage.states import Outcome
+
+    config = ExperimentConfig(episodes=3, steps_per_episode=8)
+    catalog = Catalog(tmp_path / "sanex.duckdb")
+    try:
+        experiment, _ = catalog.create_experiment(
+            "cache",
+            {},
+            "hash",
+            [NewRun(v, 0, config.model_dump(mode="json"), config.config_hash(), 3) for v in ("pca", "baseline")],
+            code_version="x",
+            package_versions={},
+            max_attempts=1,
+        )
+        while (claim := catalog.claim_next("test", 600.0)) is not None:
+            for r in run_job(JobSpec(claim.run.id, claim.run.variant, config)):
+                catalog.store_episode(
+                    claim.run.id, claim.attempt, r.episode, r.pairs, r.control_steps, r.checkpoint, r.timings, []
+                )
+            catalog.finish_attempt(claim.run.id, claim.attempt, Outcome.SUCCEEDED)
+        evaluations = []
+        monkeypatch.setattr(
+            evaluation, "evaluate_experiment", lambda *a, **kw: evaluations.append(1) or evaluate_experiment(*a, **kw)
+        )
+        report, _ = evaluation.report_cached(catalog, experiment.id, None)
+        again, pngs = evaluation.report_cached(catalog, experiment.id, None, FIGURE_NAMES)
+        svg = evaluation.figure_cached(catalog, experiment.id, None, FIGURE_NAMES[0], "svg")
+        assert evaluations == [1] and again == report
+        assert set(pngs) == set(FIGURE_NAMES) and all(p.startswith(b"\x89PNG") for p in pngs.values())
+        assert b"<svg" in svg[:400]
+    finally:
+        catalog.close()
