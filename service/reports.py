@@ -334,7 +334,8 @@ def _verdict_table(report: Report) -> _Table:
                 text += f", {sum(e.p_value < ALPHA for e in tested)} with p < {ALPHA:g}"
                 gs = [e.hedges_g for e in tested if e.hedges_g is not None and math.isfinite(e.hedges_g)]
                 if gs:
-                    text += f", Hedges' g {_significant(min(gs))} to {_significant(max(gs))}"
+                    low, high = _significant(min(gs)), _significant(max(gs))
+                    text += f", Hedges' g {low}" + ("" if low == high else f" to {high}")
             kinds.append(text)
         after = "" if v.checkpoint is None else str(v.checkpoint)
         rows.append(

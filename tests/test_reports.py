@@ -418,3 +418,8 @@ def test_one_evaluation_stores_the_report_and_every_figure_in_both_formats(tmp_p
         assert b"<svg" in svg[:400]
     finally:
         catalog.close()
+
+
+def test_the_verdicts_give_an_effect_size_range_only_where_the_sizes_differ(report):
+    lines = [line for line in render_markdown(report).splitlines() if "Hedges' g" in line]
+    assert lines and not any(re.search(r"Hedges' g (\S+) to \1\b", line) for line in lines)
