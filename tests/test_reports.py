@@ -423,3 +423,25 @@ def test_one_evaluation_stores_the_report_and_every_figure_in_both_formats(tmp_p
 def test_the_verdicts_give_an_effect_size_range_only_where_the_sizes_differ(report):
     lines = [line for line in render_markdown(report).splitlines() if "Hedges' g" in line]
     assert lines and not any(re.search(r"Hedges' g (\S+) to \1\b", line) for line in lines)
+
+
+def test_the_thesis_comparison_sets_the_reports_cells_beside_the_thesis_ones(report, tmp_path, capsys):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "thesis_comparison.py"
+    spec = importlib.util.spec_from_file_location("thesis_comparison", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    source = tmp_path / "report.json"
+    source.write_text(json.dumps(report.model_dump(mode="json")))
+    assert script.main([str(source)]) == 0
+    out = capsys.readouterr().out
+    ae = next(r for r in report.table_5_2.rows if r.checkpoint == CHECKPOINTS[-1]).cells["autoencoder"]
+    assert f"| {CHECKPOINTS[-1]} | 1 | {script.ours(ae.model_dump(), 0)} | — |" in out  # no thesis value there
+    cell = report.table_5_6.rows[0].cells["pca"]
+    assert f"| {script.significant(cell.mean)} ± {script.significant(cell.sd)} | — |" in out
+    with pytest.raises(SystemExit) as exit_info:
+        script.main([str(tmp_path / "missing.json")])
+    assert exit_info.value.code == 2
