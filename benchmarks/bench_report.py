@@ -10,7 +10,11 @@ a temporary directory, drops the copy's stored metrics and reports of the experi
 after the other: the report as JSON (every metric computed from the pairs), as HTML (its
 figures rendered as well), and the JSON again (from the cache). CPU is the service process's
 user + system time over each request. ``--profile`` instead computes the JSON report in this
-process under cProfile and prints where the time goes.
+process under cProfile and prints where the time goes. ``--kernels`` times the report's two
+O(n^2) measures on the pairs of the experiment's first run at each quarter of its episodes,
+against the reference computation of each (the whole kernel matrix through BLAS and numpy's
+exp, as ``mean_kde_density`` did; scipy's KD-tree): Eq. 5.2 on the pairs' 5-D PCA codes, the
+k-NN entropy on the pairs.
 """
 
 from __future__ import annotations
@@ -66,11 +70,60 @@ def profile(db: Path, experiment_id: str) -> None:
         catalog.close()
 
 
+def kernels(db: Path, experiment_id: str) -> None:
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from engine.density import gaussian_kde_log_density
+    from engine.records import pairs_from_table
+    from evaluation.metrics import KNN_K, kth_neighbour_distances, mean_kde_density
+
+    catalog = Catalog(db)
+    try:
+        run = catalog.list_runs(experiment_id)[0]
+        pairs = pairs_from_table(catalog.pairs_table(run.id))
+    finally:
+        catalog.close()
+    print(f"run {run.id} ({run.variant}, seed {run.seed}): {len(pairs):,} pairs")
+    print(
+        f"{'pairs':>7} {'Eq. 5.2 ref (s)':>16} {'this (s)':>9} {'ratio':>6} {'rel. diff':>9}"
+        f" {'k-NN ref (s)':>13} {'this (s)':>9} {'ratio':>6} {'max diff':>9}"
+    )
+    for n in [len(pairs) * q // 4 for q in (1, 2, 3, 4)]:
+        x = pairs[:n] - pairs[:n].mean(axis=0)
+        codes = x @ np.linalg.svd(x, full_matrices=False)[2][:5].T
+        start = time.perf_counter()
+        reference = float(
+            np.mean(
+                np.exp(
+                    np.concatenate([gaussian_kde_log_density(codes[i : i + 200], codes, 0.5) for i in range(0, n, 200)])
+                )
+            )
+        )
+        density_ref = time.perf_counter() - start
+        start = time.perf_counter()
+        value = mean_kde_density(codes, 0.5)
+        density = time.perf_counter() - start
+        z = np.unique(x / x.std(axis=0), axis=0)
+        start = time.perf_counter()
+        expected = cKDTree(z).query(z, k=KNN_K + 1, workers=-1)[0][:, KNN_K]
+        knn_ref = time.perf_counter() - start
+        start = time.perf_counter()
+        got = kth_neighbour_distances(z, KNN_K)
+        knn = time.perf_counter() - start
+        print(
+            f"{n:>7} {density_ref:>16.2f} {density:>9.2f} {density_ref / density:>6.1f} {value / reference - 1:>9.1e}"
+            f" {knn_ref:>13.2f} {knn:>9.2f} {knn_ref / knn:>6.1f} {np.max(np.abs(got - expected)):>9.1e}",
+            flush=True,
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data-dir", type=Path, required=True, help="the directory of a stored DuckDB file")
     parser.add_argument("--experiment", help="the experiment's id (default: the newest)")
     parser.add_argument("--profile", action="store_true", help="profile the JSON report in this process instead")
+    parser.add_argument("--kernels", action="store_true", help="time Eq. 5.2 and the k-NN entropy against references")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_report.json")
     args = parser.parse_args(argv)
     source = Settings(data_dir=args.data_dir).database
@@ -90,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         pairs = sum(catalog.count_pairs(r.id) for r in runs)
         catalog.close()
         print(f"{experiment_id}: {len(runs)} runs, {pairs:,} pairs; its stored metrics and reports dropped", flush=True)
-        if args.profile:
-            profile(db, experiment_id)
+        if args.profile or args.kernels:
+            (profile if args.profile else kernels)(db, experiment_id)
             return 0
         timings = serve_and_time(copy_dir, experiment_id)
     finally:
