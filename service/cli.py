@@ -298,8 +298,25 @@ def cmd_report(args: argparse.Namespace) -> int:
     out = None if args.output is None else Path(args.output)
     if out is not None and (out.is_dir() or not out.parent.is_dir()):
         _fail(f"-o {out}: not a file in an existing directory")
+    figures = None if args.figures is None else Path(args.figures)
+    if figures is not None and figures.exists() and not figures.is_dir():
+        _fail(f"--figures {figures}: not a directory")
     fmt = REPORT_FORMATS[args.format]
-    body = with_service(args.url, None, lambda client: client.report(args.experiment_id, checkpoints, fmt))
+
+    def fetch(client: Any) -> Any:
+        body = client.report(args.experiment_id, checkpoints, fmt)
+        if figures is not None:  # the report is stored now: its figures come from the same evaluation
+            from service.figures import FIGURE_FORMATS, figure_names
+
+            figures.mkdir(parents=True, exist_ok=True)
+            grid = "sweep" in client.report(args.experiment_id, checkpoints, "json")
+            for name in figure_names(grid):
+                for ext in FIGURE_FORMATS:
+                    client.figure(args.experiment_id, name, ext, figures / f"{name}.{ext}", checkpoints)
+            print(f"wrote {len(figure_names(grid)) * len(FIGURE_FORMATS)} figures into {figures}", file=sys.stderr)
+        return body
+
+    body = with_service(args.url, None, fetch)
     text = json.dumps(body, indent=2) + "\n" if fmt == "json" else body
     if out is None:
         print(text, end="" if text.endswith("\n") else "\n")
@@ -553,6 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="markdown (or md, the default), json, or html: one self-contained page, figures inline",
     )
     report.add_argument("-o", "--output", help="the file to write, replaced if it exists (default: print it)")
+    report.add_argument("--figures", metavar="DIR", help="also write every figure into DIR, as NAME.png and NAME.svg")
     report.add_argument("--url", help=URL_HELP)
     report.set_defaults(func=cmd_report)
 

@@ -265,6 +265,13 @@ class Client:
         )
         return response.json() if format == "json" else response.text
 
+    def figure(
+        self, experiment_id: str, name: str, format: str, path: str | Path, checkpoints: list[int] | None = None
+    ) -> Path:
+        """One figure of the report (``format`` "png" or "svg"), streamed into ``path``."""
+        params = _given({"checkpoints": ",".join(map(str, checkpoints)) if checkpoints else None})
+        return self._download(f"/experiments/{experiment_id}/figures/{name}.{format}", path, **params)
+
     def recording(self, some_id: str, path: str | Path, control_stride: int | None = None) -> Path:
         """The .rrd of a run or an experiment, streamed into ``path``; ``control_stride`` keeps
         every n-th control step."""

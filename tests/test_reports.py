@@ -11,6 +11,7 @@ import subprocess
 import xml.etree.ElementTree as ET
 from html.parser import HTMLParser
 
+import httpx
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -338,9 +339,18 @@ def test_sanex_report_writes_one_self_contained_html_file(server, experiment, tm
     assert len(parser.links) >= len(FIGURE_NAMES)
     assert all(link.startswith(("data:", "#")) for link in parser.links), [x[:40] for x in parser.links]
     assert "url(" not in page and "@import" not in page
-    md = tmp_path / "report.md"
-    proc = subprocess.run([*command[:3], "--format", "md", "-o", str(md), "--url", server.url], capture_output=True)
+    md, figures = tmp_path / "report.md", tmp_path / "figures"
+    proc = subprocess.run(
+        [*command[:3], "--format", "md", "-o", str(md), "--figures", str(figures), "--url", server.url],
+        capture_output=True,
+    )
     assert proc.returncode == 0 and md.read_text().startswith("# ")
+    written = sorted(p.name for p in figures.iterdir())
+    assert written == sorted(f"{name}.{ext}" for name in FIGURE_NAMES for ext in ("png", "svg"))
+    served = httpx.get(f"{server.url}/experiments/{experiment['id']}/figures/end_effector.svg").content
+    assert (figures / "end_effector.svg").read_bytes() == served
+    proc = subprocess.run([*command[:3], "--figures", str(md), "--url", server.url], capture_output=True, text=True)
+    assert proc.returncode == 2 and "--figures" in proc.stderr  # a file, not a directory
 
 
 def test_sanex_report_of_an_unknown_experiment_exits_2_and_writes_nothing(server, tmp_path):
