@@ -2,7 +2,8 @@
 
 Not a test: prints figures and writes JSON (default benchmarks/results/bench_report.json).
 
-    .venv/bin/python benchmarks/bench_report.py --data-dir DIR [--experiment ID] [--profile]
+    .venv/bin/python benchmarks/bench_report.py --data-dir DIR [--experiment ID] [--publish OUT]
+                                                [--profile | --kernels]
 
 It copies DIR's DuckDB file (a stored experiment, e.g. of `sanex submit --preset thesis`) to
 a temporary directory, drops the copy's stored metrics and reports of the experiment
@@ -10,11 +11,12 @@ a temporary directory, drops the copy's stored metrics and reports of the experi
 after the other: the report as JSON (every metric computed from the pairs), as HTML (its
 figures rendered as well), and the JSON again (from the cache). CPU is the service process's
 user + system time over each request. ``--profile`` instead computes the JSON report in this
-process under cProfile and prints where the time goes. ``--kernels`` times the report's two
-O(n^2) measures on the pairs of the experiment's first run at each quarter of its episodes,
-against the reference computation of each (the whole kernel matrix through BLAS and numpy's
-exp, as ``mean_kde_density`` did; scipy's KD-tree): Eq. 5.2 on the pairs' 5-D PCA codes, the
-k-NN entropy on the pairs.
+process under cProfile and prints where the time goes. ``--publish DIR`` then writes the report
+(JSON, Markdown, HTML) and its figures into DIR with `sanex report`, from the cache.
+``--kernels`` times the report's two O(n^2) measures on the pairs of the experiment's first run
+at each quarter of its episodes, against the reference computation of each (the whole kernel
+matrix through BLAS and numpy's exp, as ``mean_kde_density`` did; scipy's KD-tree): Eq. 5.2 on
+the pairs' 5-D PCA codes, the k-NN entropy on the pairs.
 """
 
 from __future__ import annotations
@@ -125,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", action="store_true", help="profile the JSON report in this process instead")
     parser.add_argument("--kernels", action="store_true", help="time Eq. 5.2 and the k-NN entropy against references")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_report.json")
+    parser.add_argument(
+        "--publish", type=Path, metavar="DIR", help="then write the report (json, md, html) and its figures into DIR"
+    )
     args = parser.parse_args(argv)
     source = Settings(data_dir=args.data_dir).database
     if not source.is_file():
@@ -146,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.profile or args.kernels:
             (profile if args.profile else kernels)(db, experiment_id)
             return 0
-        timings = serve_and_time(copy_dir, experiment_id)
+        timings = serve_and_time(copy_dir, experiment_id, args.publish)
     finally:
         shutil.rmtree(copy_dir, ignore_errors=True)
 
@@ -173,7 +178,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def serve_and_time(data_dir: Path, experiment_id: str) -> dict:
+def publish(url: str, experiment_id: str, out: Path) -> None:
+    """The report as `sanex report` writes it, in three formats, and every figure: from the cache."""
+    out.mkdir(parents=True, exist_ok=True)
+    for fmt, more in (("json", []), ("md", ["--figures", str(out / "figures")]), ("html", [])):
+        command = [SANEX, "report", experiment_id, "--format", fmt, "-o", str(out / f"report.{fmt}"), *more]
+        subprocess.run([*command, "--url", url], check=True)
+
+
+def serve_and_time(data_dir: Path, experiment_id: str, publish_to: Path | None) -> dict:
     port = free_port()
     log = data_dir / "serve.log"
     with open(log, "ab") as log_file:
@@ -193,6 +206,8 @@ def serve_and_time(data_dir: Path, experiment_id: str) -> dict:
                 response.raise_for_status()
                 requests.append((label, time.monotonic() - start, cpu_seconds(proc.pid) - cpu))
                 print(f"  {label}: {requests[-1][1]:.1f} s", flush=True)
+            if publish_to is not None:
+                publish(f"http://127.0.0.1:{port}", experiment_id, publish_to)
             return {"started_at": started_at, "requests": requests, "service_peak_rss_mib": peak_rss_mib(proc.pid)}
     finally:
         proc.send_signal(signal.SIGTERM)
