@@ -62,6 +62,25 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
+def start_service(data_dir: Path, workers: int) -> tuple[subprocess.Popen, int, Path]:
+    """A real `sanex serve --workers N` on a free loopback port over ``data_dir``: the process,
+    its port and its log (data_dir/serve.log)."""
+    port = free_port()
+    log = data_dir / "serve.log"
+    command = [SANEX, "serve", "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir)]
+    with open(log, "ab") as log_file:
+        proc = subprocess.Popen([*command, "--workers", str(workers)], stdout=log_file, stderr=subprocess.STDOUT)
+    return proc, port, log
+
+
+def stop_service(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 def wait_until_up(client: httpx.Client, proc: subprocess.Popen, log: Path, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -107,25 +126,7 @@ def main(argv: list[str] | None = None) -> int:
 
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="sanex-protocol-"))
     data_dir.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    log = data_dir / "serve.log"
-    with open(log, "ab") as log_file:
-        proc = subprocess.Popen(
-            [
-                SANEX,
-                "serve",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--data-dir",
-                str(data_dir),
-                "--workers",
-                str(args.workers),
-            ],
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-        )
+    proc, port, log = start_service(data_dir, args.workers)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60.0) as client:
             wait_until_up(client, proc, log)
@@ -165,11 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         last_finish = max(dt.datetime.fromisoformat(r["finished_at"]) for r in runs if r["finished_at"])
         wall_s = (last_finish - started_at).total_seconds()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_service(proc)
         if args.data_dir is None:
             shutil.rmtree(data_dir, ignore_errors=True)
 

@@ -29,7 +29,6 @@ import os
 import platform
 import pstats
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -42,7 +41,15 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.bench_protocol import RESULTS, SANEX, cpu_seconds, free_port, peak_rss_mib, wait_until_up  # noqa: E402
+from benchmarks.bench_protocol import (  # noqa: E402
+    RESULTS,
+    SANEX,
+    cpu_seconds,
+    peak_rss_mib,
+    start_service,
+    stop_service,
+    wait_until_up,
+)
 from service.settings import Settings  # noqa: E402
 from storage.catalog import Catalog  # noqa: E402
 
@@ -187,14 +194,7 @@ def publish(url: str, experiment_id: str, out: Path) -> None:
 
 
 def serve_and_time(data_dir: Path, experiment_id: str, publish_to: Path | None) -> dict:
-    port = free_port()
-    log = data_dir / "serve.log"
-    with open(log, "ab") as log_file:
-        proc = subprocess.Popen(
-            [SANEX, "serve", "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir), "--workers", "1"],
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-        )
+    proc, port, log = start_service(data_dir, 1)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=None) as client:
             wait_until_up(client, proc, log)
@@ -210,11 +210,7 @@ def serve_and_time(data_dir: Path, experiment_id: str, publish_to: Path | None) 
                 publish(f"http://127.0.0.1:{port}", experiment_id, publish_to)
             return {"started_at": started_at, "requests": requests, "service_peak_rss_mib": peak_rss_mib(proc.pid)}
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_service(proc)
 
 
 if __name__ == "__main__":
