@@ -57,13 +57,15 @@ def column_decimals(values: list[Any]) -> int:
     return SIGNIFICANT_DIGITS - 1 - math.floor(math.log10(max(finite)))
 
 
-def fixed(x: Any, decimals: int) -> str:
-    """``x`` with ``decimals`` decimals (rounded to 10^-decimals when negative); "n/a" for None."""
+def fixed(x: Any, decimals: int, signed: bool = False) -> str:
+    """``x`` with ``decimals`` decimals (rounded to 10^-decimals when negative), with its sign
+    if ``signed``; "n/a" for None."""
     if x is None:
         return "n/a"
+    sign = "+" if signed else ""
     if decimals >= 0:
-        return f"{float(x):.{decimals}f}"
-    return f"{round(float(x), decimals):.0f}"
+        return f"{float(x):{sign}.{decimals}f}"
+    return f"{round(float(x), decimals):{sign}.0f}"
 
 
 @dataclass
@@ -76,6 +78,8 @@ class _Cell:
     spread: float | None = None
     n: int | None = None
     numeric: bool = False
+    signed: bool = False  # a difference: its sign shown
+    suffix: str = ""  # after the number, e.g. a comparison's verdict
 
 
 @dataclass
@@ -102,12 +106,12 @@ def _format_columns(table: _Table, seeds: int) -> None:
         cells = [row[j] for row in table.rows if j < len(row) and row[j].numeric]
         decimals = column_decimals([c.mean for c in cells])
         for c in cells:
-            text = fixed(c.mean, decimals)
+            text = fixed(c.mean, decimals, c.signed)
             if c.mean is not None and c.spread is not None:
                 text += f" ± {fixed(c.spread, decimals)}"
             if c.mean is not None and c.n is not None and c.n < seeds:
                 text += f" (n = {c.n})"
-            c.text = text
+            c.text = text + c.suffix
 
 
 def _bold_best(cells: list[_Cell], highest: bool) -> list[_Cell]:
@@ -249,7 +253,7 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
             for variant, comps in row.vs_baseline.items():
                 body.append(
                     [_Cell(f"{LABELS.get(variant, variant)} − Baseline")]
-                    + [_Cell(_format_comparison(getattr(comps, m))) for m in measures]
+                    + [_comparison_cell(getattr(comps, m)) for m in measures]
                 )
             tables.append(
                 _Table(
@@ -262,14 +266,16 @@ def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
             )
         if row.vs_controls:
             explore = cov.exploration_measures
+            speeds = [c.mean_abs_action_deg_s for controls in row.vs_controls.values() for c in controls.values()]
+            speed_decimals = column_decimals([s.variant for s in speeds] + [s.control for s in speeds])
             body = []
             for variant, controls in row.vs_controls.items():
                 for ctrl, comp in controls.items():
                     speed = comp.mean_abs_action_deg_s
                     body.append(
                         [_Cell(f"{LABELS.get(variant, variant)} − {LABELS.get(ctrl, ctrl)}")]
-                        + [_Cell(_format_comparison(getattr(comp.measures, m))) for m in explore]
-                        + [_Cell(f"{_significant(speed.variant)} vs {_significant(speed.control)}")]
+                        + [_comparison_cell(getattr(comp.measures, m)) for m in explore]
+                        + [_Cell(f"{fixed(speed.variant, speed_decimals)} vs {fixed(speed.control, speed_decimals)}")]
                     )
             tables.append(
                 _Table(
@@ -352,18 +358,17 @@ def _verdict_table(report: Report) -> _Table:
     )
 
 
-def _significant(x: float | None, sign: bool = False) -> str:
+def _significant(x: float | None) -> str:
     """SIGNIFICANT_DIGITS significant digits; "n/a" for None."""
     if x is None:
         return "n/a"
-    return f"{x:+.{SIGNIFICANT_DIGITS}g}" if sign else f"{x:.{SIGNIFICANT_DIGITS}g}"
+    return f"{x:.{SIGNIFICANT_DIGITS}g}"
 
 
-def _format_comparison(comp: Comparison) -> str:
-    if comp.difference is None:
-        return "n/a"
-    difference = _significant(comp.difference, sign=True)
-    return f"{difference} ({comp.verdict})" if comp.verdict else difference  # no verdict with one seed
+def _comparison_cell(comp: Comparison) -> _Cell:
+    """A difference of means, signed, with its column's decimals, and its verdict (none with one seed)."""
+    suffix = f" ({comp.verdict})" if comp.difference is not None and comp.verdict else ""
+    return _Cell(mean=comp.difference, numeric=True, signed=True, suffix=suffix)
 
 
 def _preamble(report: Report, header: ReportHeader | None) -> list[str]:

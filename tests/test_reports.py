@@ -135,6 +135,13 @@ def test_markdown_has_the_tables_and_the_report_numbers(report):
     d = column_decimals([s.mean for s in voxels.values()])
     assert f"{fixed(voxels['max_speed'].mean, d)} ± {fixed(voxels['max_speed'].sd, d)}" in md
     assert "± n/a" not in md and "mean ± sample standard deviation over seeds (n = 2)" in md
+    # The comparisons' differences too: signed, with their column's decimals, never e-notation.
+    versus = {v: c.joint_grid_cells for v, c in report.coverage.rows[1].vs_baseline.items()}
+    d = column_decimals([c.difference for c in versus.values()])
+    assert f"| {fixed(versus['autoencoder'].difference, d, signed=True)} ({versus['autoencoder'].verdict}) |" in md
+    tables = md[md.index("## Table 5.2") :]  # the verdicts' effect sizes may be huge: 3 digits there
+    e_notation = re.search(r"\de[+-]\d", tables)
+    assert e_notation is None, tables[e_notation.start() - 100 : e_notation.end() + 20]
     # every table row has as many cells as its header
     for block in re.findall(r"(\|.*\|\n\|(?:---\|)+\n(?:\|.*\|\n)+)", md):
         lines = block.strip().split("\n")
@@ -148,6 +155,7 @@ def test_column_decimals_and_fixed_by_hand():
     assert column_decimals([0.00123, None]) == 5 and fixed(0.00123, 5) == "0.00123"
     assert column_decimals([12345.0]) == -2 and fixed(12345.0, -2) == "12300"
     assert column_decimals([None, 0.0]) == 2 and fixed(None, 2) == "n/a"
+    assert fixed(1751.0, -1, signed=True) == "+1750" and fixed(-8.94, 1, signed=True) == "-8.9"
 
 
 def test_markdown_of_one_seed_says_n_1_once_and_shows_no_spread(runs):
