@@ -43,13 +43,12 @@ def constraint_penalty(actions: np.ndarray, limit: float, penalty: float) -> np.
 
 # -- the candidates' codes -------------------------------------------------------------------
 @intrinsic
-def _fma32(typingctx, a, b, c):
-    """float32 a * b + c, rounded once (the instruction MKL's sgemm kernels use)."""
-
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-
-    return types.float32(types.float32, types.float32, types.float32), codegen
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once, for three floats of one type (the instruction MKL's sgemm kernels
+    use in float32)."""
+    if not (isinstance(a, types.Float) and a == b == c):
+        return None
+    return a(a, b, c), lambda context, builder, signature, args: builder.fma(*args)
 
 
 @numba.njit(cache=True)
@@ -87,14 +86,14 @@ def autoencoder_candidates(
         for j in range(hidden):
             acc = np.float32(0.0)
             for t in range(pair_dim):
-                acc = _fma32(x[t], w_in[j, t], acc)
+                acc = _fma(x[t], w_in[j, t], acc)
             v = acc + b_in[j]
             w = slope[0] if slope.size == 1 else slope[j]
             h[j] = v if v > 0 else w * v  # torch's _prelu_kernel
         for j in range(latent):
             acc = np.float32(0.0)
             for t in range(hidden):
-                acc = _fma32(h[t], w_out[j, t], acc)
+                acc = _fma(h[t], w_out[j, t], acc)
             out[i, j] = np.float64(acc + b_out[j])
 
 
@@ -384,6 +383,57 @@ _LOG2E = 1.4426950408889634
 _LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10  # Cody-Waite split of ln 2
 _SHIFTER = 6755399441055744.0  # 1.5 * 2^52: x + it rounds x to an integer, kept in the low bits
 _SHIFTER_BITS = int(np.array([_SHIFTER]).view(np.int64)[0])
+_DOT_GROUP = 8  # entries of an augmented row per pass of _dot_rows (its eight named columns)
+
+
+@intrinsic
+def _as_int64(typingctx, x):
+    """The bits of float64 x as an int64."""
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.int64))
+
+    return types.int64(types.float64), codegen
+
+
+@intrinsic
+def _as_float64(typingctx, bits):
+    """The float64 of these bits."""
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.float64))
+
+    return types.float64(types.int64), codegen
+
+
+@numba.njit(cache=True, inline="always")
+def _entry(a, t):
+    """(a[t], t), or past a's end (0, its last index): a zero weight on a real column."""
+    return (a[t], t) if t < a.size else (0.0, a.size - 1)
+
+
+@numba.njit(cache=True)
+def _dot_rows(a, columns, first, k, out):
+    """out[j] = a . columns[:, first + j] for j < k, summed in the order of a's entries: a_0 c_0,
+    then one FMA per further entry. Eight entries per pass over the columns, the running sum
+    held in a register; the padding of the last pass adds 0 * c exactly. (A loop over the entries
+    inside the loop over j would not vectorise, and a pass per entry loads and stores out[j]
+    each time.)"""
+    for g in range(0, a.size, _DOT_GROUP):
+        (w0, r0), (w1, r1), (w2, r2), (w3, r3) = _entry(a, g), _entry(a, g + 1), _entry(a, g + 2), _entry(a, g + 3)
+        (w4, r4), (w5, r5), (w6, r6), (w7, r7) = _entry(a, g + 4), _entry(a, g + 5), _entry(a, g + 6), _entry(a, g + 7)
+        end = first + k
+        c0, c1, c2, c3 = columns[r0, first:end], columns[r1, first:end], columns[r2, first:end], columns[r3, first:end]
+        c4, c5, c6, c7 = columns[r4, first:end], columns[r5, first:end], columns[r6, first:end], columns[r7, first:end]
+        for j in range(k):
+            v = w0 * c0[j] if g == 0 else _fma(w0, c0[j], out[j])
+            v = _fma(w1, c1[j], v)
+            v = _fma(w2, c2[j], v)
+            v = _fma(w3, c3[j], v)
+            v = _fma(w4, c4[j], v)
+            v = _fma(w5, c5[j], v)
+            v = _fma(w6, c6[j], v)
+            out[j] = _fma(w7, c7[j], v)
 
 
 @numba.njit(cache=True, fastmath={"contract"})
@@ -395,13 +445,7 @@ def _sum_of_kernels(augmented_row, columns, first, k, work):
     (relative error 2.2e-16 over [-700, 0]), written so that the loops vectorise: numpy's exp
     cannot be called from here, and libm's takes one element at a time."""
     log_kernel, scale = work[0], work[1]
-    a0 = augmented_row[0]
-    for j in range(k):
-        log_kernel[j] = a0 * columns[0, first + j]
-    for t in range(1, augmented_row.size):
-        at = augmented_row[t]
-        for j in range(k):
-            log_kernel[j] += at * columns[t, first + j]
+    _dot_rows(augmented_row, columns, first, k, log_kernel)
     for j in range(k):
         x = max(log_kernel[j], LOG_KERNEL_FLOOR)
         shifted = x * _LOG2E + _SHIFTER
@@ -421,10 +465,7 @@ def _sum_of_kernels(augmented_row, columns, first, k, work):
         p = p * r + 0.5
         p = p * r + 1.0
         log_kernel[j] = p * r + 1.0
-        scale[j] = shifted
-    bits = scale.view(np.int64)
-    for j in range(k):  # 2^n from n's bits in the shifted value
-        bits[j] = (bits[j] - _SHIFTER_BITS + 1023) << 52
+        scale[j] = _as_float64((_as_int64(shifted) - _SHIFTER_BITS + 1023) << 52)  # 2^n from n's bits in shifted
     s0 = s1 = s2 = s3 = 0.0
     whole = k // 4 * 4
     for j in range(0, whole, 4):

@@ -229,9 +229,11 @@ def kth_neighbour_distances(x: np.ndarray, k: int) -> np.ndarray:
     edge = np.empty(n)
 
     def blocks(start: int, step: int) -> None:
+        gram = np.empty((min(n, KNN_BLOCK), n), dtype=np.float32)  # one per thread, reused: no page faults
         for first in range(start * KNN_BLOCK, n, step * KNN_BLOCK):
             rows = slice(first, first + KNN_BLOCK)
-            nearest_candidates(x32[rows] @ x32.T, first, norms32, candidates[rows], edge[rows])
+            block = np.matmul(x32[rows], x32.T, out=gram[: len(x32[rows])])
+            nearest_candidates(block, first, norms32, candidates[rows], edge[rows])
 
     on_threads(-(-n // KNN_BLOCK), None, blocks)
     diff = x[candidates] - x[:, None, :]

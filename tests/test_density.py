@@ -8,11 +8,12 @@ kernels all underflow.)
 
 import math
 
+import numba
 import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from engine import density
+from engine import density, kernels
 from engine.density import GaussianKDE
 
 
@@ -179,3 +180,28 @@ def test_the_mean_density_over_its_own_points_equals_the_definition_on_any_threa
     got = [kde.mean_self_density(threads) for threads in (1, 2, 3)]
     assert got[0] == pytest.approx(expected, rel=1e-12)
     assert got[0] == got[1] == got[2]
+
+
+@numba.njit(fastmath={"contract"})
+def _dot_one_pass_per_entry(a, columns, first, k, out):
+    """The dot products as the KDE first summed them: a_0 c_0, then a pass per entry adding a_t c_t
+    (contracted to one FMA)."""
+    for j in range(k):
+        out[j] = a[0] * columns[0, first + j]
+    for t in range(1, a.size):
+        for j in range(k):
+            out[j] += a[t] * columns[t, first + j]
+
+
+@pytest.mark.parametrize("entries", [1, 2, 7, 8, 9, 17])
+def test_the_kernels_dot_products_are_one_fma_per_entry_in_order(entries):
+    """Eight entries per pass, the last padded with zero weights: the same bits as one pass per
+    entry, for any number of entries and any first column."""
+    rng = np.random.default_rng(entries)
+    columns, rows = rng.normal(size=(entries, 300)) * 3, rng.normal(size=(5, entries)) * 3
+    for a in rows:
+        for first in (0, 1, 37):
+            got, expected = np.empty(300 - first), np.empty(300 - first)
+            kernels._dot_rows(a, columns, first, 300 - first, got)
+            _dot_one_pass_per_entry(a, columns, first, 300 - first, expected)
+            np.testing.assert_array_equal(got, expected)
