@@ -22,6 +22,7 @@ blending of section 4 / Figure 4.2 is meant to remove) and the peak jerk.
 from __future__ import annotations
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from engine.density import GaussianKDE, gaussian_kde_log_density, on_threads
 from evaluation.kernels import nearest_candidates
@@ -31,7 +32,8 @@ KDE_BANDWIDTH = 0.5  # Table A.6: Gaussian kernel, bandwidth 0.5
 JOINT_GRID_BINS = 4  # coarse: with 10 bins per joint in 7-D every sample gets its own cell
 VOXEL_SIZE = 0.05  # metres, edge of a workspace voxel
 KNN_K = 3  # k-th nearest neighbour of the Kozachenko-Leonenko estimator
-KNN_BLOCK = 512  # rows per block of the Gram matrix of kth_neighbour_distances
+KNN_BLOCK = 256  # rows per tile of the Gram matrix of kth_neighbour_distances
+KNN_TILE = 2048  # columns per tile
 KNN_SPARE = 8  # candidates beyond the row itself and its k nearest, measured exactly: a margin for near ties
 KNN_ROUNDING = 2.0 * float(np.finfo(np.float32).eps)  # per term of a float32 dot product, with room
 CONTROL_DT = 0.05  # seconds per control step
@@ -217,8 +219,9 @@ def workspace_voxels(positions: np.ndarray, voxel_size: float = VOXEL_SIZE) -> i
 def kth_neighbour_distances(x: np.ndarray, k: int) -> np.ndarray:
     """The distance from each row of ``x`` (n, d; distinct rows, n > k) to its k-th nearest
     other row, exactly, by brute force. The candidates come from a float32 Gram matrix, a
-    block of rows at a time (BLAS; evaluation.kernels picks each row's nearest, the blocks on
-    every CPU); their distances are then computed directly in float64. The float32 expansion
+    tile at a time (BLAS on one thread per tile, the blocks of rows on every CPU;
+    evaluation.kernels merges each row's nearest over its tiles); their distances are then
+    computed directly in float64. The float32 expansion
     of |x_i - x_j|^2 is off by at most KNN_ROUNDING (|x_i|^2 + |x_j|^2), so a row whose k-th
     distance lies below every other row's expansion minus that bound has its k nearest among
     the candidates; any other row (near ties at the edge) is measured against every row."""
@@ -226,16 +229,27 @@ def kth_neighbour_distances(x: np.ndarray, k: int) -> np.ndarray:
     norms = np.einsum("ij,ij->i", x, x)
     x32, norms32 = x.astype(np.float32), norms.astype(np.float32)
     candidates = np.empty((n, min(n, k + 1 + KNN_SPARE)), dtype=np.int64)
-    edge = np.empty(n)
+    best = np.full(candidates.shape, np.inf)
+    columns = np.ascontiguousarray(x32.T)
 
     def blocks(start: int, step: int) -> None:
-        gram = np.empty((min(n, KNN_BLOCK), n), dtype=np.float32)  # one per thread, reused: no page faults
+        # Tiles of KNN_BLOCK rows x KNN_TILE columns, one buffer per thread: a tile stays in
+        # cache from the product to the scan.
+        gram = np.empty((min(n, KNN_BLOCK), min(n, KNN_TILE)), dtype=np.float32)
         for first in range(start * KNN_BLOCK, n, step * KNN_BLOCK):
             rows = slice(first, first + KNN_BLOCK)
-            block = np.matmul(x32[rows], x32.T, out=gram[: len(x32[rows])])
-            nearest_candidates(block, first, norms32, candidates[rows], edge[rows])
+            block = x32[rows]
+            for column in range(0, n, KNN_TILE):
+                tile = columns[:, column : column + KNN_TILE]
+                if tile.shape[1] == gram.shape[1]:
+                    product = np.matmul(block, tile, out=gram[: len(block)])
+                else:
+                    product = block @ tile
+                nearest_candidates(product, first, column, norms32, best[rows], candidates[rows])
 
-    on_threads(-(-n // KNN_BLOCK), None, blocks)
+    with threadpool_limits(limits=1, user_api="blas"):  # the threads are the rows' blocks
+        on_threads(-(-n // KNN_BLOCK), None, blocks)
+    edge = best[:, -1]
     diff = x[candidates] - x[:, None, :]
     d2 = np.einsum("nkd,nkd->nk", diff, diff)
     d2[candidates == np.arange(n)[:, None]] = np.inf  # the row itself

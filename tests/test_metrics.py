@@ -280,8 +280,10 @@ def test_peak_jerk_hand_example():
 
 @pytest.mark.parametrize("shape", [(1300, 21), (900, 3), (7, 2)])
 def test_kth_neighbour_distances_are_the_brute_force_ones_in_blocks_on_threads(monkeypatch, shape):
-    """Gram blocks of 100 rows (several per thread), float32 candidates measured in float64."""
+    """Gram tiles of 100 rows x 256 columns (several per thread, partial ones at the ends; a
+    row's candidates merged over its tiles), float32 candidates measured in float64."""
     monkeypatch.setattr(metrics, "KNN_BLOCK", 100)
+    monkeypatch.setattr(metrics, "KNN_TILE", 256)
     rng = np.random.default_rng(shape[0])
     x = rng.standard_normal(shape) + 3.0  # off the origin: the expansion's rounding grows with |x|
     d2 = ((x[:, None, :] - x[None, :, :]) ** 2).sum(axis=-1)
