@@ -243,7 +243,7 @@ def kth_neighbour_distances(x: np.ndarray, k: int) -> np.ndarray:
                 tile = columns[:, column : column + KNN_TILE]
                 if tile.shape[1] == gram.shape[1]:
                     product = np.matmul(block, tile, out=gram[: len(block)])
-                else:
+                else:  # the last, narrower tile: the buffer's slice would not be contiguous
                     product = block @ tile
                 nearest_candidates(product, first, column, norms32, best[rows], candidates[rows])
 
