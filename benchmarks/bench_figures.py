@@ -30,10 +30,10 @@ if str(ROOT) not in sys.path:
 from engine.config import N_JOINTS, PAIR_DIM, ExperimentConfig  # noqa: E402
 from engine.variants import VARIANTS  # noqa: E402
 from evaluation.data import RunData  # noqa: E402
-from evaluation.figures import FIRST_DIMENSION_EPISODES, WINDOW_STEPS, ControlWindow, DimensionCodes  # noqa: E402
+from evaluation.figure_data import FIRST_DIMENSION_EPISODES, WINDOW_STEPS, ControlWindow, DimensionCodes  # noqa: E402
 from evaluation.report import FigureInputs, LatentColumn, table_5_2_columns  # noqa: E402
-from service import figures  # noqa: E402
-from service.evaluation import default_checkpoints  # noqa: E402
+from service.artifacts import plots as figures  # noqa: E402
+from service.jobs.stored_evaluation import default_checkpoints  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 

@@ -34,8 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from service.cli import search_choices  # noqa: E402
-from service.client import PRESETS  # noqa: E402
+from service.cli.commands import search_choices  # noqa: E402
+from service.client.presets import PRESETS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 SANEX = str(Path(sys.executable).with_name("sanex"))

@@ -44,8 +44,8 @@ from benchmarks.bench_protocol import SANEX, free_port, peak_rss_mib, wait_until
 from engine.config import JOINT_LIMITS_DEG, ExperimentConfig  # noqa: E402
 from engine.records import control_table, pairs_table  # noqa: E402
 from engine.runner import JobSpec, run_job  # noqa: E402
-from service.client import PRESETS  # noqa: E402
-from service.jobs import JobManager  # noqa: E402
+from service.client.presets import PRESETS  # noqa: E402
+from service.jobs.manager import JobManager  # noqa: E402
 from storage.catalog import Catalog  # noqa: E402
 from storage.states import RunStatus  # noqa: E402
 from workers.executors import LocalPoolExecutor  # noqa: E402

@@ -50,7 +50,7 @@ from benchmarks.bench_protocol import (  # noqa: E402
     stop_service,
     wait_until_up,
 )
-from service.settings import Settings  # noqa: E402
+from service.api.settings import Settings  # noqa: E402
 from storage.catalog import Catalog  # noqa: E402
 
 REQUESTS = (("json, nothing cached", "json"), ("html with its figures", "html"), ("json again, cached", "json"))
@@ -64,7 +64,7 @@ def newest_experiment(catalog: Catalog) -> str:
 
 
 def profile(db: Path, experiment_id: str) -> None:
-    from service.evaluation import report_cached
+    from service.jobs.stored_evaluation import report_cached
 
     catalog = Catalog(db)
     try:

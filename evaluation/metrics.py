@@ -25,7 +25,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from engine.density import GaussianKDE, gaussian_kde_log_density, on_threads
-from evaluation.kernels import nearest_candidates
+from evaluation.neighbours import nearest_candidates
 
 ENTROPY_BINS = 1000  # section 5.1: "the data was discretized ... 1000" -> max log2(1000) = 9.966
 KDE_BANDWIDTH = 0.5  # Table A.6: Gaussian kernel, bandwidth 0.5
@@ -220,7 +220,7 @@ def kth_neighbour_distances(x: np.ndarray, k: int) -> np.ndarray:
     """The distance from each row of ``x`` (n, d; distinct rows, n > k) to its k-th nearest
     other row, exactly, by brute force. The candidates come from a float32 Gram matrix, a
     tile at a time (BLAS on one thread per tile, the blocks of rows on every CPU;
-    evaluation.kernels merges each row's nearest over its tiles); their distances are then
+    evaluation.neighbours merges each row's nearest over its tiles); their distances are then
     computed directly in float64. The float32 expansion
     of |x_i - x_j|^2 is off by at most KNN_ROUNDING (|x_i|^2 + |x_j|^2), so a row whose k-th
     distance lies below every other row's expansion minus that bound has its k nearest among

@@ -57,7 +57,8 @@ from evaluation.data import (
     run_order,
     runs_by_variant,
 )
-from evaluation.encoders import (
+from evaluation.figure_data import ControlWindow, DimensionCodes, first_dimension_codes
+from evaluation.fitted_encoders import (
     SHARED_ENCODER_KIND,
     Encoder,
     SharedEncoders,
@@ -66,7 +67,6 @@ from evaluation.encoders import (
     fit_shared,
     own_encoder,
 )
-from evaluation.figures import ControlWindow, DimensionCodes, first_dimension_codes
 from evaluation.metrics import (
     acceleration_jumps,
     entropy_per_dimension,

@@ -14,7 +14,7 @@
   renewal extends it. A holder that stops renewing loses its attempt (``expire_leases``), and so
   do the attempts left running by a process that is gone (``requeue_orphans``).
 
-Only the job manager (service/jobs.py) claims runs, renews leases, reads resume points and ends
+Only the job manager (service/jobs/manager.py) claims runs, renews leases, reads resume points and ends
 attempts; ``sanex run`` stores the episodes of its own run, which no queue hands out. The routers
 read, cancel, tag and delete experiments; ``delete_experiment`` removes one with everything stored
 for it in one transaction, and only once none of its runs is queued or running.

@@ -177,7 +177,7 @@ def test_bad_pairs_queries_are_422(client, rows):
 
 
 def test_the_service_binds_to_loopback_by_default():
-    from service.settings import Settings
+    from service.api.settings import Settings
 
     assert Settings().host == "127.0.0.1"
 

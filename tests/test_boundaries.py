@@ -61,7 +61,7 @@ def test_every_rerun_import_is_in_one_module():
         for p in modules(pkg)
         if "rerun" in imports(p)
     ]
-    assert [p.relative_to(ROOT).as_posix() for p in users] == ["service/recording.py"]
+    assert [p.relative_to(ROOT).as_posix() for p in users] == ["service/artifacts/recording.py"]
 
 
 def test_ray_is_imported_only_by_its_executor():
@@ -92,8 +92,8 @@ def test_minari_is_imported_only_by_the_export_and_only_when_writing_and_dataset
         for p in modules(pkg)
         if imports(p) & {"minari", "datasets"}
     ]
-    assert users == ["service/export.py"]
-    tree = ast.parse((ROOT / "service" / "export.py").read_text())
+    assert users == ["service/artifacts/datasets.py"]
+    tree = ast.parse((ROOT / "service" / "artifacts" / "datasets.py").read_text())
     top = {a.name for node in tree.body if isinstance(node, ast.Import) for a in node.names}
     top |= {node.module for node in tree.body if isinstance(node, ast.ImportFrom) and node.module}
     assert not {name.split(".")[0] for name in top} & {"minari", "datasets"}
@@ -124,7 +124,80 @@ def catalog_queue_calls(path: Path) -> list[str]:
 
 def test_only_the_job_manager_claims_leases_resumes_and_ends_attempts():
     calls = [c for pkg in ("service", "workers", "benchmarks") for p in modules(pkg) for c in catalog_queue_calls(p)]
-    assert calls and all(c.startswith("service/jobs.py:") for c in calls), calls
+    assert calls and all(c.startswith("service/jobs/manager.py:") for c in calls), calls
+
+
+SERVICE_ROOMS = {"api", "artifacts", "cli", "client", "dashboard", "jobs"}
+OUR_PACKAGES = ("engine", "evaluation", "service", "storage", "workers")
+
+
+def test_service_is_a_package_of_rooms():
+    """Only ``__init__.py`` sits directly in service/; every module is in a sub-package of one purpose."""
+    assert sorted(p.name for p in (ROOT / "service").glob("*.py")) == ["__init__.py"]
+    rooms = {p.name for p in (ROOT / "service").iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert rooms == SERVICE_ROOMS
+
+
+def test_no_room_of_the_service_but_the_api_and_the_dashboard_imports_the_web_framework():
+    """The command line starts uvicorn for ``sanex serve``; nothing but the api and the dashboard
+    builds routes or pages."""
+    for room in SERVICE_ROOMS - {"api", "dashboard"}:
+        for path in modules(f"service/{room}"):
+            assert not imports(path) & {"fastapi", "starlette", "jinja2"}, path
+            assert room == "cli" or "uvicorn" not in imports(path), path
+
+
+def test_the_api_and_the_artifacts_never_import_the_command_line():
+    for room in ("api", "artifacts", "dashboard", "jobs", "client"):
+        for path in modules(f"service/{room}"):
+            names = {n for n in _dotted_imports(path) if n == "service.cli" or n.startswith("service.cli.")}
+            assert not names, path
+
+
+def _dotted_imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+    return names
+
+
+def _shareable(path: Path) -> bool:
+    """Names that may repeat: package markers, routers (named for their resource) and strategies
+    (named for their variant)."""
+    parts = path.relative_to(ROOT).parts
+    return path.name == "__init__.py" or "routers" in parts or parts[:2] == ("engine", "strategies")
+
+
+def test_no_two_modules_share_a_file_name():
+    seen: dict[str, str] = {}
+    for package in OUR_PACKAGES:
+        for path in modules(package):
+            if _shareable(path):
+                continue
+            where = path.relative_to(ROOT).as_posix()
+            assert path.name not in seen, f"{where} and {seen[path.name]}"
+            seen[path.name] = where
+
+
+def test_no_class_is_defined_twice():
+    seen: dict[str, str] = {}
+    for package in OUR_PACKAGES:
+        for path in modules(package):
+            for node in ast.parse(path.read_text()).body:
+                names = []
+                if isinstance(node, ast.ClassDef):
+                    names = [node.name]
+                elif isinstance(node, ast.Assign) and isinstance(node.value, (ast.Subscript, ast.Name)):
+                    # a module-level type alias (``RunData = tuple[...]``) counts as a definition too
+                    names = [t.id for t in node.targets if isinstance(t, ast.Name) and t.id[:1].isupper()]
+                    names = [n for n in names if not n.isupper()]
+                for name in names:
+                    where = f"{path.relative_to(ROOT).as_posix()}:{node.lineno}"
+                    assert name not in seen, f"{name}: {where} and {seen[name]}"
+                    seen[name] = where
 
 
 def test_no_test_module_imports_another():

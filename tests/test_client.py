@@ -1,4 +1,4 @@
-"""service.client.Client and the CLI commands on top of it, against a real `sanex serve`:
+"""service.client.http_client.Client and the CLI commands on top of it, against a real `sanex serve`:
 SANEX_URL and SANEX_TOKEN as a user sets them, one error type carrying the service's status."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import zipfile
 import pyarrow.parquet as pq
 import pytest
 
-from service.client import Client, ServiceError
+from service.client.http_client import Client, ServiceError
 from tests.helpers.server import SANEX, served_pairs
 
 TOKEN = "client-test-token-0123456789"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import yaml
 
-from service.cli import build_parser
+from service.cli.commands import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -59,8 +59,8 @@ def test_every_image_copies_every_package_the_project_installs():
     """An image that misses a package builds, then fails at its first import."""
     import tomllib
 
-    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-    top_level = {p.split(".")[0] for p in packages}
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    top_level = {pattern.rstrip("*") for pattern in include}
     services = yaml.safe_load((ROOT / "compose.yaml").read_text())["services"]
     dockerfiles = {"Dockerfile": (ROOT / "Dockerfile").read_text()} | {
         name: s["build"]["dockerfile_inline"]

@@ -12,7 +12,7 @@ from urllib.parse import urlsplit
 import pytest
 from playwright.sync_api import expect, sync_playwright
 
-from service.figures import FIGURE_NAMES
+from service.artifacts.plots import FIGURE_NAMES
 from tests.helpers.server import wait_for
 
 pytestmark = pytest.mark.skipif(

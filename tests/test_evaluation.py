@@ -17,7 +17,7 @@ from engine.env import KukaEnv
 from engine.records import CMD, EE, PAIR_COLUMNS
 from engine.runner import JobSpec, run_job
 from evaluation.data import RunData, check_checkpoints, run_data_from_results
-from evaluation.encoders import fit_encoder, fit_shared, fit_shared_encoders, own_encoder
+from evaluation.fitted_encoders import fit_encoder, fit_shared, fit_shared_encoders, own_encoder
 from evaluation.metrics import (
     acceleration_jumps,
     entropy_per_dimension,

@@ -15,7 +15,7 @@ from engine.config import ExperimentConfig
 from engine.records import A
 from engine.runner import JobSpec, run_job
 from evaluation.progress import episode_summary
-from service.client import stream_events
+from service.client.http_client import stream_events
 from storage.catalog import Catalog, NewRun, StaleAttempt
 from tests.helpers.server import SANEX
 

@@ -20,8 +20,8 @@ import yaml
 from engine.config import ExperimentConfig
 from engine.gym_env import ENV_ID
 from engine.records import COLUMN_DOCS, DQ, EE, A, Q
-from service.export import by_episode, dataset_path, minari_id, write_shards
-from service.streams import zip_stream
+from service.artifacts.datasets import by_episode, dataset_path, minari_id, write_shards
+from service.artifacts.downloads import zip_stream
 from storage.catalog import Catalog
 from tests.helpers.server import SANEX, wait_experiment
 

@@ -1,4 +1,4 @@
-"""Rerun recordings (service/recording.py), built from real engine runs and read back with the
+"""Rerun recordings (service/artifacts/recording.py), built from real engine runs and read back with the
 rerun SDK's own reader, the ``rerun rrd verify`` CLI and, for a live run, a second process
 that follows the gRPC stream the way a viewer does (``rerun download URL``).
 
@@ -25,7 +25,7 @@ from engine.density import gaussian_kde_log_density
 from engine.encoders import PCAEncoder
 from engine.records import pairs_from_table
 from engine.runner import JobSpec, run_job
-from service.recording import LiveRecording, RunInfo, append_episodes, experiment_recording, run_recording
+from service.artifacts.recording import LiveRecording, RunInfo, append_episodes, experiment_recording, run_recording
 from tests.helpers import rrd
 from tests.helpers.server import free_port
 

@@ -1,4 +1,4 @@
-"""service.reports and service.figures: Markdown and self-contained HTML of an experiment report,
+"""service.artifacts.rendering and service.artifacts.plots: Markdown and self-contained HTML of an experiment report,
 its figures as PNG and SVG, their routes and `sanex report`."""
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ from engine.config import ExperimentConfig
 from engine.records import CMD, DQ, Q
 from engine.runner import JobSpec, run_job
 from evaluation.data import run_data_from_results
-from evaluation.encoders import own_encoder
-from evaluation.figures import control_window, first_dimension_codes, window_run
+from evaluation.figure_data import control_window, first_dimension_codes, window_run
+from evaluation.fitted_encoders import own_encoder
 from evaluation.models import ReportHeader
 from evaluation.report import evaluate_experiment, experiment_report
-from service.figures import FIGURE_DPI, FIGURE_NAMES, PLACEHOLDER_ID, figures, loss_episodes
-from service.reports import column_decimals, fixed, render_html, render_markdown
+from service.artifacts.plots import FIGURE_DPI, FIGURE_NAMES, PLACEHOLDER_ID, figures, loss_episodes
+from service.artifacts.rendering import column_decimals, fixed, render_html, render_markdown
 from tests.helpers.server import SANEX, wait_experiment
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -401,7 +401,7 @@ def test_html_places_figures_beside_the_tables_they_illustrate(report, figs):
 def test_one_evaluation_stores_the_report_and_every_figure_in_both_formats(tmp_path, monkeypatch):
     """The evaluation is what a first report costs: the JSON's computes every figure as PNG
     and SVG too, so the HTML and any figure after it come from the store, not a second one."""
-    from service import evaluation
+    from service.jobs import stored_evaluation as evaluation
     from storage.catalog import Catalog
     from storage.queue import NewRun
     from storage.states import Outcome

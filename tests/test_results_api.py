@@ -23,7 +23,7 @@ from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
 from evaluation.data import run_data_from_tables
 from evaluation.report import run_metrics
-from service.figures import FIGURE_NAMES
+from service.artifacts.plots import FIGURE_NAMES
 from storage.catalog import Catalog
 from tests.helpers import rrd
 from tests.helpers.server import SANEX, wait_experiment, wait_for

@@ -20,11 +20,11 @@ from engine.grid import GridMode, grid_points
 from evaluation.data import RunData
 from evaluation.models import SweepSpec
 from evaluation.report import coverage_metrics, evaluate_experiment
-from service.client import PRESETS
-from service.figures import SWEEP_FIGURE, figures
-from service.models import MAX_RUNS, ExperimentCreate
-from service.reports import column_decimals, fixed, render_markdown
-from service.routers.experiments import spec_of
+from service.api.routers.experiments import spec_of
+from service.api.schemas import MAX_RUNS, ExperimentCreate
+from service.artifacts.plots import SWEEP_FIGURE, figures
+from service.artifacts.rendering import column_decimals, fixed, render_markdown
+from service.client.presets import PRESETS
 from storage.catalog import Catalog, NewRun
 from tests.helpers.server import SANEX, wait_experiment
 

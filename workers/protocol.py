@@ -1,6 +1,6 @@
 """The standalone worker's protocol: the wire models of ``/worker/...`` and their codec.
 
-Both ends import this one module: the service's worker routes (service/routers/workers.py)
+Both ends import this one module: the service's worker routes (service/api/routers/workers.py)
 validate requests and answer with these models; ``sanex worker`` (workers/remote.py) sends them
 (``model_dump(mode="json")``) and reads the answers. The exchange of one job:
 

@@ -22,7 +22,7 @@ import pyarrow.compute as pc
 from engine.config import N_JOINTS
 from engine.records import CMD, DQ, Q
 from evaluation.data import RunData
-from evaluation.encoders import own_encoder
+from evaluation.fitted_encoders import own_encoder
 
 FIRST_DIMENSION_EPISODES = 50  # Fig. 5.1: "after 50 episodes"
 WINDOW_STEPS = 3  # Figs. 4.1 and 4.2 blend three actions in

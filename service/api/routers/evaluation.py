@@ -9,11 +9,11 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import HTMLResponse, PlainTextResponse, Response
 
 from engine.variants import ENCODER_CHOICES
-from service import reports
-from service.deps import CatalogDep, ExperimentDep, RunDep
-from service.evaluation import EvaluationError, RunMetrics, figure_cached, report_cached, run_metrics_cached
-from service.figures import FIGURE_FORMATS, figure_names
-from service.models import INVALID, NOT_FOUND
+from service.api.deps import CatalogDep, ExperimentDep, RunDep
+from service.api.schemas import INVALID, NOT_FOUND
+from service.artifacts import rendering as reports
+from service.artifacts.plots import FIGURE_FORMATS, figure_names
+from service.jobs.stored_evaluation import EvaluationError, RunMetrics, figure_cached, report_cached, run_metrics_cached
 
 router = APIRouter(tags=["evaluation"])
 

@@ -33,7 +33,7 @@ from engine.blending import blend_weight, control_taus
 from engine.config import JOINT_LIMITS_DEG, N_JOINTS
 from engine.density import gaussian_kde_log_density
 from engine.variants import LABELS
-from evaluation.figures import ControlWindow
+from evaluation.figure_data import ControlWindow
 from evaluation.report import FigureInputs
 
 FIGURE_CAPTIONS = {

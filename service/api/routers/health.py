@@ -3,8 +3,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 
 from engine.provenance import code_version
-from service.deps import CatalogDep, SettingsDep
-from service.models import Health, Worker
+from service.api.deps import CatalogDep, SettingsDep
+from service.api.schemas import Health, Worker
 
 router = APIRouter(tags=["health"])
 

@@ -1,5 +1,5 @@
 """Recordings of what is stored, and live views of running runs (the rerun calls themselves
-live in ``service.recording``)."""
+live in ``service.artifacts.recording``)."""
 
 from __future__ import annotations
 
@@ -14,18 +14,18 @@ import pyarrow as pa
 from engine.config import N_JOINTS, ExperimentConfig
 from engine.density import gaussian_kde_log_density
 from evaluation.data import RunData
-from evaluation.encoders import fit_encoder, own_encoder
+from evaluation.fitted_encoders import fit_encoder, own_encoder
 from evaluation.metrics import entropy_per_dimension
 from evaluation.progress import episode_progress
-from service.evaluation import load_run
-from service.recording import (
+from service.artifacts.recording import (
     CONTROL_BLOCK_ROWS,
     LiveRecording,
+    RecordedRun,
     RunInfo,
     experiment_recording,
     run_recording,
 )
-from service.recording import RunData as RecordingData
+from service.jobs.stored_evaluation import load_run
 from storage.catalog import Catalog, RunRecord
 from storage.states import TERMINAL
 
@@ -63,7 +63,7 @@ def episode_metrics(data: RunData, codes: np.ndarray, pairs: pa.Table) -> list[d
     return out
 
 
-def _run_parts(catalog: Catalog, run: RunRecord) -> RecordingData:
+def _run_parts(catalog: Catalog, run: RunRecord) -> RecordedRun:
     """What a recording of ``run`` needs: its pairs and what is computed from them in memory,
     its control steps (by far the most rows) as a DuckDB reader taken block by block."""
     config = ExperimentConfig(**run.config)

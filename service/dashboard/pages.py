@@ -1,6 +1,6 @@
 """What the dashboard's pages show, gathered from the catalog and the evaluation: the list of
 experiments with its filters, the submission form's fields, the comparison of experiments,
-and the local copy of rerun's web viewer. The pages themselves are ``service.routers.dashboard``."""
+and the local copy of rerun's web viewer. The pages themselves are ``service.dashboard.routes``."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ from typing import Any
 
 from engine.variants import LABELS, TABLE_ORDER
 from evaluation.models import COVERAGE_MEASURES
-from service.evaluation import EvaluationError, report_cached
-from service.models import Experiment, ExperimentSettings
-from service.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION, copy_web_viewer
-from service.reports import format_number
-from service.views import experiment_view
-from service.visualise import free_port
+from service.api.schemas import Experiment, ExperimentSettings
+from service.api.views import experiment_view
+from service.artifacts.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION, copy_web_viewer
+from service.artifacts.rendering import format_number
+from service.artifacts.visualise import free_port
+from service.jobs.stored_evaluation import EvaluationError, report_cached
 from storage.catalog import Catalog
 
 LISTED = 1000  # the newest experiments the list and the comparison choose from
@@ -83,7 +83,7 @@ COMPARISON_MEASURES = COVERAGE_MEASURES  # the report's coverage measures: no en
 
 
 @dataclass
-class Comparison:
+class ExperimentComparison:
     """One measure at one checkpoint: per strategy (rows) and experiment (columns), the mean and
     standard deviation over seeds from each experiment's report."""
 
@@ -105,10 +105,10 @@ def common_checkpoint(views: list[Experiment]) -> int | None:
     return min(stored) if stored else None
 
 
-def compare(catalog: Catalog, views: list[Experiment], measure: str, checkpoint: int | None) -> Comparison:
+def compare(catalog: Catalog, views: list[Experiment], measure: str, checkpoint: int | None) -> ExperimentComparison:
     assert measure in COMPARISON_MEASURES
     checkpoint = checkpoint or common_checkpoint(views)
-    out = Comparison(measure, checkpoint, views)
+    out = ExperimentComparison(measure, checkpoint, views)
     present: set[str] = set()
     for view in views:
         try:
@@ -144,7 +144,7 @@ CHART_WIDTH, CHART_HEIGHT, CHART_MARGIN = 640, 260, 40
 PALETTE = ("#3b528b", "#21918c", "#5ec962", "#fde725", "#440154", "#e16462", "#fca636", "#0d0887")
 
 
-def bars(comparison: Comparison) -> tuple[list[Bar], list[tuple[float, str]], float]:
+def bars(comparison: ExperimentComparison) -> tuple[list[Bar], list[tuple[float, str]], float]:
     """The comparison as grouped bars (one group per strategy, one bar per experiment, ± one
     standard deviation), in SVG coordinates; with the groups' label positions and the top value."""
     ids = [v.id for v in comparison.experiments if v.id not in comparison.errors]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 
-from service.models import Attempt, Experiment, Run, RunDetail
+from service.api.schemas import Attempt, Experiment, Run, RunDetail
 from storage import states
 from storage.catalog import Catalog, ExperimentRecord, RunRecord
 from storage.states import RunStatus

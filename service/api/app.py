@@ -22,14 +22,15 @@ from fastapi_offline import FastAPIOffline
 from prometheus_client import CollectorRegistry
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.dashboard import WebViewerFiles
-from service.deps import reject_unknown_query
-from service.jobs import JobManager
-from service.observability import CatalogCollector, RequestTimer, request_histogram
-from service.routers import dashboard, evaluation, experiments, health, metrics, recordings, runs, workers
-from service.security import Guard
-from service.settings import Settings
-from service.visualise import LiveHub
+from service.api.deps import reject_unknown_query
+from service.api.observability import CatalogCollector, RequestTimer, request_histogram
+from service.api.routers import evaluation, experiments, health, metrics, recordings, runs, workers
+from service.api.security import Guard
+from service.api.settings import Settings
+from service.artifacts.visualise import LiveHub
+from service.dashboard import routes as dashboard
+from service.dashboard.pages import WebViewerFiles
+from service.jobs.manager import JobManager
 from storage.catalog import Catalog
 from workers.executors import Executor, LocalPoolExecutor
 
@@ -60,7 +61,7 @@ def create_app(settings: Settings) -> FastAPI:
             catalog.close()
 
     # /docs with its assets served from here (fastapi-offline), not from a CDN; /redoc is the
-    # dashboard's (service.routers.dashboard), from the same package's copy of ReDoc.
+    # dashboard's (service.dashboard.routes), from the same package's copy of ReDoc.
     app = FastAPIOffline(
         redoc_url=None,
         static_url=dashboard.DOCS_ASSETS,

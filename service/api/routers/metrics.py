@@ -1,4 +1,4 @@
-"""``GET /metrics``: the service in Prometheus' text format (service.observability)."""
+"""``GET /metrics``: the service in Prometheus' text format (service.api.observability)."""
 
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ from typing import Any
 
 from fastapi.sse import ServerSentEvent
 
-from service.views import experiment_status, experiment_view, run_view
+from service.api.views import experiment_status, experiment_view, run_view
 from storage.catalog import Catalog
 from storage.events import Event
 from storage.states import TERMINAL

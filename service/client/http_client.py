@@ -15,56 +15,6 @@ import httpx
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from engine.variants import TABLE_ORDER
-
-# Presets of `sanex submit --preset`: the thesis' protocol, and small ones for a first look.
-PRESETS: dict[str, dict[str, Any]] = {
-    "thesis": {  # Chapter 5 and A.8 (200 episodes x 200 steps), every strategy, 5 seeds (docs/fidelity.md)
-        "name": "thesis",
-        "variants": list(TABLE_ORDER),
-        "seeds": [0, 1, 2, 3, 4],
-        "config": {},
-    },
-    "quick": {  # the thesis' variants and the speed controls, 2 seeds, 20 episodes x 50 steps (docs/results.md)
-        "name": "quick",
-        "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
-        "seeds": [0, 1],
-        "config": {"episodes": 20, "steps_per_episode": 50},
-    },
-    "demo": {  # the README's first command: the smallest look at the quick preset's strategies
-        "name": "demo",
-        "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
-        "seeds": [0],
-        "config": {"episodes": 5, "steps_per_episode": 30},
-    },
-    # The thesis' future-work knobs, one at a time around the defaults (docs/design.md#sweeps): 30
-    # episodes x 50 steps, the windows scaled down as issue #21's comparison did (K = 5, L = 10:
-    # the thesis' K = 20, L = 50 would hold most or all of a 30-episode run and hardly slide),
-    # each knob below and above its default (standardize: on), 3 seeds, the lean search.
-    "ablation": {
-        "name": "ablation",
-        "variants": ["pca", "autoencoder"],
-        "seeds": [0, 1, 2],
-        "config": {
-            "episodes": 30,
-            "steps_per_episode": 50,
-            "kde_window_episodes": 5,
-            "pca_window_episodes": 10,
-            "search": "lean",
-        },
-        "grid": {
-            "cma_popsize": [8, 32],
-            "cma_maxiter": [25, 100],
-            "cma_sigma0": [0.125, 0.5],
-            "kde_window_episodes": [2, 10],
-            "pca_window_episodes": [5, 20],
-            "kde_bandwidth": [0.25, 1.0],
-            "latent_dim": [3, 8],
-            "standardize": [True],
-        },
-        "grid_mode": "one_at_a_time",
-    },
-}
 DEFAULT_URL = "http://127.0.0.1:8000"
 # Every client reads these (a token on the command line would show in the process list).
 URL_ENV, TOKEN_ENV = "SANEX_URL", "SANEX_TOKEN"
@@ -279,7 +229,7 @@ class Client:
         return self._download(f"/{kind}/{some_id}/recording.rrd", path, **_given({"control_stride": control_stride}))
 
     def dataset(self, run_id: str, format: str, path: str | Path) -> Path:
-        """A run's dataset (``format`` "minari" or "hf"; service/export.py), a zip of its
+        """A run's dataset (``format`` "minari" or "hf"; service/artifacts/datasets.py), a zip of its
         directory, streamed into ``path``."""
         return self._download(f"/runs/{run_id}/dataset", path, format=format)
 

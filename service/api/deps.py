@@ -11,8 +11,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 from pydantic import BeforeValidator
 
-from service.jobs import JobManager
-from service.settings import Settings
+from service.api.settings import Settings
+from service.jobs.manager import JobManager
 from storage.catalog import Catalog, ExperimentRecord, RunRecord
 
 

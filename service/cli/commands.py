@@ -30,12 +30,12 @@ def _validation_message(error: ValidationError) -> str:
 
 
 def with_service(url: str | None, timeout: float | None, call: Callable[[Any], T]) -> T:
-    """``call(client)`` with a ``service.client.Client`` of the service at ``url`` (default
+    """``call(client)`` with a ``service.client.http_client.Client`` of the service at ``url`` (default
     ``$SANEX_URL``; the token of ``$SANEX_TOKEN``): its 404 and 422 answers (bad input) exit 2
     with the service's message, anything else that fails exits 1."""
     import httpx
 
-    from service.client import Client, ServiceError
+    from service.client.http_client import Client, ServiceError
 
     client = Client(url, timeout=timeout)
     try:
@@ -68,7 +68,7 @@ BOOLEANS = {"true": True, "false": False}
 def _grid_value(field: str, text: str) -> Any:
     """One value of ``--grid FIELD=...``, read by the config field's type (int, float, bool, or a
     string for a choice); exits 2 naming ``grid.FIELD`` if it does not read as one."""
-    from service.models import ExperimentSettings
+    from service.api.schemas import ExperimentSettings
 
     annotation = ExperimentSettings.model_fields[field].annotation
     text = text.strip()
@@ -90,7 +90,7 @@ def _grid_value(field: str, text: str) -> Any:
 def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
     """``--grid FIELD=V1,V2,...`` (repeatable) as a grid, validated as the service would (exit 2
     naming ``grid.FIELD``: an unknown field, a value of the wrong type or out of range, a repeat)."""
-    from service.models import GRID_FIELDS, Grid
+    from service.api.schemas import GRID_FIELDS, Grid
 
     grid: dict[str, list[Any]] = {}
     for item in items or []:
@@ -117,7 +117,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from engine.provenance import code_version, package_versions
     from engine.runner import JobSpec, run_job
     from engine.variants import VARIANTS
-    from service.jobs import finish_outcome
+    from service.jobs.manager import finish_outcome
     from storage.catalog import Catalog, new_id
 
     if args.variant not in VARIANTS:
@@ -177,10 +177,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from service.app import create_app
-    from service.observability import configure_logging
-    from service.security import is_loopback
-    from service.settings import Settings
+    from service.api.app import create_app
+    from service.api.observability import configure_logging
+    from service.api.security import is_loopback
+    from service.api.settings import Settings
 
     overrides = {
         k: v
@@ -225,7 +225,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from workers.remote import RemoteWorker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from service.client import auth_headers, service_url
+    from service.client.http_client import auth_headers, service_url
 
     url = service_url(args.url)
     worker = RemoteWorker(url, args.name, headers=auth_headers())
@@ -236,7 +236,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from service.client import PRESETS, follow, submit
+    from service.client.http_client import follow, submit
+    from service.client.presets import PRESETS
 
     body = json.loads(json.dumps(PRESETS[args.preset])) if args.preset else {"variants": [], "seeds": [], "config": {}}
     if args.variants:
@@ -306,7 +307,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     def fetch(client: Any) -> Any:
         body = client.report(args.experiment_id, checkpoints, fmt)
         if figures is not None:  # the report is stored now: its figures come from the same evaluation
-            from service.figures import FIGURE_FORMATS, figure_names
+            from service.artifacts.plots import FIGURE_FORMATS, figure_names
 
             figures.mkdir(parents=True, exist_ok=True)
             grid = "sweep" in client.report(args.experiment_id, checkpoints, "json")
@@ -334,7 +335,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     straight from a DuckDB file that no service holds (one written by ``sanex run``)."""
     out = Path(args.output or f"{args.run_id}.rrd")
     if args.db:
-        from service.visualise import run_rrd
+        from service.artifacts.visualise import run_rrd
         from storage.catalog import Catalog
 
         if not Path(args.db).exists():
@@ -400,13 +401,13 @@ def cmd_pairs(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """One dataset per run (of a run id, or each run of an experiment id with a stored episode)
-    under DIR, in the layout of service/export.py: from a running service, or (``--db``) straight
+    under DIR, in the layout of service/artifacts/datasets.py: from a running service, or (``--db``) straight
     from a DuckDB file no service holds. Everything is written to a temporary directory first and
     moved into DIR at the end, so a refusal writes nothing."""
     import shutil
     import tempfile
 
-    from service.export import FORMATS
+    from service.artifacts.datasets import FORMATS
 
     if args.format not in FORMATS:
         _fail(f"--format: {args.format!r} is not one of {', '.join(FORMATS)}")
@@ -446,7 +447,7 @@ def _stored(some_id: str, runs: list[tuple[str, int]]) -> list[str]:
 def _export_service(args: argparse.Namespace, staging: Path) -> list[Path]:
     import zipfile
 
-    from service.export import dataset_path
+    from service.artifacts.datasets import dataset_path
 
     def fetch(client) -> list[Path]:
         found = client.status(args.id)
@@ -464,7 +465,7 @@ def _export_service(args: argparse.Namespace, staging: Path) -> list[Path]:
 
 
 def _export_db(args: argparse.Namespace, staging: Path) -> list[Path]:
-    from service.export import dataset_path, write
+    from service.artifacts.datasets import dataset_path, write
     from storage.catalog import Catalog
 
     if not Path(args.db).exists():
@@ -538,7 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     submit = sub.add_parser("submit", help="submit an experiment to a running service and follow its progress")
     submit.add_argument(
-        "--preset", choices=["thesis", "quick", "demo", "ablation"], help="a whole protocol (see service/client.py)"
+        "--preset",
+        choices=["thesis", "quick", "demo", "ablation"],
+        help="a whole protocol (see service/client/presets.py)",
     )
     submit.add_argument("--variants", help="comma-separated: baseline,pca,autoencoder,uniform,max_speed,pink,ou")
     submit.add_argument("--seeds", help="comma-separated integers")

@@ -20,12 +20,12 @@ from engine.config import ExperimentConfig
 from engine.grid import GridMode, grid_points
 from engine.variants import ENCODER_CHOICES, NOVELTY_VARIANTS
 from evaluation.data import RunData, check_checkpoints, run_data_from_tables
-from evaluation.encoders import TooFewPairs, fit_shared_encoders
-from evaluation.figures import control_window, window_run
+from evaluation.figure_data import control_window, window_run
+from evaluation.fitted_encoders import TooFewPairs, fit_shared_encoders
 from evaluation.models import MetricEntry, Report, ReportHeader, SweepSpec
 from evaluation.report import METRICS_VERSION, FigureInputs, evaluate_experiment, run_metrics
-from service.figures import FIGURE_FORMATS, FIGURES_VERSION
-from service.figures import figures as render_figures
+from service.artifacts.plots import FIGURE_FORMATS, FIGURES_VERSION
+from service.artifacts.plots import figures as render_figures
 from storage.catalog import Catalog, ExperimentRecord, RunRecord
 from storage.states import RunStatus
 

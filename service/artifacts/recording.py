@@ -94,7 +94,7 @@ class RunInfo:
 
 
 ControlSteps = pa.Table | Iterable[pa.RecordBatch]  # one table, or its record batches as DuckDB reads them
-RunData = tuple[RunInfo, pa.Table, ControlSteps, "np.ndarray | None", "np.ndarray | None", "list[dict] | None"]
+RecordedRun = tuple[RunInfo, pa.Table, ControlSteps, "np.ndarray | None", "np.ndarray | None", "list[dict] | None"]
 
 
 # ----------------------------------------------------------------------------- public API
@@ -127,7 +127,7 @@ def run_recording(
 
 
 def experiment_recording(
-    runs: Iterable[RunData], *, experiment_id: str | None = None, control_stride: int = 1
+    runs: Iterable[RecordedRun], *, experiment_id: str | None = None, control_stride: int = 1
 ) -> Iterator[bytes]:
     """All runs in one .rrd, each under ``<variant>/seed_<seed>/``, side by side in a Grid,
     streamed as ``run_recording``. ``runs`` is taken one run at a time as the recording is

@@ -14,9 +14,9 @@ import pyarrow as pa
 from fastapi import APIRouter, HTTPException, Response, status
 
 from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA
-from service.deps import JobsDep, RunDep
-from service.models import INVALID, NOT_FOUND, Run
-from service.views import run_view
+from service.api.deps import JobsDep, RunDep
+from service.api.schemas import INVALID, NOT_FOUND, Run
+from service.api.views import run_view
 from storage.catalog import RunRecord, StaleAttempt
 from storage.states import Outcome
 from workers.protocol import (

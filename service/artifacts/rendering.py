@@ -1,5 +1,5 @@
 """Rendering of an experiment report (``evaluation.report.evaluate_experiment``): GitHub Markdown,
-and self-contained HTML with the figures of service/figures.py inline.
+and self-contained HTML with the figures of service/artifacts/plots.py inline.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 from engine.variants import LABELS
 from evaluation.models import Comparison, Report, ReportHeader, SeedStat, SweepSection
 from evaluation.verdicts import ALPHA
-from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, SWEEP_FIGURE, episodes_text
+from service.artifacts.plots import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, SWEEP_FIGURE, episodes_text
 
 # Figures shown beside the tables they illustrate (after the last table whose title starts so);
 # the others follow the tables.

@@ -10,9 +10,9 @@ from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
 from starlette.concurrency import iterate_in_threadpool, run_in_threadpool
 
-from service.deps import CatalogDep, Digits, ExperimentDep, RunDep
-from service.models import INVALID, NOT_FOUND
-from service.visualise import experiment_rrd, run_rrd
+from service.api.deps import CatalogDep, Digits, ExperimentDep, RunDep
+from service.api.schemas import INVALID, NOT_FOUND
+from service.artifacts.visualise import experiment_rrd, run_rrd
 from storage.states import TERMINAL
 
 router = APIRouter(tags=["recordings"])

@@ -1,7 +1,7 @@
 """The dashboard: HTML pages for people beside the JSON API they read.
 
 Server-rendered templates (Jinja2, every value autoescaped) with a little JavaScript
-(``service/static``); the live parts follow ``GET /experiments/{id}/events``. Every script,
+(``service/dashboard/static``); the live parts follow ``GET /experiments/{id}/events``. Every script,
 style, font and the Rerun web viewer itself come from this service, and each page's
 Content-Security-Policy lets the browser load nothing from anywhere else; the one other
 address a page may reach is a running run's live stream, a port this service opened for it
@@ -20,20 +20,20 @@ from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Resp
 from jinja2 import Environment, PackageLoader
 
 from engine.variants import LABELS, VARIANTS
-from service import dashboard
-from service.client import PRESETS
-from service.deps import CatalogDep, ExperimentDep, RunDep
-from service.figures import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, figure_names
-from service.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION
-from service.reports import format_number
-from service.security import COOKIE, LOGIN_PATH, token_matches
-from service.views import experiment_view, run_detail
+from service.api.deps import CatalogDep, ExperimentDep, RunDep
+from service.api.security import COOKIE, LOGIN_PATH, token_matches
+from service.api.views import experiment_view, run_detail
+from service.artifacts.plots import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, figure_names
+from service.artifacts.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION
+from service.artifacts.rendering import format_number
+from service.client.presets import PRESETS
+from service.dashboard import pages as dashboard
 from storage.events import EPISODE
 from storage.states import TERMINAL
 
 router = APIRouter(include_in_schema=False)
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+STATIC_DIR = Path(__file__).resolve().parent / "static"
 DOCS_ASSETS = "/static-offline-docs"  # where FastAPIOffline serves Swagger UI's and ReDoc's files
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 VIEWER_CSP_EXTRA = " 'wasm-unsafe-eval'"  # the viewer compiles its WebAssembly module
@@ -57,7 +57,7 @@ def _duration(seconds: float | None) -> str:
     return f"{minutes // 60}:{minutes % 60:02d}:{s:02d}" if minutes >= 60 else f"{minutes}:{s:02d}"
 
 
-ENV = Environment(loader=PackageLoader("service", "templates"), autoescape=True)
+ENV = Environment(loader=PackageLoader("service.dashboard", "templates"), autoescape=True)
 ENV.filters.update(when=_when, number=format_number, duration=_duration)
 ENV.globals.update(labels=LABELS, figure_names=FIGURE_NAMES, figure_captions=FIGURE_CAPTIONS, terminal=TERMINAL)
 
@@ -220,7 +220,7 @@ def _safe_next(target: str) -> str:
 
 @router.get(LOGIN_PATH, response_class=HTMLResponse)
 def login_page(next: Annotated[str, Query(max_length=2000)] = "/") -> HTMLResponse:
-    """The dashboard's login, for a service with a token (service.security)."""
+    """The dashboard's login, for a service with a token (service.api.security)."""
     return _page("login.html", next=_safe_next(next), failed=False)
 
 

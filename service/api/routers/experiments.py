@@ -14,9 +14,9 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from engine.provenance import code_version, package_versions
 from engine.variants import DEAREST_FIRST
-from service.deps import CatalogDep, Digits, ExperimentDep, LastEventId, Offset, SettingsDep
-from service.events import experiment_stream
-from service.models import (
+from service.api.deps import CatalogDep, Digits, ExperimentDep, LastEventId, Offset, SettingsDep
+from service.api.event_streams import experiment_stream
+from service.api.schemas import (
     INVALID,
     INVALID_JSON,
     NOT_FOUND,
@@ -30,7 +30,7 @@ from service.models import (
     ExperimentPatch,
     GridError,
 )
-from service.views import experiment_status, experiment_view
+from service.api.views import experiment_status, experiment_view
 from storage.catalog import ExperimentActive, NewRun
 from storage.states import TERMINAL, RunStatus
 

@@ -16,10 +16,9 @@ from starlette.background import BackgroundTask
 from engine.config import SEED_MAX
 from engine.records import COLUMN_DOCS, PAIRS_SCHEMA, described
 from engine.variants import Variant
-from service import export
-from service.deps import CatalogDep, Digits, LastEventId, Offset, RunDep
-from service.events import run_stream
-from service.models import (
+from service.api.deps import CatalogDep, Digits, LastEventId, Offset, RunDep
+from service.api.event_streams import run_stream
+from service.api.schemas import (
     INVALID,
     INVALID_JSON,
     NOT_FOUND,
@@ -31,8 +30,9 @@ from service.models import (
     Run,
     RunDetail,
 )
-from service.streams import csv_stream, json_stream, parquet_stream, zip_stream
-from service.views import run_detail, run_view
+from service.api.views import run_detail, run_view
+from service.artifacts import datasets as export
+from service.artifacts.downloads import csv_stream, json_stream, parquet_stream, zip_stream
 from storage.states import TERMINAL, RunStatus
 
 router = APIRouter(prefix="/runs", tags=["runs"])
@@ -171,7 +171,7 @@ def get_dataset(
 ) -> StreamingResponse:
     """The run's stored episodes as one dataset offline-RL tools read, a zip of its directory
     (unzip it into `MINARI_DATASETS_PATH`, or anywhere for `datasets.load_dataset`); what each
-    holds is in service/export.py. A run with no stored episode yet is a 409."""
+    holds is in service/artifacts/datasets.py. A run with no stored episode yet is a 409."""
     if run.episodes_done == 0:
         raise HTTPException(409, f"run {run.id} has no stored episode yet")
     staging = Path(tempfile.mkdtemp(prefix="sanex-dataset-"))

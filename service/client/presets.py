@@ -1,0 +1,56 @@
+"""The presets of ``sanex submit --preset`` and of the dashboard's form: whole protocols as the
+body of ``POST /experiments``. The command line and the dashboard both read them from here."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from engine.variants import TABLE_ORDER
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "thesis": {  # Chapter 5 and A.8 (200 episodes x 200 steps), every strategy, 5 seeds (docs/fidelity.md)
+        "name": "thesis",
+        "variants": list(TABLE_ORDER),
+        "seeds": [0, 1, 2, 3, 4],
+        "config": {},
+    },
+    "quick": {  # the thesis' variants and the speed controls, 2 seeds, 20 episodes x 50 steps (docs/results.md)
+        "name": "quick",
+        "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
+        "seeds": [0, 1],
+        "config": {"episodes": 20, "steps_per_episode": 50},
+    },
+    "demo": {  # the README's first command: the smallest look at the quick preset's strategies
+        "name": "demo",
+        "variants": ["baseline", "pca", "autoencoder", "uniform", "max_speed"],
+        "seeds": [0],
+        "config": {"episodes": 5, "steps_per_episode": 30},
+    },
+    # The thesis' future-work knobs, one at a time around the defaults (docs/design.md#sweeps): 30
+    # episodes x 50 steps, the windows scaled down as issue #21's comparison did (K = 5, L = 10:
+    # the thesis' K = 20, L = 50 would hold most or all of a 30-episode run and hardly slide),
+    # each knob below and above its default (standardize: on), 3 seeds, the lean search.
+    "ablation": {
+        "name": "ablation",
+        "variants": ["pca", "autoencoder"],
+        "seeds": [0, 1, 2],
+        "config": {
+            "episodes": 30,
+            "steps_per_episode": 50,
+            "kde_window_episodes": 5,
+            "pca_window_episodes": 10,
+            "search": "lean",
+        },
+        "grid": {
+            "cma_popsize": [8, 32],
+            "cma_maxiter": [25, 100],
+            "cma_sigma0": [0.125, 0.5],
+            "kde_window_episodes": [2, 10],
+            "pca_window_episodes": [5, 20],
+            "kde_bandwidth": [0.25, 1.0],
+            "latent_dim": [3, 8],
+            "standardize": [True],
+        },
+        "grid_mode": "one_at_a_time",
+    },
+}
