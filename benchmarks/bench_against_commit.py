@@ -7,7 +7,7 @@ Not a test: prints a table and writes JSON (default benchmarks/results/bench_aga
 A VM's speed drifts from one hour to the next (docs/performance.md), so two figures measured
 at different times cannot tell whether a change made the engine faster. This checks ``REV`` out
 into a temporary git worktree and runs both trees alternately, round after round, each in a
-fresh child process: the strategy of ``bench_decision_step.setup`` (engine, ``search: lean``,
+fresh child process (tools.other_tree): the strategy of ``bench_decision_step.setup`` (engine, ``search: lean``,
 K = 20, L = 50, on the variant's own cached history), 3 unmeasured steps, then ``--steps`` measured
 decision steps (``measure_steps``: decide + physics, wall time). The child reports its actions,
 so the table also says whether both trees computed the same trajectory.
@@ -19,19 +19,22 @@ import argparse
 import datetime as dt
 import json
 import statistics
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from tools.other_tree import commit, enter, run_child, worktree  # noqa: E402
+
 WARMUP = 3
 
 
 def child(tree: str, variant: str, steps: int, history_path: str) -> None:
     """One measurement with ``tree``'s code (its packages come first on sys.path): its own
     ``bench_decision_step.setup`` and ``measure_steps``."""
-    sys.path.insert(0, tree)
+    enter(tree)
     from benchmarks.bench_decision_step import measure_steps, setup
 
     strategy, config, history, *_ = setup(variant, "fast-lean", history_path, 50, 20, 1)  # its extras vary
@@ -40,14 +43,7 @@ def child(tree: str, variant: str, steps: int, history_path: str) -> None:
 
 
 def measure(tree: Path, variant: str, steps: int, history_path: Path) -> dict:
-    out = subprocess.run(
-        [sys.executable, __file__, "--child", str(tree), variant, str(steps), str(history_path)],
-        check=True,
-        capture_output=True,
-        text=True,
-        cwd=tree,
-    ).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    return run_child(__file__, tree, variant, steps, history_path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,36 +60,26 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.steps < 1 or args.rounds < 1:
         parser.error("--steps and --rounds must be >= 1")
-    sha = subprocess.run(
-        ["git", "rev-parse", "--verify", f"{args.rev}^{{commit}}"], cwd=ROOT, capture_output=True, text=True
-    )
-    if sha.returncode != 0:
-        parser.error(f"rev: {args.rev!r} is not a commit of this repository")
-    rev = sha.stdout.strip()
+    try:
+        rev = commit(args.rev)
+    except ValueError as error:
+        parser.error(f"rev: {error}")
 
-    sys.path.insert(0, str(ROOT))
     from benchmarks.bench_decision_step import load_history
 
     histories = {variant: load_history(variant, 50, 1)[1] for variant in args.variants}
     rows: list[dict] = []
-    with tempfile.TemporaryDirectory(prefix="sanex-ab-") as tmp:
-        other = Path(tmp) / "tree"
-        subprocess.run(
-            ["git", "worktree", "add", "--detach", str(other), rev], cwd=ROOT, check=True, capture_output=True
-        )
-        try:
-            for variant in args.variants:
-                for round_ in range(args.rounds):
-                    for name, tree in ((rev[:7], other), ("this tree", ROOT)):
-                        r = measure(tree, variant, args.steps, histories[variant])
-                        rows.append({"variant": variant, "round": round_, "tree": name, **r})
-                        print(
-                            f"{variant:12} round {round_}  {name:10} decide {r['decide']:6.2f} ms"
-                            f"  physics {r['physics']:6.2f} ms",
-                            flush=True,
-                        )
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
+    with worktree(rev) as other:
+        for variant in args.variants:
+            for round_ in range(args.rounds):
+                for name, tree in ((rev[:7], other), ("this tree", ROOT)):
+                    r = measure(tree, variant, args.steps, histories[variant])
+                    rows.append({"variant": variant, "round": round_, "tree": name, **r})
+                    print(
+                        f"{variant:12} round {round_}  {name:10} decide {r['decide']:6.2f} ms"
+                        f"  physics {r['physics']:6.2f} ms",
+                        flush=True,
+                    )
 
     print(
         f"\nms per decision step (decide + physics) over {args.rounds} alternating rounds of {args.steps} steps:"

@@ -61,6 +61,7 @@ steps with a window of min(e, K) episodes + physics).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -79,7 +80,6 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from benchmarks.naive import AutogradAutoencoder, make_naive_strategy  # noqa: E402
 from engine.autoencoder import AutoencoderEncoder  # noqa: E402
 from engine.config import ExperimentConfig  # noqa: E402
 from engine.density import GaussianKDE  # noqa: E402
@@ -92,6 +92,8 @@ from engine.strategies import (  # noqa: E402
     novelty,  # noqa: E402
 )
 from engine.variants import NOVELTY_VARIANTS  # noqa: E402
+from reference.compression import Autoencoder  # noqa: E402
+from reference.exploration import NoveltyExplorer, make_explorer  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 PAIR_COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
@@ -156,14 +158,20 @@ class Timer:
 
 
 def make(variant: str, impl: str, config: ExperimentConfig, kde_refit: str = "step"):
-    rng = np.random.default_rng(config.seed)
+    """The engine's strategy, or for ``naive`` the reference's explorer (reference.exploration)."""
     if impl == "naive":
-        return make_naive_strategy(variant, config, rng, kde_refit)
+        return make_explorer(variant, config, kde_refit)
+    rng = np.random.default_rng(config.seed)
     return make_strategy(variant, config.model_copy(update={"search": impl.removeprefix("fast-")}), rng)
 
 
 def is_engine_novelty(strategy) -> bool:
-    return isinstance(strategy, novelty.NoveltyStrategy) and not hasattr(strategy, "timings")
+    return isinstance(strategy, novelty.NoveltyStrategy)
+
+
+def replay_buffer(strategy, history: History):
+    """R as ``strategy`` takes it: the engine's History, or the reference's array of the pairs."""
+    return history.all() if isinstance(strategy, NoveltyExplorer) else history
 
 
 def measure_steps(
@@ -181,7 +189,7 @@ def measure_steps(
     encode and density are not measured (NaN) unless ``split``: then the candidates' encoder and
     the KDE are timed wrappers, which the objective cannot compile, and the search runs the same
     steps from Python (the same actions: tests/test_engine.py)."""
-    naive = hasattr(strategy, "timings")
+    naive = isinstance(strategy, NoveltyExplorer)
     density = encode = kde = prepare = None
     views: list[GaussianKDE] = []
     if is_engine_novelty(strategy):
@@ -224,7 +232,7 @@ def measure_steps(
                     t.seconds, t.rows = 0.0, 0
                 views.clear()
             t0 = time.perf_counter()
-            choice = strategy.choose_action(state, history)
+            choice = strategy.choose_action(state, replay_buffer(strategy, history))
             t1 = time.perf_counter()
             history.append(np.concatenate([state, choice.action]))  # it joins R, as in engine.runner
             state = env.step(choice.action).next_state
@@ -285,13 +293,13 @@ def setup(
     # Warm-up on another instance: a process's first episode end and window pay once what a
     # run pays once (imports, numba's cache, torch's first calls), not every time.
     warm, warm_history = make(variant, impl, config, kde_refit), History(np.concatenate(tiled(recorded, 2)))
-    warm.end_episode(warm_history)
+    warm.end_episode(replay_buffer(warm, warm_history))
     if isinstance(warm, novelty.NoveltyStrategy):
         warm.prepare_window(warm_history)
     strategy = make(variant, impl, config, kde_refit)
     history = History(np.concatenate(tiled(recorded, episodes)))
     start = time.perf_counter()
-    strategy.end_episode(history)
+    strategy.end_episode(replay_buffer(strategy, history))
     fit_s = time.perf_counter() - start
     if is_engine_novelty(strategy):
         strategy.prepare_window(history)  # its GaussianKDE, which measure_steps times (the first step redoes it)
@@ -368,18 +376,24 @@ def task_training_sizes(history_path: str, seed: int, sizes: list[int]) -> list[
     configure_determinism()
     pairs = np.concatenate(tiled(np.load(history_path), max(sizes) // 200 + 1))
     config = ExperimentConfig(seed=seed)
-    implementations = (
-        ("naive_train_s", AutogradAutoencoder, True),
-        ("train_s", AutoencoderEncoder, True),
-        ("lean_train_s", AutoencoderEncoder, False),
-    )
-    for _, cls, torch_exact in implementations:  # warm-up: torch's first calls and numba's cache load, once
-        cls(config, seed=seed).train(pairs[: config.ae_batch_size], seed=seed, torch_exact=torch_exact)
+
+    def training(name: str, init_seed: int):
+        """A fresh autoencoder's training, (pairs, seed) -> None."""
+        if name == "naive_train_s":
+            return Autoencoder(config, init_seed).train
+        return functools.partial(AutoencoderEncoder(config, init_seed).train, torch_exact=name == "train_s")
+
+    names = ("naive_train_s", "train_s", "lean_train_s")
+    for name in names:  # warm-up: torch's first calls and numba's cache load, once
+        training(name, seed)(pairs[: config.ae_batch_size], seed=seed)
     rows = []
     for n in sizes:
         seconds = {}
-        for name, cls, torch_exact in implementations:
-            _, seconds[name] = cls(config, seed=seed + 1).train(pairs[:n], seed=seed + 2, torch_exact=torch_exact)
+        for name in names:
+            train = training(name, seed + 1)
+            start = time.perf_counter()
+            train(pairs[:n], seed=seed + 2)
+            seconds[name] = time.perf_counter() - start
         rows.append({"pairs": n, **seconds})
     return rows
 

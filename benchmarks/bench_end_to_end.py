@@ -13,8 +13,8 @@ loads and torch's first calls count as a user waits for them:
 - ``sanex run``: the command line a user runs (``--search`` as given), storing into a new
   DuckDB file;
 - ``engine``: ``engine.runner.run_job`` alone, its results dropped;
-- ``naive``: ``benchmarks.naive.run_naive``, the thesis' tools refitted at every decision step
-  (pycma whatever ``--search`` says).
+- ``naive``: ``reference.exploration.run_reference``, the thesis' algorithms with its own tools,
+  refitted at every decision step (pycma whatever ``--search`` says).
 
 The ``engine`` and ``naive`` children also report their own seconds from their first line to
 their last import (``imports``; what a run imports lazily counts in ``run``) and in the run
@@ -56,9 +56,9 @@ def child(impl: str, variant: str, config_json: str) -> None:
 
         runs = run_job(JobSpec("end-to-end", variant, config))
     else:
-        from benchmarks.naive import run_naive
+        from reference.exploration import run_reference
 
-        runs = run_naive(variant, config)
+        runs = run_reference(variant, config)
     imported = time.perf_counter()
     parts, episodes = dict.fromkeys(PARTS, 0.0), 0
     for result in runs:

@@ -42,7 +42,7 @@ if str(ROOT) not in sys.path:
 
 from benchmarks.bench_protocol import SANEX, free_port, peak_rss_mib, wait_until_up  # noqa: E402
 from engine.config import JOINT_LIMITS_DEG, ExperimentConfig  # noqa: E402
-from engine.records import control_table, pairs_table  # noqa: E402
+from engine.records import EpisodeResult, control_table, pairs_table  # noqa: E402
 from engine.runner import JobSpec, run_job  # noqa: E402
 from service.client.presets import PRESETS  # noqa: E402
 from service.jobs.manager import JobManager  # noqa: E402
@@ -122,7 +122,9 @@ def fill(jobs: JobManager, run, template: tuple[bytes, int, str], rng: np.random
             run.id, episode, states, actions, ee, log_density, np.full(m, iterations), [stop_reason] * m
         )
         control = control_table(run.id, episode, episode * m * per * dt, dt, positions, velocity, velocity)
-        jobs.store_episode(run.id, claim.attempt, episode, pairs, control, checkpoint, {"total": 1.0}, [])
+        jobs.store_episode(
+            run.id, claim.attempt, EpisodeResult(episode, pairs, control, checkpoint, timings={"total": 1.0})
+        )
         rows += control.num_rows
     assert jobs.finish(run.id, claim.attempt).status == RunStatus.SUCCEEDED
     return rows

@@ -39,7 +39,7 @@ class FusedAdam:
     """Adam (Kingma & Ba) for the net's parameters: the settings, the state and the step of
     ``torch.optim.Adam(fused=True)``, its fused kernel applied to given gradients, without
     torch.optim itself, whose construction and ``state_dict`` import torch._dynamo (most of a
-    run's start-up). The naive reference keeps torch's optimiser (benchmarks/naive.py), and
+    run's start-up). The naive reference keeps torch's optimiser (reference/compression.py), and
     tests/test_encoders.py checks the two state for state. ``state_dict`` has torch's layout,
     and ``load_state_dict`` takes torch's too (checkpoints of runs stored before). All
     parameters share one step count, as in torch's optimiser, whose steps are equal while all
@@ -166,7 +166,7 @@ class AutoencoderEncoder:
         """Yields the step xb -> loss: one Adam step on MSE(net(xb), xb).
 
         It is the textbook step (``zero_grad``; ``loss_fn(net(xb), xb).backward()``;
-        ``optimizer.step()``: benchmarks/naive.py's ``AutogradAutoencoder``) written out as the
+        ``optimizer.step()``: reference/compression.py's ``Autoencoder.train``) written out as the
         kernels that step runs, bit for bit (tests/test_encoders.py), without the autograd graph
         and ``Adam.step``'s per-call Python, which were half of a minibatch's cost. Forward:
         ``nn.Linear`` on a 2-D input is ``addmm(b, h, W^T)``, ``nn.PReLU`` is ``_prelu_kernel``,

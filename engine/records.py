@@ -1,4 +1,5 @@
-"""The column contract of what a run produces, as Arrow tables (one row per decision step).
+"""What a run produces, episode by episode: the ``EpisodeResult`` record and the column contract
+of its Arrow tables (one row per decision step).
 
 ``pairs``: run_id, episode, step, q1..q7, dq1..dq7, a1..a7, ee_x, ee_y, ee_z, then the search's
 log density of the chosen pair, its iterations and stop reason.
@@ -6,6 +7,8 @@ log density of the chosen pair, its iterations and stop reason.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
@@ -61,6 +64,21 @@ CONTROL_SCHEMA = pa.schema(
     ]
     + [(c, pa.float64()) for c in Q + DQ + CMD]
 )
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One finished episode, as ``engine.runner.run_job`` yields it and the catalog stores it whole:
+    its pairs and control steps (the schemas above), the strategy's checkpoint after it, the
+    autoencoder's training losses of its end."""
+
+    episode: int
+    pairs: pa.Table
+    control_steps: pa.Table
+    checkpoint: bytes
+    train_losses: list[float] = field(default_factory=list)
+    # seconds: physics, decide, fit, total; and peak_rss_mb, the process's peak resident memory so far
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 def pairs_table(

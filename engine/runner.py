@@ -1,8 +1,8 @@
 """The job runner: one run = one (variant, config, seed), episode by episode (Algorithms 2-4).
 
-``run_job`` yields one ``EpisodeResult`` per completed episode, with a checkpoint of all the
-strategy needs to continue exactly, so a retry resumes after the last stored episode with
-bit-identical results. It writes nothing itself: the caller stores what it yields.
+``run_job`` yields one ``EpisodeResult`` (engine/records.py) per completed episode, with a
+checkpoint of all the strategy needs to continue exactly, so a retry resumes after the last
+stored episode with bit-identical results. It writes nothing itself: the caller stores what it yields.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pickle
 import resource
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 
 from engine.config import N_JOINTS, ExperimentConfig
 from engine.env import KukaEnv
-from engine.records import control_table, pairs_from_table, pairs_table
+from engine.records import EpisodeResult, control_table, pairs_from_table, pairs_table
 from engine.strategies import History, strategy_class
 
 
@@ -38,18 +38,6 @@ class ResumeState:
     next_episode: int
     pairs: pa.Table
     checkpoint: bytes
-
-
-@dataclass
-class EpisodeResult:
-    run_id: str
-    episode: int
-    pairs: pa.Table
-    control_steps: pa.Table
-    checkpoint: bytes
-    train_losses: list[float] = field(default_factory=list)
-    # seconds: physics, decide, fit, total; and peak_rss_mb, the process's peak resident memory so far
-    timings: dict[str, float] = field(default_factory=dict)
 
 
 def configure_determinism(uses_torch: bool = True) -> None:
@@ -129,7 +117,6 @@ def _run_episode(
     update = strategy.end_episode(history)
     t_episode = episode * m * decision_seconds
     return EpisodeResult(
-        run_id=spec.run_id,
         episode=episode,
         pairs=pairs_table(spec.run_id, episode, states, actions, ee, log_density, iterations, stop_reasons),
         control_steps=control_table(

@@ -1,50 +1,69 @@
-"""The variants: their names (a contract with clients), labels and orders, each listed once.
+"""The variants: one table of their facts (name, label, kind, encoder, orders), each variant listed once.
 
 Every other module takes these from here: the config's ``Variant`` type, the strategies'
-registry, the queue's order, the report's columns and labels.
+registry, the queue's order, the report's columns and labels. The names are a contract with clients.
 """
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from collections.abc import Collection
+from dataclasses import dataclass
+from typing import Literal
 
-Variant = Literal["baseline", "pca", "autoencoder", "uniform", "max_speed", "pink", "ou"]
-VARIANTS: tuple[str, ...] = get_args(Variant)
-NOVELTY_VARIANTS: tuple[str, ...] = ("pca", "autoencoder")  # Variant II, Variant I (section 4.2)
-# What the novelty variants must beat, none of them in the thesis: is novelty search "smarter" or
-# only "faster" than the baseline (uniform, max_speed), and better than well-made noise (pink, ou)?
-CONTROL_VARIANTS: tuple[str, ...] = ("uniform", "max_speed", "pink", "ou")
+# novelty: the thesis' state-action novelty search (section 4.2); baseline: the thesis' baseline;
+# control: what the novelty variants must beat, none of them in the thesis.
+Kind = Literal["novelty", "baseline", "control"]
 
-LABELS: dict[str, str] = {
-    "autoencoder": "Autoencoder",
-    "pca": "PCA",
-    "baseline": "Baseline",
-    "uniform": "Uniform",
-    "max_speed": "Max speed",
-    "pink": "Pink noise",
-    "ou": "OU noise",
-}
-ABBREVIATIONS: dict[str, str] = {
-    "autoencoder": "AE",
-    "pca": "PCA",
-    "baseline": "BL",
-    "uniform": "UNI",
-    "max_speed": "MAX",
-    "pink": "PINK",
-    "ou": "OU",
-}
 
-# The thesis' column order in its tables (AE, PCA, BL), the controls after them.
-TABLE_ORDER: tuple[str, ...] = ("autoencoder", "pca", "baseline", "uniform", "max_speed", "pink", "ou")
+@dataclass(frozen=True)
+class VariantFacts:
+    name: str  # as clients send it
+    label: str  # in reports, figures and the dashboard
+    abbreviation: str  # in the report's column labels ("AE on PCA")
+    kind: Kind
+    encoder: str | None  # the encoder kind a novelty variant trains (named as that variant); None for the others
+    table_position: int  # the thesis' column order in its tables (AE, PCA, BL), the controls after them
+    # Cost per decision step, 0 the dearest (novelty search and, for the autoencoder, training at every
+    # episode end; benchmarks/bench_decision_step.py). The runs of one experiment are queued dearest first:
+    # with the long ones started first, two workers finish a protocol of unequal runs close together
+    # (longest-processing-time-first). The rest cost about the physics alone: pink and ou draw an episode's
+    # actions once, at its first step.
+    cost_rank: int
 
-# The variants by their cost per decision step, dearest first (novelty search and, for the
-# autoencoder, training at every episode end; benchmarks/bench_decision_step.py). The runs of one
-# experiment are queued in this order: with the long ones started first, two workers finish a
-# protocol of unequal runs close together (longest-processing-time-first). The rest cost about the
-# physics alone: pink and ou draw an episode's actions once, at its first step.
-DEAREST_FIRST: tuple[str, ...] = ("autoencoder", "pca", "baseline", "uniform", "max_speed", "pink", "ou")
 
-# Encoders: the kinds the novelty variants train, and what an evaluation may encode a run with
-# ("own": the run's own encoder; a kind: one fitted on the run's data; "shared": one PCA on all runs).
-ENCODER_KINDS: tuple[str, ...] = ("autoencoder", "pca")
-ENCODER_CHOICES: tuple[str, ...] = ("own", "pca", "autoencoder", "shared")
+# In the order of the ``Variant`` type (the API's enum) and the strategies' registry.
+TABLE: tuple[VariantFacts, ...] = (
+    VariantFacts("baseline", "Baseline", "BL", "baseline", None, table_position=2, cost_rank=2),
+    # Variant II and Variant I of the novelty search.
+    VariantFacts("pca", "PCA", "PCA", "novelty", "pca", table_position=1, cost_rank=1),
+    VariantFacts("autoencoder", "Autoencoder", "AE", "novelty", "autoencoder", table_position=0, cost_rank=0),
+    # Is novelty search "smarter" or only "faster" than the baseline (uniform, max_speed), and better
+    # than well-made noise (pink, ou)?
+    VariantFacts("uniform", "Uniform", "UNI", "control", None, table_position=3, cost_rank=3),
+    VariantFacts("max_speed", "Max speed", "MAX", "control", None, table_position=4, cost_rank=4),
+    VariantFacts("pink", "Pink noise", "PINK", "control", None, table_position=5, cost_rank=5),
+    VariantFacts("ou", "OU noise", "OU", "control", None, table_position=6, cost_rank=6),
+)
+_IN_TABLE_ORDER: tuple[VariantFacts, ...] = tuple(sorted(TABLE, key=lambda f: f.table_position))
+
+VARIANTS: tuple[str, ...] = tuple(f.name for f in TABLE)
+Variant = Literal[VARIANTS]  # the names as a type: pydantic's enum of them, in VARIANTS order
+NOVELTY_VARIANTS: tuple[str, ...] = tuple(f.name for f in TABLE if f.kind == "novelty")
+CONTROL_VARIANTS: tuple[str, ...] = tuple(f.name for f in TABLE if f.kind == "control")
+LABELS: dict[str, str] = {f.name: f.label for f in _IN_TABLE_ORDER}
+ABBREVIATIONS: dict[str, str] = {f.name: f.abbreviation for f in _IN_TABLE_ORDER}
+
+# Encoders: the kinds the novelty variants train (in the tables' order), and what an evaluation may encode
+# a run with ("own": the run's own encoder; a kind: one fitted on the run's data; "shared": one PCA on all runs).
+ENCODER_KINDS: tuple[str, ...] = tuple(f.encoder for f in _IN_TABLE_ORDER if f.encoder)
+ENCODER_CHOICES: tuple[str, ...] = ("own", *(f.encoder for f in TABLE if f.encoder), "shared")
+
+
+def in_table_order(variants: Collection[str]) -> list[str]:
+    """The known ones of ``variants`` in the thesis' column order (AE, PCA, BL, then the controls)."""
+    return [f.name for f in _IN_TABLE_ORDER if f.name in variants]
+
+
+def dearest_first(variants: Collection[str]) -> list[str]:
+    """The known ones of ``variants`` by their cost per decision step, dearest first: the queue's order."""
+    return [f.name for f in sorted(TABLE, key=lambda f: f.cost_rank) if f.name in variants]

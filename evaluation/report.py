@@ -44,8 +44,8 @@ from engine.variants import (
     ENCODER_KINDS,
     LABELS,
     NOVELTY_VARIANTS,
-    TABLE_ORDER,
     VARIANTS,
+    in_table_order,
 )
 from evaluation.data import (
     RunData,
@@ -370,6 +370,142 @@ def _stat(entries: Sequence[MetricEntry], values: Iterable) -> SeedStat:
     return seed_stat(list(values), [e.run_id for e in entries])
 
 
+def _by_seed(seeds: dict[int, RunData]) -> list[RunData]:
+    """A variant's runs in ascending seed order."""
+    return [seeds[s] for s in sorted(seeds)]
+
+
+def _column_entry(
+    memo: _Memo, by: dict[str, dict[int, RunData]], col: EntropyColumn, run: RunData, c: int
+) -> MetricEntry:
+    """``run``'s entry in the Table 5.2 column ``col``: on its own encoder, or under the column's kind."""
+    return memo.entry(run, c, "own") if col.encoder == "own" else _cross_entry(memo, by, run, col.encoder, c)
+
+
+def _table_5_2_row(memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequence[EntropyColumn], c: int) -> StatRow:
+    """Table 5.2 at checkpoint c: entropy per compressed dimension (Eq. 5.1) of each column's data."""
+    cells = {}
+    for col in columns:
+        entries = [_column_entry(memo, by, col, r, c) for r in _by_seed(by[col.data])]
+        cells[col.key] = _stat(entries, (e.entropy for e in entries))
+    return StatRow(checkpoint=c, cells=cells)
+
+
+def _table_5_3_row(memo: _Memo, by: dict[str, dict[int, RunData]], c: int) -> CrossRow:
+    """Table 5.3 at checkpoint c: mean density (Eq. 5.2) of every variant's data under every encoder kind."""
+    cells = []
+    for kind in ENCODER_KINDS:
+        for v in in_table_order(by):
+            entries = [_cross_entry(memo, by, r, kind, c) for r in _by_seed(by[v])]
+            cells.append(
+                CrossCell(
+                    data=v,
+                    encoder=kind,
+                    label=f"{ABBREVIATIONS[v]} on {ABBREVIATIONS[kind]}",
+                    encoder_source=_summary_source(entries),
+                    encoder_runs=[e.encoder_run for e in entries],
+                    **dict(_stat(entries, (e.mean_density for e in entries))),
+                )
+            )
+    return CrossRow(checkpoint=c, cells=cells)
+
+
+def _table_5_6_columns(by: dict[str, dict[int, RunData]]) -> list[Column]:
+    """Table 5.6's columns: the novelty variants present."""
+    return [Column(key=v, label=LABELS[v]) for v in ("autoencoder", "pca") if v in by]
+
+
+def _table_5_6_row(memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequence[Column], c: int) -> StatRow:
+    """Table 5.6 at checkpoint c: reconstruction MSE (Eq. 5.3) of each novelty variant's own encoder on its data."""
+    cells = {}
+    for col in columns:
+        entries = [memo.entry(r, c, "own") for r in _by_seed(by[col.key])]
+        cells[col.key] = _stat(entries, (e.reconstruction_mse for e in entries))
+    return StatRow(checkpoint=c, cells=cells)
+
+
+def _shared_encoder_row(memo: _Memo, by: dict[str, dict[int, RunData]], shared: SharedEncoders, c: int) -> SharedRow:
+    """The shared-encoder table at checkpoint c: every run on one PCA (``shared[c]``) and fixed bins."""
+    cells = {}
+    for v, seeds in by.items():
+        entries = [memo.entry(r, c, "shared", shared=shared) for r in _by_seed(seeds)]
+        cells[v] = SharedCell(
+            entropy_shared_range=_stat(entries, (e.entropy_shared_range for e in entries)),
+            entropy=_stat(entries, (e.entropy for e in entries)),
+            mean_density=_stat(entries, (e.mean_density for e in entries)),
+            reconstruction_mse=_stat(entries, (e.reconstruction_mse for e in entries)),
+        )
+    return SharedRow(checkpoint=c, value_ranges=shared[c][1].tolist(), cells=cells)
+
+
+@dataclass(frozen=True)
+class _EncoderRows:
+    """The encoder tables' rows of one checkpoint."""
+
+    table_5_2: StatRow
+    table_5_3: CrossRow
+    table_5_6: StatRow
+    shared_encoder: SharedRow
+
+
+def _encoder_rows(
+    memo: _Memo,
+    runs: Sequence[RunData],
+    by: dict[str, dict[int, RunData]],
+    columns_52: Sequence[EntropyColumn],
+    columns_56: Sequence[Column],
+    c: int,
+) -> _EncoderRows:
+    """Every encoder table's row at checkpoint c, in this order; TooFewPairs when the data is too
+    small to fit an encoder on (the entries computed until then stay in the report's per-run metrics)."""
+    shared = {c: fit_shared(runs, c)}
+    return _EncoderRows(
+        table_5_2=_table_5_2_row(memo, by, columns_52, c),
+        table_5_3=_table_5_3_row(memo, by, c),
+        table_5_6=_table_5_6_row(memo, by, columns_56, c),
+        shared_encoder=_shared_encoder_row(memo, by, shared, c),
+    )
+
+
+@dataclass(frozen=True)
+class _EncoderTables:
+    """Tables 5.2, 5.3, 5.6 and the shared-encoder table: a row at each of ``checkpoints`` (data
+    large enough to fit the encoders on), a note for each other checkpoint."""
+
+    table_5_2: Table52
+    table_5_3: Table53
+    table_5_6: Table56
+    shared_encoder: SharedEncoderTable
+    checkpoints: list[int]
+    notes: list[str]
+
+
+def _encoder_tables(
+    memo: _Memo, runs: Sequence[RunData], by: dict[str, dict[int, RunData]], cps: Sequence[int]
+) -> _EncoderTables:
+    """The tables of the codes of the runs ``by`` variant and seed, at each checkpoint."""
+    columns_52, columns_56 = table_5_2_columns(by), _table_5_6_columns(by)
+    rows, notes = [], []
+    for c in cps:
+        try:
+            rows.append(_encoder_rows(memo, runs, by, columns_52, columns_56, c))
+        except TooFewPairs as exc:
+            notes.append(f"After {c} episode{'s' if c != 1 else ''}: coverage only, no encoder tables ({exc}).")
+    return _EncoderTables(
+        table_5_2=Table52(columns=columns_52, rows=[r.table_5_2 for r in rows]),
+        table_5_3=Table53(
+            encoder_kinds=list(ENCODER_KINDS), data_variants=in_table_order(by), rows=[r.table_5_3 for r in rows]
+        ),
+        table_5_6=Table56(columns=columns_56, rows=[r.table_5_6 for r in rows]),
+        shared_encoder=SharedEncoderTable(encoder_kind=SHARED_ENCODER_KIND, rows=[r.shared_encoder for r in rows]),
+        checkpoints=[r.table_5_2.checkpoint for r in rows],
+        notes=notes,
+    )
+
+
+# ----------------------------------------------------------------------------- coverage
+
+
 def _coverage_values(cv: CoverageMetrics) -> dict[str, int | float | None]:
     """Every coverage measure of one run, smoothness flattened (None where not available)."""
     smooth = cv.smoothness
@@ -390,11 +526,11 @@ def _coverage_stats(runs: Sequence[RunData], covs: Sequence[CoverageMetrics]) ->
     return CoverageMeasures[SeedStat](**{m: seed_stat([v[m] for v in values], ids) for m in COVERAGE_MEASURES})
 
 
-def _coverage_row(by: dict[str, dict[int, RunData]], memo: _Memo, c: int) -> CoverageRow:
+def _coverage_row(memo: _Memo, by: dict[str, dict[int, RunData]], c: int) -> CoverageRow:
     """Coverage at checkpoint c: encoder-independent measures, best variant, comparisons against spread."""
     per_variant = {}
     for v, seeds in by.items():
-        runs = [seeds[s] for s in sorted(seeds)]
+        runs = _by_seed(seeds)
         per_variant[v] = _coverage_stats(runs, [memo.coverage(r, c) for r in runs])
     best = {}
     for m in EXPLORATION_MEASURES:
@@ -429,17 +565,14 @@ def _coverage_row(by: dict[str, dict[int, RunData]], memo: _Memo, c: int) -> Cov
     )
 
 
-def _coverage_over_episodes(
-    runs_in: dict[str, list[RunData]], episodes: int, lower: np.ndarray, upper: np.ndarray
-) -> dict[str, np.ndarray]:
-    """Per variant, (seeds, episodes): each run's occupied joint-grid cells after each of its first
-    ``episodes`` episodes (the report's headline figure)."""
-
-    def curve(run: RunData) -> np.ndarray:
-        q = run.pairs[: run.rows(episodes), :N_JOINTS]
-        return joint_grid_cells_over_time(q, lower, upper, [run.rows(e) for e in range(1, episodes + 1)])
-
-    return {v: np.stack([curve(r) for r in runs]) for v, runs in runs_in.items()}
+def _coverage_table(memo: _Memo, by: dict[str, dict[int, RunData]], cps: Sequence[int]) -> CoverageTable:
+    """The coverage comparisons of the runs ``by`` variant and seed, at each checkpoint."""
+    return CoverageTable(
+        measures=list(COVERAGE_MEASURES),
+        exploration_measures=list(EXPLORATION_MEASURES),
+        spread_factor=SPREAD_FACTOR,
+        rows=[_coverage_row(memo, by, c) for c in cps],
+    )
 
 
 # ----------------------------------------------------------------------------- sweeps
@@ -515,6 +648,9 @@ def sweep_section(runs: Sequence[RunData], sweep: SweepSpec, c: int, memo: _Memo
     )
 
 
+# ----------------------------------------------------------------------------- figures
+
+
 @dataclass(frozen=True)
 class LatentColumn:
     """One Table 5.2 column for Fig. 5.5: the codes (n, d) of data[:c] of its run of the lowest
@@ -541,6 +677,87 @@ class FigureInputs:
     sweep: SweepSection | None = None  # the sweep's figure, of an experiment with a grid
 
 
+def _latent_columns(
+    memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequence[EntropyColumn], c: int
+) -> list[LatentColumn]:
+    """Fig. 5.5: each Table 5.2 column's data of its lowest seed at checkpoint c, on the column's encoder."""
+    latent = []
+    for col in columns:
+        seeds = by[col.data]
+        run = seeds[min(seeds)]
+        owner = run if col.encoder == "own" else by.get(col.encoder, {}).get(run.seed)
+        enc = memo.own(owner, c) if owner is not None else memo.fitted(run, col.encoder, c)
+        latent.append(LatentColumn(col, run.run_id, run.seed, enc.encode(run.data(c)), run.config.kde_bandwidth))
+    return latent
+
+
+def _coverage_over_episodes(
+    by: dict[str, dict[int, RunData]], episodes: int, lower: np.ndarray, upper: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Per variant, (seeds, episodes): each run's occupied joint-grid cells after each of its first
+    ``episodes`` episodes (the report's headline figure)."""
+
+    def curve(run: RunData) -> np.ndarray:
+        q = run.pairs[: run.rows(episodes), :N_JOINTS]
+        return joint_grid_cells_over_time(q, lower, upper, [run.rows(e) for e in range(1, episodes + 1)])
+
+    return {v: np.stack([curve(r) for r in _by_seed(seeds)]) for v, seeds in by.items()}
+
+
+def _figure_inputs(
+    memo: _Memo,
+    runs: Sequence[RunData],
+    by: dict[str, dict[int, RunData]],
+    cps: list[int],
+    latent: list[LatentColumn],
+    sweep: SweepSection | None,
+) -> FigureInputs:
+    """The figures' inputs of the runs ``by`` variant and seed (``runs``, in the caller's order)."""
+    shown = first_runs(runs)
+    return FigureInputs(
+        checkpoints=cps,
+        first_runs=shown,
+        latent=latent,
+        autoencoder_runs=[r for r in runs if r.variant == "autoencoder" and r.train_losses],
+        coverage=_coverage_over_episodes(by, max(cps), memo.lower, memo.upper),
+        first_dimension=first_dimension_codes(shown, cps),
+        sweep=sweep,
+    )
+
+
+# ----------------------------------------------------------------------------- the report
+
+
+def _assemble_report(
+    cps: list[int],
+    by: dict[str, dict[int, RunData]],
+    tables: _EncoderTables,
+    coverage: CoverageTable,
+    runs: dict[str, list[MetricEntry]],
+    sweep: SweepSection | None,
+) -> Report:
+    """The report of the tables' runs (``by`` variant and seed) with every run's metrics (``runs``)
+    and the verdicts on its numbers."""
+    report = Report(
+        metrics_version=METRICS_VERSION,
+        checkpoints=cps,
+        encoder_checkpoints=tables.checkpoints,
+        notes=tables.notes,
+        variants=list(by),
+        seeds={v: sorted(seeds) for v, seeds in by.items()},
+        run_ids={v: [r.run_id for r in _by_seed(seeds)] for v, seeds in by.items()},
+        choices=dict(CHOICES),
+        table_5_2=tables.table_5_2,
+        table_5_3=tables.table_5_3,
+        table_5_6=tables.table_5_6,
+        shared_encoder=tables.shared_encoder,
+        coverage=coverage,
+        runs=runs,
+        sweep=sweep,
+    )
+    return report.model_copy(update={"verdicts": verdicts(report)})
+
+
 @dataclass(frozen=True)
 class ExperimentEvaluation:
     report: Report
@@ -565,111 +782,13 @@ def evaluate_experiment(
     by = runs_by_variant(runs)
     check_compatible(runs)
     memo = _Memo(joint_lower, joint_upper)
-    variants = list(by)
-    table_variants = [v for v in TABLE_ORDER if v in by]  # the thesis' column order: AE, PCA, BL (+ controls)
-    runs_in = {v: [by[v][s] for s in sorted(by[v])] for v in variants}
-    columns_52 = table_5_2_columns(variants)
-    columns_56 = [Column(key=v, label=LABELS[v]) for v in ("autoencoder", "pca") if v in by]
-
-    def entry_52(col: EntropyColumn, run: RunData, c: int) -> MetricEntry:
-        return memo.entry(run, c, "own") if col.encoder == "own" else _cross_entry(memo, by, run, col.encoder, c)
-
-    rows_52, rows_53, rows_56, rows_shared, shared, notes = [], [], [], [], {}, []
-    for c in cps:
-        try:
-            shared[c] = fit_shared(runs, c)
-            # Table 5.2: entropy per compressed dimension (Eq. 5.1).
-            cells_52 = {}
-            for col in columns_52:
-                entries = [entry_52(col, r, c) for r in runs_in[col.data]]
-                cells_52[col.key] = _stat(entries, (e.entropy for e in entries))
-            # Table 5.3: mean density (Eq. 5.2), every variant's data under every encoder kind.
-            cross = []
-            for kind in ENCODER_KINDS:
-                for v in table_variants:
-                    entries = [_cross_entry(memo, by, r, kind, c) for r in runs_in[v]]
-                    cross.append(
-                        CrossCell(
-                            data=v,
-                            encoder=kind,
-                            label=f"{ABBREVIATIONS[v]} on {ABBREVIATIONS[kind]}",
-                            encoder_source=_summary_source(entries),
-                            encoder_runs=[e.encoder_run for e in entries],
-                            **dict(_stat(entries, (e.mean_density for e in entries))),
-                        )
-                    )
-            # Table 5.6: reconstruction MSE (Eq. 5.3) of each novelty variant's own encoder on its own data.
-            cells_56 = {}
-            for col in columns_56:
-                entries = [memo.entry(r, c, "own") for r in runs_in[col.key]]
-                cells_56[col.key] = _stat(entries, (e.reconstruction_mse for e in entries))
-            # The shared encoder: every run on one PCA and fixed bins.
-            shared_cells = {}
-            for v in variants:
-                entries = [memo.entry(r, c, "shared", shared=shared) for r in runs_in[v]]
-                shared_cells[v] = SharedCell(
-                    entropy_shared_range=_stat(entries, (e.entropy_shared_range for e in entries)),
-                    entropy=_stat(entries, (e.entropy for e in entries)),
-                    mean_density=_stat(entries, (e.mean_density for e in entries)),
-                    reconstruction_mse=_stat(entries, (e.reconstruction_mse for e in entries)),
-                )
-        except TooFewPairs as exc:
-            shared.pop(c, None)
-            notes.append(f"After {c} episode{'s' if c != 1 else ''}: coverage only, no encoder tables ({exc}).")
-            continue
-        rows_52.append(StatRow(checkpoint=c, cells=cells_52))
-        rows_53.append(CrossRow(checkpoint=c, cells=cross))
-        rows_56.append(StatRow(checkpoint=c, cells=cells_56))
-        rows_shared.append(SharedRow(checkpoint=c, value_ranges=shared[c][1].tolist(), cells=shared_cells))
-
-    rows_cov = [_coverage_row(by, memo, c) for c in cps]
-
-    # Fig. 5.5: the columns of Table 5.2 at the last checkpoint with encoder tables, on their encoders.
-    latent = []
-    if shared:
-        last = max(shared)
-        for col in columns_52:
-            seeds = by[col.data]
-            run = seeds[min(seeds)]
-            owner = run if col.encoder == "own" else by.get(col.encoder, {}).get(run.seed)
-            enc = memo.own(owner, last) if owner is not None else memo.fitted(run, col.encoder, last)
-            latent.append(LatentColumn(col, run.run_id, run.seed, enc.encode(run.data(last)), run.config.kde_bandwidth))
-
+    tables = _encoder_tables(memo, runs, by, cps)
+    coverage = _coverage_table(memo, by, cps)
+    # Fig. 5.5: the columns of Table 5.2 at the last checkpoint with encoder tables.
+    latent = _latent_columns(memo, by, tables.table_5_2.columns, max(tables.checkpoints)) if tables.checkpoints else []
     section = None if sweep is None else sweep_section(every_run, sweep, max(cps), memo)
-    report = Report(
-        metrics_version=METRICS_VERSION,
-        checkpoints=cps,
-        encoder_checkpoints=list(shared),
-        notes=notes,
-        variants=variants,
-        seeds={v: sorted(by[v]) for v in variants},
-        run_ids={v: [r.run_id for r in runs_in[v]] for v in variants},
-        choices=dict(CHOICES),
-        table_5_2=Table52(columns=columns_52, rows=rows_52),
-        table_5_3=Table53(encoder_kinds=list(ENCODER_KINDS), data_variants=table_variants, rows=rows_53),
-        table_5_6=Table56(columns=columns_56, rows=rows_56),
-        shared_encoder=SharedEncoderTable(encoder_kind=SHARED_ENCODER_KIND, rows=rows_shared),
-        coverage=CoverageTable(
-            measures=list(COVERAGE_MEASURES),
-            exploration_measures=list(EXPLORATION_MEASURES),
-            spread_factor=SPREAD_FACTOR,
-            rows=rows_cov,
-        ),
-        runs=memo.entries(every_run),
-        sweep=section,
-    )
-    report = report.model_copy(update={"verdicts": verdicts(report)})
-    shown = first_runs(runs)
-    figures = FigureInputs(
-        checkpoints=cps,
-        first_runs=shown,
-        latent=latent,
-        autoencoder_runs=[r for r in runs if r.variant == "autoencoder" and r.train_losses],
-        coverage=_coverage_over_episodes(runs_in, max(cps), memo.lower, memo.upper),
-        first_dimension=first_dimension_codes(shown, cps),
-        sweep=section,
-    )
-    return ExperimentEvaluation(report, figures)
+    report = _assemble_report(cps, by, tables, coverage, memo.entries(every_run), section)
+    return ExperimentEvaluation(report, _figure_inputs(memo, runs, by, cps, latent, section))
 
 
 def experiment_report(

@@ -15,11 +15,13 @@ The records and errors its methods hand out are importable from here.
 
 from __future__ import annotations
 
+from storage.database import UnopenableDatabase
 from storage.events import EventLog
 from storage.queue import (
     Claim,
     ExperimentActive,
     ExperimentRecord,
+    NewEpisode,
     NewRun,
     RunQueue,
     RunRecord,
@@ -35,9 +37,11 @@ __all__ = [
     "ExperimentActive",
     "ExperimentRecord",
     "IllegalTransition",
+    "NewEpisode",
     "NewRun",
     "RunRecord",
     "StaleAttempt",
+    "UnopenableDatabase",
     "new_id",
 ]
 

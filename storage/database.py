@@ -29,7 +29,28 @@ def now() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
 
 
+class UnopenableDatabase(Exception):
+    """A file that is there but that DuckDB cannot open as its database: corrupt, of another format
+    or of a newer DuckDB, or held by another process. Its message is one line: the file and why."""
+
+
 class Database:
+    @staticmethod
+    def check_openable(path: str | Path) -> None:
+        """Raise ``UnopenableDatabase`` if ``path`` exists but cannot be opened as a DuckDB database.
+        The file is attached read-only as DuckDB's own format with no extension to load (DuckDB
+        would otherwise fetch one to read, say, a SQLite file), so it is left as it is; a file not
+        there yet passes (opening it creates it)."""
+        if not Path(path).exists():
+            return
+        probe = duckdb.connect(config={"autoload_known_extensions": False, "autoinstall_known_extensions": False})
+        try:
+            probe.execute("ATTACH ? AS probe (READ_ONLY, TYPE DUCKDB)", [str(path)])
+        except duckdb.Error as exc:
+            raise UnopenableDatabase(f"cannot open the catalog {path}: {' '.join(str(exc).split())}") from None
+        finally:
+            probe.close()
+
     def __init__(self, path: str | Path, *, read_only: bool = False, memory_limit: str | None = None) -> None:
         """``memory_limit`` caps DuckDB's buffer pool (a size such as "1GiB"; None: DuckDB's default)."""
         self.path = Path(path)

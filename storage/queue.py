@@ -14,10 +14,11 @@
   renewal extends it. A holder that stops renewing loses its attempt (``expire_leases``), and so
   do the attempts left running by a process that is gone (``requeue_orphans``).
 
-Only the job manager (service/jobs/manager.py) claims runs, renews leases, reads resume points and ends
-attempts; ``sanex run`` stores the episodes of its own run, which no queue hands out. The routers
-read, cancel, tag and delete experiments; ``delete_experiment`` removes one with everything stored
-for it in one transaction, and only once none of its runs is queued or running.
+Only the job manager (service/jobs/manager.py) claims runs, renews leases, reads resume points,
+stores episodes and ends attempts, those of ``sanex run``'s own run too (``create_run``: no queue
+hands it out). The routers read, cancel, tag and delete experiments; ``delete_experiment`` removes
+one with everything stored for it in one transaction, and only once none of its runs is queued or
+running.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import json
 import uuid
 from collections.abc import Sized
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import duckdb
 import pyarrow as pa
@@ -110,6 +111,29 @@ class NewRun:
     config_hash: str
     episodes_total: int
     grid_point: dict[str, Any] = field(default_factory=dict)
+
+
+class NewEpisode(Protocol):
+    """What ``store_episode`` writes of one finished episode. The engine's ``EpisodeResult`` is one,
+    by its attributes: storage names what it reads rather than importing the engine."""
+
+    @property
+    def episode(self) -> int: ...
+
+    @property
+    def pairs(self) -> pa.Table: ...
+
+    @property
+    def control_steps(self) -> pa.Table: ...
+
+    @property
+    def checkpoint(self) -> bytes: ...
+
+    @property
+    def train_losses(self) -> list[float]: ...
+
+    @property
+    def timings(self) -> dict[str, float]: ...
 
 
 @dataclass(frozen=True)
@@ -386,10 +410,12 @@ class RunQueue(Database):
         config_hash: str,
         episodes_total: int,
         *,
+        worker: str,
         code_version: str,
         package_versions: dict[str, str],
-    ) -> RunRecord:
-        """A run outside any experiment (``sanex run``), created directly as running under attempt 1."""
+    ) -> Claim:
+        """A run outside any experiment (``sanex run``), created directly as claimed by ``worker``
+        under attempt 1."""
         with self._transaction() as cur:
             created = now()
             _insert(
@@ -410,7 +436,7 @@ class RunQueue(Database):
                     "cancel_requested": False,
                     "code_version": code_version,
                     "package_versions": json.dumps(package_versions),
-                    "worker": "cli",
+                    "worker": worker,
                     "created_at": created,
                     "started_at": created,
                     "updated_at": created,
@@ -419,12 +445,12 @@ class RunQueue(Database):
             _insert(
                 cur,
                 "attempts",
-                {"run_id": run_id, "attempt": 1, "worker": "cli", "first_episode": 0, "started_at": created},
+                {"run_id": run_id, "attempt": 1, "worker": worker, "first_episode": 0, "started_at": created},
             )
             events.record(cur, run_id, events.RUN, created)
         run = self.get_run(run_id)
         assert run is not None
-        return run
+        return Claim(run, 1)
 
     def attempts(self, run_id: str) -> list[dict[str, Any]]:
         cur = self._cursor().execute(
@@ -516,23 +542,20 @@ class RunQueue(Database):
         self,
         run_id: str,
         attempt: int,
-        episode: int,
-        pairs: pa.Table,
-        control_steps: pa.Table,
-        checkpoint: bytes,
-        timings: dict[str, float],
-        train_losses: list[float],
+        result: NewEpisode,
         lease_seconds: float = 600.0,
         summary: dict[str, Any] | None = None,
     ) -> bool:
-        """Commit one whole episode; returns whether the run should stop (cancel requested).
-        ``summary`` (numbers such as per-episode metrics) goes into the episode's event."""
+        """Commit one whole episode of the run's current attempt; returns whether the run should
+        stop (cancel requested). ``summary`` (numbers such as per-episode metrics) goes into the
+        episode's event."""
+        episode, timings = result.episode, result.timings
         with self._transaction() as cur:
             _, _, done, total, cancel, _ = self._current(cur, run_id, attempt)
             if episode != done or episode >= total:
                 raise StaleAttempt(f"run {run_id} expects episode {done}, got {episode}")
-            cur.register("_pairs", pairs)
-            cur.register("_control", control_steps)
+            cur.register("_pairs", result.pairs)
+            cur.register("_control", result.control_steps)
             try:
                 cur.execute("INSERT INTO pairs SELECT * FROM _pairs")
                 cur.execute("INSERT INTO control_steps SELECT * FROM _control")
@@ -552,11 +575,11 @@ class RunQueue(Database):
                     "physics_s": timings.get("physics", 0.0),
                     "decide_s": timings.get("decide", 0.0),
                     "fit_s": timings.get("fit", 0.0),
-                    "train_losses": list(train_losses),
+                    "train_losses": list(result.train_losses),
                     "peak_rss_mb": timings.get("peak_rss_mb"),
                 },
             )
-            _insert(cur, "checkpoints", {"run_id": run_id, "episode": episode, "state": checkpoint})
+            _insert(cur, "checkpoints", {"run_id": run_id, "episode": episode, "state": result.checkpoint})
             cur.execute(
                 "UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = ?, updated_at = ? WHERE id = ?",
                 [stored + dt.timedelta(seconds=lease_seconds), stored, run_id],

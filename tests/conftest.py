@@ -1,11 +1,26 @@
 """The fixtures every test module may use: the installed CLI, real `sanex serve`s, a client of
-a module's `server`, and an environment for the rerun CLI. Plain helpers live in tests/helpers."""
+a module's `server`, and an environment for the rerun CLI; and what the markers of
+pyproject.toml ask of the machine. Plain helpers live in tests/helpers."""
 
+import importlib.util
 import os
 
 import pytest
 
+from tests.helpers.browser import CHROMIUM
 from tests.helpers.server import SANEX, Server
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """A test marked `browser` or `ray` fails, never skips, where what it needs is missing (CI
+    must run it): elsewhere deselect it, e.g. ``-m "not browser"``. A `viewer` test runs only
+    when asked for: few machines have the Vulkan adapter it needs."""
+    if item.get_closest_marker("browser") and not os.path.exists(CHROMIUM):
+        pytest.fail(f'{CHROMIUM} is missing (.ci/run installs Debian\'s chromium); deselect with -m "not browser"')
+    if item.get_closest_marker("ray") and importlib.util.find_spec("ray") is None:
+        pytest.fail('the `ray` extra is missing (bash scripts/setup.sh installs it); deselect with -m "not ray"')
+    if item.get_closest_marker("viewer") and os.environ.get("SANEX_VIEWER_TESTS") != "1":
+        pytest.skip("needs a Vulkan adapter (GPU or lavapipe); set SANEX_VIEWER_TESTS=1")
 
 
 @pytest.fixture

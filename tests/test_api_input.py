@@ -11,7 +11,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from engine.variants import DEAREST_FIRST, VARIANTS
+from engine.variants import VARIANTS, dearest_first
+from tests.helpers.server import stored_counts
 
 CAP = 2000  # decision steps per experiment on this server
 
@@ -20,12 +21,6 @@ CAP = 2000  # decision steps per experiment on this server
 def server(serve):
     # No embedded workers: what is accepted stays queued, so the fuzz never waits on a job.
     return serve(workers=0, env={"SANEX_MAX_DECISION_STEPS": str(CAP)})
-
-
-def count(client: httpx.Client) -> tuple[int, int]:
-    return tuple(
-        int(client.get(path, params={"limit": 1}).headers["X-Total-Count"]) for path in ("/experiments", "/runs")
-    )
 
 
 GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps_per_episode": 2}}
@@ -84,18 +79,18 @@ GOOD = {"variants": ["baseline"], "seeds": [0], "config": {"episodes": 2, "steps
     ],
 )
 def test_bad_experiments_are_refused_naming_the_field_and_nothing_is_written(client, body, loc):
-    before = count(client)
+    before = stored_counts(client)
     text = json.dumps(body).replace('"1e999"', "1e999")  # a non-finite number, as JSON can carry it
     response = client.post("/experiments", content=text, headers={"content-type": "application/json"})
     assert response.status_code == 422, response.text
     assert loc in [item["loc"] for item in response.json()["detail"]], response.json()
-    assert count(client) == before
+    assert stored_counts(client) == before
 
 
 def test_one_experiment_takes_every_variant_queued_dearest_first(client):
     response = client.post("/experiments", json={**GOOD, "name": "every variant", "variants": list(VARIANTS)})
     assert response.status_code == 201, response.text
-    assert [run["variant"] for run in response.json()["runs"]] == list(DEAREST_FIRST)
+    assert [run["variant"] for run in response.json()["runs"]] == dearest_first(VARIANTS)
 
 
 def test_strict_bodies_take_what_json_can_say(client):
@@ -138,10 +133,10 @@ def test_an_unknown_query_parameter_is_a_422_naming_it(client, path, params, nam
 
 @pytest.mark.parametrize("content", [b"{not json", b"\xff\xfe\x00garbage", b"[]", b'"text"', b""])
 def test_a_malformed_body_is_a_422(client, content):
-    before = count(client)
+    before = stored_counts(client)
     response = client.post("/experiments", content=content, headers={"content-type": "application/json"})
     assert response.status_code == 422 and response.json()["detail"][0]["loc"][0] == "body"
-    assert count(client) == before
+    assert stored_counts(client) == before
 
 
 @pytest.mark.parametrize(
@@ -408,13 +403,13 @@ def test_bad_filters_and_pages_are_422_naming_the_parameter(client, path, params
 
 def test_an_experiment_is_deleted_once_ended_and_only_it(client):
     gone, kept = submit(client, "to delete", seeds=[0, 1]), submit(client, "to keep")
-    before = count(client)
+    before = stored_counts(client)
     response = client.delete(f"/experiments/{gone['id']}")
     assert response.status_code == 409 and "2 queued" in response.json()["detail"], response.text
-    assert count(client) == before  # nothing removed
+    assert stored_counts(client) == before  # nothing removed
     client.post(f"/experiments/{gone['id']}/cancel")
     assert client.delete(f"/experiments/{gone['id']}").status_code == 204
-    assert count(client) == (before[0] - 1, before[1] - 2)
+    assert stored_counts(client) == (before[0] - 1, before[1] - 2)
     for path in (f"/experiments/{gone['id']}", f"/runs/{gone['runs'][0]['id']}", f"/experiments/{gone['id']}/events"):
         assert client.get(path).status_code == 404, path
     assert int(client.get("/runs", params={"experiment_id": gone["id"]}).headers["X-Total-Count"]) == 0

@@ -206,3 +206,20 @@ def test_no_test_module_imports_another():
     importing = re.compile(r"\b(?:from|import)\s+(?:tests\.)?test_\w+")
     for path in sorted((ROOT / "tests").rglob("*.py")):
         assert not importing.search(path.read_text()), path
+
+
+def test_the_reference_takes_only_the_physics_and_the_parameters_of_the_engine():
+    """reference/ re-implements what it checks (tests/test_equivalence.py): of ours it imports
+    itself and, of the engine, the environment, the blending and the config, nothing else."""
+    allowed = {"engine.env", "engine.blending", "engine.config"}
+    paths = modules("reference")
+    assert paths
+    for path in paths:
+        ours = {
+            name
+            for name in _dotted_imports(path)
+            if name.split(".")[0] in {*OUR_PACKAGES, "benchmarks", "tools", "reference"}
+        }
+        engine = {name for name in ours if name.split(".")[0] == "engine"}
+        assert engine <= allowed, (path, engine - allowed)
+        assert all(name.split(".")[0] in {"engine", "reference"} for name in ours), (path, ours)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import duckdb
@@ -9,6 +10,7 @@ import pyarrow as pa
 import pytest
 
 from engine.config import ExperimentConfig
+from engine.records import EpisodeResult
 from engine.runner import JobSpec, run_job
 from storage.catalog import Catalog, ExperimentActive, IllegalTransition, NewRun, StaleAttempt
 from storage.queue import EXPERIMENT_STATUS_SQL, EXPERIMENT_TABLES, RUN_TABLES
@@ -51,18 +53,14 @@ def new_experiment(catalog: Catalog, n_runs: int = 1, max_attempts: int = 2, nam
     return [r.id for r in catalog.list_runs(exp.id)]
 
 
-def store(catalog, run_id, attempt, episodes, i):
-    r = episodes[i]
-    return catalog.store_episode(
-        run_id,
-        attempt,
-        i,
-        with_run_id(r.pairs, run_id),
-        with_run_id(r.control_steps, run_id),
-        r.checkpoint,
-        r.timings,
-        r.train_losses,
+def of_run(result: EpisodeResult, run_id: str) -> EpisodeResult:
+    return dataclasses.replace(
+        result, pairs=with_run_id(result.pairs, run_id), control_steps=with_run_id(result.control_steps, run_id)
     )
+
+
+def store(catalog, run_id, attempt, episodes, i):
+    return catalog.store_episode(run_id, attempt, of_run(episodes[i], run_id))
 
 
 # The legal status changes, written out once more so that a change of the table is a change of this test.
@@ -157,10 +155,10 @@ def test_only_the_current_attempt_may_store_and_episodes_come_in_order(catalog, 
 def test_an_episode_is_stored_whole_or_not_at_all(catalog, episodes):
     (run_id,) = new_experiment(catalog)
     catalog.claim_next("w", 60)
-    r = episodes[0]
-    broken_control = with_run_id(r.control_steps, run_id).drop_columns(["v7"])  # the second insert fails
+    r = of_run(episodes[0], run_id)
+    broken = dataclasses.replace(r, control_steps=r.control_steps.drop_columns(["v7"]))  # the second insert fails
     with pytest.raises(Exception):  # noqa: B017  (whichever error DuckDB raises for the missing column)
-        catalog.store_episode(run_id, 1, 0, with_run_id(r.pairs, run_id), broken_control, r.checkpoint, r.timings, [])
+        catalog.store_episode(run_id, 1, broken)
     assert catalog.count_pairs(run_id) == 0 and catalog.get_run(run_id).episodes_done == 0
     assert catalog.resume_point(run_id) == (0, None) and catalog.checkpoints(run_id) == {}
     store(catalog, run_id, 1, episodes, 0)  # and the run goes on

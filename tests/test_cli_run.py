@@ -6,13 +6,7 @@ import subprocess
 import duckdb
 import pytest
 
-PAIR_COLUMNS = (
-    ["run_id", "episode", "step"]
-    + [f"q{i}" for i in range(1, 8)]
-    + [f"dq{i}" for i in range(1, 8)]
-    + [f"a{i}" for i in range(1, 8)]
-    + ["ee_x", "ee_y", "ee_z"]
-)
+from engine.records import PAIRS_SCHEMA
 
 
 @pytest.mark.slow
@@ -27,7 +21,7 @@ def test_a_short_run_writes_one_row_per_decision_step(tmp_path, sanex_cmd, varia
     assert proc.returncode == 0, proc.stderr
     con = duckdb.connect(str(db), read_only=True)
     columns = [r[0] for r in con.execute("DESCRIBE pairs").fetchall()]
-    assert columns[: len(PAIR_COLUMNS)] == PAIR_COLUMNS
+    assert columns == PAIRS_SCHEMA.names
     assert con.execute("SELECT count(*), count(DISTINCT episode) FROM pairs").fetchall() == [(21, 3)]
     assert con.execute("SELECT count(*) FROM control_steps").fetchall() == [(21 * 20,)]
     status, variant_, config_hash, versions = con.execute(
@@ -35,6 +29,26 @@ def test_a_short_run_writes_one_row_per_decision_step(tmp_path, sanex_cmd, varia
     ).fetchall()[0]
     assert (status, variant_) == ("succeeded", variant) and len(config_hash) == 64
     assert "torch" in json.loads(versions)
+
+
+@pytest.mark.slow
+def test_the_run_goes_through_the_job_managers_episode_loop_as_a_service_slots_does(tmp_path, sanex_cmd):
+    """One attempt held by "cli", ended succeeded; each stored episode's event carries the job
+    manager's per-episode metrics, as a served run's do."""
+    db = tmp_path / "runs.duckdb"
+    proc = subprocess.run(
+        [sanex_cmd, "run", "--variant", "uniform", "--episodes", "2", "--steps", "3", "--db", str(db), "--quiet"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    con = duckdb.connect(str(db), read_only=True)
+    assert con.execute("SELECT attempt, worker, outcome FROM attempts").fetchall() == [(1, "cli", "succeeded")]
+    episodes = [
+        json.loads(d) for (d,) in con.execute("SELECT data FROM events WHERE kind = 'episode' ORDER BY id").fetchall()
+    ]
+    assert [(e["episode"], e["episodes_done"], e["worker"]) for e in episodes] == [(0, 1, "cli"), (1, 2, "cli")]
+    assert all({"joint_grid_cells", "ee_voxels", "mean_abs_action_deg_s"} <= e.keys() for e in episodes)
 
 
 @pytest.mark.slow

@@ -4,8 +4,11 @@ SANEX_URL and SANEX_TOKEN as a user sets them, one error type carrying the servi
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import zipfile
+from importlib import metadata
+from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
@@ -13,6 +16,7 @@ import pytest
 from service.client.http_client import Client, ServiceError
 from tests.helpers.server import SANEX, served_pairs
 
+ROOT = Path(__file__).resolve().parent.parent
 TOKEN = "client-test-token-0123456789"
 SMALL = {"variants": ["baseline"], "seeds": [0, 1], "config": {"episodes": 2, "steps_per_episode": 8}}
 
@@ -102,9 +106,21 @@ def test_the_cli_lists_shows_and_exports(server, finished, tmp_path):
     assert refused.returncode == 1 and "401" in refused.stderr
 
 
-def test_the_cli_has_a_version():
+def test_the_cli_version_names_the_installed_release_and_the_commit_the_service_records(server, finished, client):
+    """`sanex --version`: the installed distribution's version and the git commit of the code
+    (``+dirty`` with uncommitted changes), the code version /health reports and every run records."""
     out = subprocess.run([SANEX, "--version"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.startswith("sanex ")
+    assert out.returncode == 0, out.stderr
+    release, code = re.fullmatch(r"sanex (\S+) \((\S+)\)\n", out.stdout).groups()
+    assert release == metadata.version("sanex")
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+
+    dirty = git("status", "--porcelain", "--untracked-files=no") != ""
+    assert code == git("rev-parse", "HEAD") + ("+dirty" if dirty else "")
+    assert code == client.get("/health").json()["version"]
+    assert {run["code_version"] for run in finished["runs"]} == {code}
 
 
 def test_the_client_and_the_cli_delete_an_experiment_that_has_ended(idle):

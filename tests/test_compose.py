@@ -7,7 +7,7 @@ from pathlib import Path
 
 import yaml
 
-from service.cli.commands import build_parser
+from service.cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 

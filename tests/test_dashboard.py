@@ -5,28 +5,23 @@ everywhere; and on every page no console error and no request to another origin.
 
 from __future__ import annotations
 
-import os
-import shutil
+import base64
 from urllib.parse import urlsplit
 
+import numpy as np
 import pytest
 from playwright.sync_api import expect, sync_playwright
+from rerun.chunk import RrdReader
 
+from engine.config import N_JOINTS, ExperimentConfig
+from engine.records import EE, A
 from service.artifacts.plots import FIGURE_NAMES
-from tests.helpers.server import wait_for
+from service.artifacts.recording import APP_RUN
+from tests.helpers import rrd
+from tests.helpers.browser import CHROMIUM, CHROMIUM_FLAGS
+from tests.helpers.server import served_pairs, wait_for
 
-pytestmark = pytest.mark.skipif(
-    shutil.which("chromium") is None and not os.environ.get("CI"),
-    reason="Debian's chromium is not installed here (.ci/run installs it, and CI never skips this)",
-)
-CHROMIUM_FLAGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+pytestmark = pytest.mark.browser
 SLOW_SECONDS = 300  # the longest a step may take here: a run, a report computing, the viewer compiling
 SLOW_PAGE_MS = SLOW_SECONDS * 1000
 HOSTILE = "<script>alert(1)</script>"
@@ -42,7 +37,7 @@ def browser(tmp_path_factory):
     with sync_playwright() as playwright:
         context = playwright.chromium.launch_persistent_context(
             str(tmp_path_factory.mktemp("chromium-profile")),
-            executable_path="/usr/bin/chromium",
+            executable_path=CHROMIUM,
             headless=True,
             args=CHROMIUM_FLAGS,
         )
@@ -185,22 +180,101 @@ def test_a_hostile_name_shows_as_text_on_every_page_and_never_runs(watched, serv
     expect(page).to_have_title(f"{HOSTILE} · viewer · sanex")
 
 
-def test_a_running_run_streams_live_into_the_viewer_from_its_page(watched, server):
+# viewer.js keeps the viewer's WebHandle to itself: this keeps it on the page too, so that a test
+# can ask the viewer what it holds (its active recording, encoded as an .rrd).
+KEEP_VIEWER_HANDLE = """
+document.addEventListener("DOMContentLoaded", () => {
+  if (typeof wasm_bindgen === "undefined") return;
+  const start = wasm_bindgen.WebHandle.prototype.start;
+  wasm_bindgen.WebHandle.prototype.start = function (canvas) {
+    window.viewerHandle = this;
+    return start.call(this, canvas);
+  };
+});
+"""
+VIEWER_RECORDING = """
+async () => {
+  let bytes;
+  try {
+    bytes = window.viewerHandle.save_recording();
+  } catch (error) {
+    return null;  // no recording yet
+  }
+  const url = await new Promise((done) => {
+    const reader = new FileReader();
+    reader.onload = () => done(reader.result);
+    reader.readAsDataURL(new Blob([bytes]));
+  });
+  return url.slice(url.indexOf(",") + 1);
+}
+"""
+
+
+def viewer_recording(page, path):
+    """What the page's viewer holds as its active recording, written to ``path``: its stores
+    and its chunks by entity (tests.helpers.rrd.by_entity); None while it holds none."""
+    encoded = page.evaluate(VIEWER_RECORDING)
+    if encoded is None:
+        return None
+    path.write_bytes(base64.b64decode(encoded))
+    return RrdReader(path).recordings(), rrd.by_entity(rrd.chunks(path, streaming=True))
+
+
+def test_a_running_run_streams_live_into_the_viewer_from_its_page(watched, server, tmp_path):
+    """The viewer opened from a running run's page follows the run (it holds more episodes later
+    than at first) and, once the run has ended, holds the run's own recording: the robot, and
+    every stored episode once, its end-effector trail, actions and joint transforms as stored."""
+    config = {"episodes": 1000, "steps_per_episode": 2}
+    trail = "/end_effector/trail"
+
+    def held():
+        return viewer_recording(watched.page, tmp_path / "viewer.rrd")
+
+    def trail_points(recording) -> int:
+        return rrd.rows(recording[1], trail) if recording else 0
+
     with server.client() as client:
-        body = {"name": "live", "variants": ["pca"], "seeds": [0], "config": {"episodes": 1000, "steps_per_episode": 2}}
+        body = {"name": "live", "variants": ["pca"], "seeds": [0], "config": config}
         run_id = client.post("/experiments", json=body).json()["runs"][0]["id"]
         wait_for(lambda: client.get(f"/runs/{run_id}").json()["episodes_done"] > 0, SLOW_SECONDS, what="an episode")
         stream = urlsplit(client.get(f"/runs/{run_id}/live").json()["url"])
         watched.allowed.add(f"http://{stream.netloc}")  # the run's live stream, a port the service opened for it
         try:
             page = watched.page
+            page.add_init_script(KEEP_VIEWER_HANDLE)
             page.goto(server.url + f"/ui/runs/{run_id}")
             page.click("#live-link")
             expect(page.locator("body")).to_have_attribute("data-viewer", "started")
-
-            def connected() -> bool:
-                return any(stream.netloc in url for url in watched.requests)
-
-            wait_for(connected, SLOW_SECONDS, what=f"the viewer to connect to {stream.netloc}")
+            first = wait_for(lambda: trail_points(held()), SLOW_SECONDS, what="the viewer to hold an episode")
+            wait_for(lambda: trail_points(held()) > first, SLOW_SECONDS, what="the viewer to follow the run")
         finally:
             client.post(f"/runs/{run_id}/cancel")
+        wait_for(lambda: client.get(f"/runs/{run_id}").json()["status"] == "cancelled", SLOW_SECONDS, what="the end")
+        stored = served_pairs(client, run_id)
+
+    previous: dict[str, int] = {}
+
+    def settled():
+        """The recording once the viewer holds the whole run and nothing more arrives."""
+        nonlocal previous
+        recording = held()
+        counts = {path: sum(c.num_rows for c in chunks) for path, chunks in recording[1].items()}
+        still, previous = counts == previous, counts
+        return recording if still and trail_points(recording) >= stored.num_rows else None
+
+    recordings, grouped = wait_for(settled, SLOW_SECONDS, interval=1.0, what="the viewer to hold the whole run")
+    assert [(r.application_id, r.recording_id) for r in recordings] == [(APP_RUN, run_id)]
+    assert any(path.startswith("/robot/lbr_iiwa/visual_geometries/") for path in grouped)  # the robot's meshes
+    positions = np.array([row[0] for row in rrd.column(grouped, trail, "Points3D:positions")])
+    np.testing.assert_array_equal(
+        positions, np.column_stack([stored.column(c).to_numpy() for c in EE]).astype(np.float32)
+    )
+    for name in A:
+        actions = [row[0] for row in rrd.column(grouped, f"/actions/{name}", "Scalars:scalars")]
+        assert actions == stored.column(name).to_pylist(), name
+    control_steps = stored.num_rows * ExperimentConfig(**config).control_steps_per_decision
+    for k in range(1, N_JOINTS + 1):
+        times = rrd.column(grouped, f"/robot/joints/lbr_iiwa_joint_{k}", "sim_time")
+        assert len(set(times)) == len(times) == control_steps, k  # every control step once
+    box = page.locator("canvas#viewer").bounding_box()
+    assert box["width"] > 100 and box["height"] > 100

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.naive import AutogradAutoencoder
 from engine.autoencoder import AutoencoderEncoder
 from engine.config import ExperimentConfig
 from engine.encoders import PCAEncoder, WindowMoments
 from engine.runner import configure_determinism
+from reference.compression import Autoencoder
 
 
 def pairs(rows: int, seed: int) -> np.ndarray:
@@ -42,10 +42,16 @@ def test_a_checkpoint_of_torchs_adam_trains_on_bit_for_bit():
     runs stored before it checkpointed) and trains on to the weights of torch's optimiser."""
     configure_determinism()
     config = ExperimentConfig(ae_epochs=2)
-    naive, engine = AutogradAutoencoder(config, seed=3), AutoencoderEncoder(config, seed=99)
+    naive, engine = Autoencoder(config, seed=3), AutoencoderEncoder(config, seed=99)
     naive.train(pairs(600, seed=1), seed=5)
     assert isinstance(naive.optimizer, torch.optim.Adam)
-    engine.load_state_dict(pickle.loads(pickle.dumps(naive.state_dict())))
+    checkpoint = {  # the engine's layout, with torch's optimiser state
+        "net": naive.net.state_dict(),
+        "optimizer": naive.optimizer.state_dict(),
+        "trained": naive.trained,
+        "standardizer": (naive.standardise.mean, naive.standardise.scale),
+    }
+    engine.load_state_dict(pickle.loads(pickle.dumps(checkpoint)))
     for encoder in (naive, engine):
         encoder.train(pairs(900, seed=2), seed=6)
     assert_same_tensors(naive.net.state_dict(), engine.net.state_dict())
@@ -64,13 +70,13 @@ def test_hand_written_training_is_autograd_and_adam_bit_for_bit(overrides):
     one row and of many: the same losses, weights and optimiser state, bit for bit."""
     configure_determinism()
     config = ExperimentConfig(ae_epochs=3, **overrides)
-    engine, naive = AutoencoderEncoder(config, seed=7), AutogradAutoencoder(config, seed=7)
+    engine, naive = AutoencoderEncoder(config, seed=7), Autoencoder(config, seed=7)
     assert_same_tensors(engine.net.state_dict(), naive.net.state_dict())
     steps = 0
     for episode, rows in enumerate((config.ae_batch_size * 2 + 1, 1_000)):
         data = pairs(rows, seed=episode)
         engine_losses, _ = engine.train(data, seed=10 + episode)
-        naive_losses, _ = naive.train(data, seed=10 + episode)
+        naive_losses = naive.train(data, seed=10 + episode)
         assert engine_losses == naive_losses
         assert engine_losses[-1] < engine_losses[0]  # it does learn
         assert_same_tensors(engine.net.state_dict(), naive.net.state_dict())

@@ -130,18 +130,7 @@ def test_candidate_encoders_give_the_codes_of_the_whole_pairs(standardize):
 
 def _history_of_baseline(config, episodes=2):
     rng = np.random.default_rng(11)
-    pairs = []
-    for r in run_job(JobSpec("h", "baseline", config)):
-        pairs.append(
-            np.column_stack(
-                [
-                    r.pairs.column(c).to_numpy()
-                    for c in [f"q{i}" for i in range(1, 8)]
-                    + [f"dq{i}" for i in range(1, 8)]
-                    + [f"a{i}" for i in range(1, 8)]
-                ]
-            )
-        )
+    pairs = [pairs_from_table(r.pairs) for r in run_job(JobSpec("h", "baseline", config))]
     return History(np.concatenate(pairs[:episodes])), rng
 
 

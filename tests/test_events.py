@@ -4,6 +4,7 @@ that reconnects with Last-Event-ID misses nothing and sees nothing twice."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 
@@ -44,9 +45,8 @@ def test_every_change_of_a_run_logs_one_event_with_the_state_after_it(catalog, e
     a, b = (r.id for r in catalog.list_runs(exp.id))
     catalog.claim_next("w", 60)
     r = episodes[0]
-    catalog.store_episode(
-        a, 1, 0, own(r.pairs, a), own(r.control_steps, a), r.checkpoint, r.timings, [], summary={"ee_voxels": 5}
-    )
+    episode = dataclasses.replace(r, pairs=own(r.pairs, a), control_steps=own(r.control_steps, a), train_losses=[])
+    catalog.store_episode(a, 1, episode, summary={"ee_voxels": 5})
     catalog.request_cancel(b)  # queued: cancelled at once
     catalog.request_cancel(a)  # running: asked to stop
     catalog.finish_attempt(a, 1, "cancelled")

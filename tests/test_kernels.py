@@ -13,25 +13,17 @@ import pytest
 from engine.autoencoder import AutoencoderEncoder
 from engine.config import N_JOINTS, ExperimentConfig
 from engine.encoders import CandidateEncoder
+from engine.records import pairs_from_table
 from engine.runner import JobSpec, run_job
 from engine.search import lean_search
 from engine.strategies import History, make_strategy
 from engine.strategies.novelty import NoveltyObjective
 
-PAIRS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
-
 
 @pytest.fixture(scope="module")
 def baseline_history():
     config = ExperimentConfig(episodes=3, steps_per_episode=40, seed=7)
-    return History(
-        np.concatenate(
-            [
-                np.column_stack([r.pairs.column(c).to_numpy() for c in PAIRS])
-                for r in run_job(JobSpec("h", "baseline", config))
-            ]
-        )
-    )
+    return History(np.concatenate([pairs_from_table(r.pairs) for r in run_job(JobSpec("h", "baseline", config))]))
 
 
 def fitted(variant, history, standardize=False, search="lean"):

@@ -10,7 +10,6 @@ processes this module started (by pid), never `ray stop`, which kills every Ray 
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import secrets
 import shutil
@@ -28,13 +27,7 @@ from tests.helpers.pairs import reference_pairs
 from tests.helpers.server import SANEX, free_port, served_pairs, wait_experiment, wait_for
 
 # Ray itself is imported only by the processes started here, never by pytest's.
-pytestmark = [
-    pytest.mark.slow,  # a Ray head, a service on it and jobs run to the end
-    pytest.mark.skipif(
-        importlib.util.find_spec("ray") is None,
-        reason="the `ray` extra is not installed (bash scripts/setup.sh installs it)",
-    ),
-]
+pytestmark = [pytest.mark.slow, pytest.mark.ray]  # a Ray head, a service on it and jobs run to the end
 
 RAY = str(Path(sys.executable).with_name("ray"))
 SMALL = {"episodes": 3, "steps_per_episode": 4}

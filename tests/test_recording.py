@@ -2,13 +2,12 @@
 rerun SDK's own reader, the ``rerun rrd verify`` CLI and, for a live run, a second process
 that follows the gRPC stream the way a viewer does (``rerun download URL``).
 
-The test with a real (headless) viewer needs a Vulkan adapter (a GPU or Mesa's lavapipe) and
-runs only with SANEX_VIEWER_TESTS=1.
+The test with a real (headless) viewer (marked `viewer`) needs a Vulkan adapter (a GPU or
+Mesa's lavapipe) and runs only with SANEX_VIEWER_TESTS=1.
 """
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import threading
@@ -395,10 +394,7 @@ def test_episode_append_is_the_same_as_one_batch(baseline, tmp_path):
         assert rrd.rows(grouped, f"/robot/joints/{joint}") == baseline["control"].num_rows
 
 
-@pytest.mark.skipif(
-    os.environ.get("SANEX_VIEWER_TESTS") != "1",
-    reason="needs a Vulkan adapter (GPU or lavapipe); set SANEX_VIEWER_TESTS=1",
-)
+@pytest.mark.viewer
 def test_live_recording_in_a_headless_viewer(baseline, rerun_env, monkeypatch):
     from rerun.experimental import ViewerClient
 

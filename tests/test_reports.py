@@ -420,9 +420,7 @@ def test_one_evaluation_stores_the_report_and_every_figure_in_both_formats(tmp_p
         )
         while (claim := catalog.claim_next("test", 600.0)) is not None:
             for r in run_job(JobSpec(claim.run.id, claim.run.variant, config)):
-                catalog.store_episode(
-                    claim.run.id, claim.attempt, r.episode, r.pairs, r.control_steps, r.checkpoint, r.timings, []
-                )
+                catalog.store_episode(claim.run.id, claim.attempt, r)
             catalog.finish_attempt(claim.run.id, claim.attempt, Outcome.SUCCEEDED)
         evaluations = []
         monkeypatch.setattr(

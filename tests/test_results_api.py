@@ -6,9 +6,7 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
-import shutil
 import subprocess
 import time
 
@@ -26,6 +24,7 @@ from evaluation.report import run_metrics
 from service.artifacts.plots import FIGURE_NAMES
 from storage.catalog import Catalog
 from tests.helpers import rrd
+from tests.helpers.browser import CHROMIUM, CHROMIUM_FLAGS
 from tests.helpers.server import SANEX, wait_experiment, wait_for
 
 CONFIG = {"episodes": 4, "steps_per_episode": 10}
@@ -187,10 +186,7 @@ def test_every_figure_is_a_png_and_unknown_figures_are_404(client, experiment):
     assert client.get(f"/experiments/{experiment['id']}/figures/nope.png").status_code == 404
 
 
-@pytest.mark.skipif(
-    shutil.which("chromium") is None and not os.environ.get("CI"),
-    reason="Debian's chromium is not installed here (.ci/run installs it, and CI never skips this)",
-)
+@pytest.mark.browser
 def test_the_html_report_renders_in_headless_chromium_with_every_figure_loaded(client, experiment, tmp_path):
     html = client.get(f"/experiments/{experiment['id']}/report", params={"format": "html"}).text
     assert html.count("<img") == len(FIGURE_NAMES)
@@ -202,14 +198,9 @@ def test_the_html_report_renders_in_headless_chromium_with_every_figure_loaded(c
     page.write_text(html.replace("</body>", probe + "</body>"))
     proc = subprocess.run(
         [
-            "chromium",
+            CHROMIUM,
             "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
+            *CHROMIUM_FLAGS,
             f"--user-data-dir={tmp_path / 'profile'}",
             "--virtual-time-budget=5000",
             "--dump-dom",

@@ -6,18 +6,19 @@ from __future__ import annotations
 import io
 import json
 import os
+import random
 import signal
+import sqlite3
 import subprocess
 import threading
 
+import duckdb
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
-from engine.strategies import STRATEGY_CLASSES
-from engine.variants import DEAREST_FIRST
 from tests.helpers.pairs import reference_pairs
-from tests.helpers.server import free_port, served_pairs, wait_experiment, wait_for
+from tests.helpers.server import duckdb_bytes, free_port, served_pairs, wait_experiment, wait_for
 
 SMALL = {"episodes": 3, "steps_per_episode": 4}
 
@@ -39,7 +40,6 @@ def test_a_small_experiment_runs_to_succeeded_and_its_pairs_download_in_three_fo
     assert [(r["variant"], r["seed"]) for r in exp["runs"]] == [
         (v, s) for v in ("autoencoder", "pca", "baseline") for s in (0, 1)
     ]
-    assert sorted(DEAREST_FIRST) == sorted(STRATEGY_CLASSES)
 
     # Progress moves: follow one run's server-sent events to its end.
     first = exp["runs"][0]["id"]
@@ -240,7 +240,9 @@ def test_a_sigkilled_service_loses_no_stored_episode(serve, tmp_path):
 
 
 def test_the_catalogs_duckdb_memory_cap_defaults_to_512_mib_not_duckdbs_share_of_the_ram(client):
-    assert client.get("/health").json()["duckdb_memory_limit"] == "512.0 MiB"
+    cap = duckdb_bytes(client.get("/health").json()["duckdb_memory_limit"])  # in force on the catalog's connection
+    own = duckdb_bytes(duckdb.connect().execute("SELECT current_setting('memory_limit')").fetchone()[0])
+    assert cap == 512 * 2**20 < own  # DuckDB's own default: 80 % of the machine's RAM
 
 
 @pytest.mark.slow
@@ -251,7 +253,7 @@ def test_the_catalogs_duckdb_memory_cap_is_a_setting_and_the_service_runs_under_
     server = serve(tmp_path / "capped", workers=1, env={"SANEX_DUCKDB_MEMORY_LIMIT": "64MiB"})
     try:
         with server.client() as c:
-            assert c.get("/health").json()["duckdb_memory_limit"] == "64.0 MiB"
+            assert duckdb_bytes(c.get("/health").json()["duckdb_memory_limit"]) == 64 * 2**20
             exp = c.post("/experiments", json={"variants": ["pca"], "seeds": [2], "config": SMALL}).json()
             done = wait_experiment(c, exp["id"])
             assert done["status"] == "succeeded"
@@ -284,6 +286,40 @@ def test_a_bad_duckdb_memory_cap_exits_2_naming_the_setting_and_writes_nothing(t
     )
     assert proc.returncode == 2 and "duckdb_memory_limit" in proc.stderr and message in proc.stderr, proc.stderr
     assert not (tmp_path / "d").exists()
+
+
+def _sqlite_file(path):
+    con = sqlite3.connect(path)
+    con.execute("CREATE TABLE runs (id TEXT)")
+    con.commit()
+    con.close()
+
+
+@pytest.mark.parametrize(
+    "write",
+    [lambda path: path.write_bytes(random.Random(0).randbytes(64 * 1024)), _sqlite_file],
+    ids=["garbage", "sqlite"],
+)
+def test_a_catalog_file_duckdb_cannot_open_stops_serve_with_one_line_and_exit_2_and_stays_as_it_was(
+    tmp_path, sanex_cmd, write
+):
+    """A corrupt or foreign sanex.duckdb: one line naming the file and why, not the app's start-up
+    traceback; nothing written, not even a write-ahead log beside it."""
+    db = tmp_path / "sanex.duckdb"
+    write(db)
+    before = db.read_bytes()
+    proc = subprocess.run(
+        [sanex_cmd, "serve", "--port", str(free_port()), "--data-dir", str(tmp_path), "--workers", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == [
+        f'sanex: error: cannot open the catalog {db}: IO Error: The file "{db}" exists, but it is not a valid '
+        "DuckDB database file!"
+    ]
+    assert db.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["sanex.duckdb"]
 
 
 def test_an_experiment_too_small_for_an_encoder_gets_a_report_without_encoder_tables(client):

@@ -11,7 +11,6 @@ import statistics
 import subprocess
 
 import duckdb
-import httpx
 import numpy as np
 import pytest
 
@@ -20,13 +19,14 @@ from engine.grid import GridMode, grid_points
 from evaluation.data import RunData
 from evaluation.models import SweepSpec
 from evaluation.report import coverage_metrics, evaluate_experiment
-from service.api.routers.experiments import spec_of
+from service.api.routers.experiments import submission_of
 from service.api.schemas import MAX_RUNS, ExperimentCreate
 from service.artifacts.plots import SWEEP_FIGURE, figures
 from service.artifacts.rendering import column_decimals, fixed, render_markdown
 from service.client.presets import PRESETS
+from service.jobs.submission import specification
 from storage.catalog import Catalog, NewRun
-from tests.helpers.server import SANEX, wait_experiment
+from tests.helpers.server import SANEX, stored_counts, wait_experiment
 
 CAP = 5000  # decision steps per experiment on this server
 TINY = {"episodes": 2, "steps_per_episode": 2}
@@ -35,12 +35,6 @@ TINY = {"episodes": 2, "steps_per_episode": 2}
 @pytest.fixture(scope="module")
 def server(serve):
     return serve(workers=0, env={"SANEX_MAX_DECISION_STEPS": str(CAP)})
-
-
-def count(client: httpx.Client) -> tuple[int, int]:
-    return tuple(
-        int(client.get(path, params={"limit": 1}).headers["X-Total-Count"]) for path in ("/experiments", "/runs")
-    )
 
 
 def body(name: str, grid: dict, **extra) -> dict:
@@ -105,7 +99,7 @@ def test_the_same_grid_again_is_the_same_experiment_and_another_is_not(client):
     reordered = {"kde_bandwidth": [0.25, 1.0], "cma_popsize": [8, 32]}  # the same grid, fields in another order
     again = client.post("/experiments", json=body("idempotent", reordered))
     assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
-    before = count(client)
+    before = stored_counts(client)
     for other in (
         body("idempotent", {"cma_popsize": [8, 16], "kde_bandwidth": [0.25, 1.0]}),
         body("idempotent", grid, grid_mode="one_at_a_time"),
@@ -113,16 +107,16 @@ def test_the_same_grid_again_is_the_same_experiment_and_another_is_not(client):
     ):
         response = client.post("/experiments", json=other)
         assert response.status_code == 201 and response.json()["id"] != first.json()["id"], other
-    assert count(client)[0] == before[0] + 3
+    assert stored_counts(client)[0] == before[0] + 3
 
 
 def test_without_a_grid_the_specification_and_its_hash_are_what_they_were():
     """An experiment stored before grids existed still dedupes: its spec has no grid keys."""
     plain = {"name": "old", "variants": ["pca"], "seeds": [0, 1], "config": TINY}
     for extra in ({}, {"grid": {}}, {"grid": {}, "grid_mode": "one_at_a_time"}):
-        spec = spec_of(ExperimentCreate.model_validate({**plain, **extra}))
+        spec = specification(submission_of(ExperimentCreate.model_validate({**plain, **extra})))
         assert spec == {**plain, "config": ExperimentCreate.model_validate(plain).config.model_dump(mode="json")}
-    swept = spec_of(ExperimentCreate.model_validate({**plain, "grid": {"latent_dim": [3, 8]}}))
+    swept = specification(submission_of(ExperimentCreate.model_validate({**plain, "grid": {"latent_dim": [3, 8]}})))
     assert (swept["grid"], swept["grid_mode"]) == ({"latent_dim": [3, 8]}, "product")
 
 
@@ -156,11 +150,11 @@ def test_without_a_grid_the_specification_and_its_hash_are_what_they_were():
     ],
 )
 def test_bad_grids_are_refused_naming_the_field_and_nothing_is_written(client, grid, extra, loc):
-    before = count(client)
+    before = stored_counts(client)
     response = client.post("/experiments", json=body(f"bad {loc}", grid, **extra))
     assert response.status_code == 422, response.text
     assert loc in [item["loc"] for item in response.json()["detail"]], response.json()
-    assert count(client) == before
+    assert stored_counts(client) == before
 
 
 def submit(server, *args):
@@ -205,11 +199,11 @@ def test_submit_grid_reads_each_value_by_its_fields_type(server, client, tmp_pat
     ],
 )
 def test_submit_a_bad_grid_exits_2_naming_the_field_and_submits_nothing(server, client, grid, field):
-    before = count(client)
+    before = stored_counts(client)
     proc = submit(server, "--variants", "pca", "--seeds", "0", "--grid", grid)
     assert proc.returncode == 2, proc.stderr
     assert field in proc.stderr
-    assert count(client) == before
+    assert stored_counts(client) == before
 
 
 def test_a_catalog_written_before_grids_reads_its_runs_with_no_grid_point(tmp_path):

@@ -3,7 +3,8 @@
 The caller (the service's job manager, the single DuckDB writer) stores each episode and
 answers whether the job should go on, so a job never runs ahead of what is stored and a
 cancel takes effect within one episode. ``LocalPoolExecutor`` is the embedded default: a pool
-of spawned worker processes. A distributed engine plugs in as another ``Executor``.
+of spawned worker processes; ``InProcessExecutor`` computes in the caller's own thread (``sanex
+run``). A distributed engine plugs in as another ``Executor``.
 """
 
 from __future__ import annotations
@@ -14,10 +15,12 @@ import socket
 import threading
 import traceback
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
-from engine.runner import EpisodeResult, JobSpec, ResumeState, run_job
+from engine.records import EpisodeResult
+from engine.runner import JobSpec, ResumeState, run_job
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,47 @@ class Executor(ABC):
 
     def shutdown(self) -> None:  # noqa: B027  (optional hook)
         """Stop the workers (called once, at the service's shutdown)."""
+
+
+# -- in the caller's thread ------------------------------------------------------------------------
+
+
+class _InProcessHandle(JobHandle):
+    def __init__(self, worker: str, job: Iterator[EpisodeResult]) -> None:
+        self.worker = worker
+        self._job = job
+        self._stopped = False
+
+    def next_event(self, timeout: float) -> Event:
+        """The next episode, computed now (``timeout`` does not apply: nothing else runs meanwhile)."""
+        if self._stopped:
+            return Finished(stopped=True)
+        try:
+            return Episode(next(self._job))
+        except StopIteration:
+            return Finished(stopped=False)
+        except Exception:  # the job raised: reported as a pool process reports it
+            return Failed(traceback.format_exc(limit=20), lost=False)
+
+    def reply(self, go_on: bool) -> None:
+        if not go_on:
+            self._stopped = True
+            self._job.close()
+
+    def abort(self) -> None:
+        self._job.close()
+
+
+class InProcessExecutor(Executor):
+    """One job at a time, computed episode by episode in the thread that asks for its events."""
+
+    capacity = 1
+
+    def __init__(self, worker: str) -> None:
+        self.worker = worker  # how the job's run shows who runs it
+
+    def submit(self, spec: JobSpec, resume: ResumeState | None) -> JobHandle:
+        return _InProcessHandle(self.worker, run_job(spec, resume))
 
 
 # -- the local pool -----------------------------------------------------------------------------

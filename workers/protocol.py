@@ -27,6 +27,7 @@ import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field
 
 from engine.config import Integral
+from engine.records import EpisodeResult
 
 # Its numbers are JSON numbers, never booleans: pydantic's lax mode would take true for 1. The
 # requests are strict throughout (REQUEST), as every request body of the service.
@@ -61,6 +62,20 @@ class EpisodeUpload(BaseModel):
     checkpoint: str = Field(description="base64 of the strategy checkpoint after the episode")
     timings: dict[str, Number] = Field(default_factory=dict)
     train_losses: list[Number] = Field(default_factory=list)
+
+    @classmethod
+    def of(cls, attempt: int, result: EpisodeResult) -> EpisodeUpload:
+        """The upload of one finished episode of ``attempt`` (the worker route decodes it back into an
+        ``EpisodeResult``, checking its tables against the run)."""
+        return cls(
+            attempt=attempt,
+            episode=result.episode,
+            pairs=arrow_to_b64(result.pairs),
+            control_steps=arrow_to_b64(result.control_steps),
+            checkpoint=bytes_to_b64(result.checkpoint),
+            timings=result.timings,
+            train_losses=result.train_losses,
+        )
 
 
 class HeartbeatRequest(BaseModel):

@@ -28,9 +28,7 @@ from workers.protocol import (
     GoOn,
     HeartbeatRequest,
     arrow_from_parquet,
-    arrow_to_b64,
     bytes_from_b64,
-    bytes_to_b64,
 )
 
 log = logging.getLogger("sanex.worker")
@@ -95,18 +93,7 @@ class RemoteWorker:
         try:
             stopped = False
             for result in run_job(spec, self._resume(job), should_stop=self._stop.is_set):
-                response = self._post(
-                    f"/worker/runs/{run_id}/episodes",
-                    EpisodeUpload(
-                        attempt=attempt,
-                        episode=result.episode,
-                        pairs=arrow_to_b64(result.pairs),
-                        control_steps=arrow_to_b64(result.control_steps),
-                        checkpoint=bytes_to_b64(result.checkpoint),
-                        timings=result.timings,
-                        train_losses=result.train_losses,
-                    ),
-                )
+                response = self._post(f"/worker/runs/{run_id}/episodes", EpisodeUpload.of(attempt, result))
                 if response.status_code == 409:
                     log.warning("run %s: no longer ours (%s)", run_id, response.text)
                     return

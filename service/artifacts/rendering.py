@@ -8,13 +8,26 @@ import base64
 import html
 import json
 import math
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 
 from engine.variants import LABELS
-from evaluation.models import Comparison, Report, ReportHeader, SeedStat, SweepSection
+from evaluation.models import (
+    Comparison,
+    CoverageRow,
+    CoverageTable,
+    Report,
+    ReportHeader,
+    SeedStat,
+    SharedEncoderTable,
+    SweepSection,
+    Table52,
+    Table53,
+    Table56,
+)
 from evaluation.verdicts import ALPHA
 from service.artifacts.plots import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, SWEEP_FIGURE, episodes_text
 
@@ -135,156 +148,169 @@ def _spread_words(report: Report, spread: Spread) -> str:
     return f"mean ± {SPREAD_WORDS[spread]} over seeds ({n})"
 
 
+def _table_5_2(t52: Table52, spread: Spread, words: str) -> _Table:
+    """Table 5.2: a row per checkpoint and compressed dimension, the highest entropy in bold."""
+    rows = []
+    for row in t52.rows:
+        dims = max((len(cell.mean) for cell in row.cells.values() if cell.mean is not None), default=0)
+        for d in range(dims):
+            cells = [
+                _stat_cell(row.cells[col.key], d, spread) if row.cells[col.key].mean is not None else _Cell(text="n/a")
+                for col in t52.columns
+            ]
+            rows.append([_Cell(str(row.checkpoint)), _Cell(str(d + 1))] + _bold_best(cells, highest=True))
+    return _Table(
+        f"Table 5.2 — {t52.title} (Eq. {t52.equation})",
+        ["Episodes", "Dimension"] + [c.label for c in t52.columns],
+        rows,
+        f"Entropy (1000 bins over each dimension's own range), {words}. Novelty data on its own "
+        "encoder; other data on the encoder of that kind of the same seed's novelty run (fitted on the "
+        "data itself without one). Best (highest) in bold.",
+    )
+
+
+def _table_5_3(t53: Table53, kind: str, spread: Spread, words: str) -> _Table:
+    """Table 5.3 under one encoder kind: a row per checkpoint, the lowest density in bold, each
+    column's encoder source as a note."""
+    labels: list[str] = []
+    sources: dict[str, str] = {}
+    rows = []
+    for row in t53.rows:
+        cross = [c for c in row.cells if c.encoder == kind]
+        labels = [c.label for c in cross]
+        for c in cross:
+            sources.setdefault(c.label, c.encoder_source)
+        body = [_stat_cell(c, spread=spread) for c in cross]
+        rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, highest=False))
+    name = "autoencoder" if kind == "autoencoder" else "PCA"
+    return _Table(
+        f"Table 5.3 ({name}) — {t53.title} under the {name} (Eq. {t53.equation})",
+        ["Episodes"] + labels,
+        rows,
+        f"Mean KDE density (bandwidth 0.5) of the codes, {words}. Best (lowest) in bold.",
+        [f"{label}: {source}" for label, source in sources.items()],
+    )
+
+
+def _table_5_6(t56: Table56, spread: Spread, words: str) -> _Table:
+    """Table 5.6: a row per checkpoint, the lowest reconstruction MSE in bold."""
+    rows = []
+    for row in t56.rows:
+        body = [_stat_cell(row.cells[c.key], spread=spread) for c in t56.columns]
+        rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, highest=False))
+    return _Table(
+        f"Table 5.6 — {t56.title} (Eq. {t56.equation})",
+        ["Episodes"] + [c.label for c in t56.columns],
+        rows,
+        f"Reconstruction MSE of each novelty variant's own encoder on its data, {words}. Best (lowest) in bold.",
+    )
+
+
+def _shared_encoder_table(shared: SharedEncoderTable, words: str) -> _Table:
+    """The shared-encoder table: a row per checkpoint and variant, entropy on the fixed bins per
+    dimension and the mean density."""
+    rows = []
+    dims = 0
+    for row in shared.rows:
+        for variant, cell in row.cells.items():
+            h = cell.entropy_shared_range
+            dims = max(dims, len(h.mean) if h.mean is not None else 0)
+            body = [_stat_cell(h, d) for d in range(len(h.mean or []))]
+            rows.append(
+                [_Cell(str(row.checkpoint)), _Cell(LABELS.get(variant, variant))]
+                + body
+                + [_stat_cell(cell.mean_density)]
+            )
+    return _Table(
+        f"Shared encoder — {shared.title}",
+        ["Episodes", "Variant"] + [f"H dim {d + 1}" for d in range(dims)] + ["Mean density"],
+        rows,
+        "Every run encoded by one PCA fitted on all runs' data up to the checkpoint; entropy on fixed bins "
+        f"over the min..max of all runs' codes, so the columns compare variants directly; {words}.",
+    )
+
+
+def _coverage_measures_table(cov: CoverageTable, row: CoverageRow, words: str) -> _Table:
+    """Coverage at one checkpoint: each variant's encoder-independent measures, and which explores most."""
+    body = []
+    for variant, per_measure in row.variants.items():
+        cells = [_stat_cell(getattr(per_measure, m)) for m in cov.measures]
+        body.append([_Cell(LABELS.get(variant, variant))] + cells)
+    best = "; ".join(f"{MEASURE_LABELS[m]}: {', '.join(LABELS.get(v, v) for v in vs) or 'n/a'}" for m, vs in row.best)
+    return _Table(
+        f"Coverage after {episodes_text(row.checkpoint)}",
+        ["Variant"] + [MEASURE_LABELS[m] for m in cov.measures],
+        body,
+        f"Encoder-independent measures, {words}.",
+        [f"Explores most — {best}"],
+    )
+
+
+def _coverage_vs_baseline_table(cov: CoverageTable, row: CoverageRow) -> _Table:
+    """Coverage at one checkpoint: each variant's difference of means from the baseline, per measure."""
+    body = []
+    for variant, comps in row.vs_baseline.items():
+        body.append(
+            [_Cell(f"{LABELS.get(variant, variant)} − Baseline")]
+            + [_comparison_cell(getattr(comps, m)) for m in cov.measures]
+        )
+    return _Table(
+        f"Coverage after {episodes_text(row.checkpoint)}: each variant against the baseline",
+        ["Comparison"] + [MEASURE_LABELS[m] for m in cov.measures],
+        body,
+        f"Difference of means (verdict: beyond {cov.spread_factor:g} × pooled standard deviation of the "
+        "seeds, or within that spread; none with one seed).",
+    )
+
+
+def _coverage_vs_controls_table(cov: CoverageTable, row: CoverageRow) -> _Table:
+    """Coverage at one checkpoint: each novelty variant against each control, with both mean |a|."""
+    explore = cov.exploration_measures
+    speeds = [c.mean_abs_action_deg_s for controls in row.vs_controls.values() for c in controls.values()]
+    speed_decimals = column_decimals([s.variant for s in speeds] + [s.control for s in speeds])
+    body = []
+    for variant, controls in row.vs_controls.items():
+        for ctrl, comp in controls.items():
+            speed = comp.mean_abs_action_deg_s
+            body.append(
+                [_Cell(f"{LABELS.get(variant, variant)} − {LABELS.get(ctrl, ctrl)}")]
+                + [_comparison_cell(getattr(comp.measures, m)) for m in explore]
+                + [_Cell(f"{fixed(speed.variant, speed_decimals)} vs {fixed(speed.control, speed_decimals)}")]
+            )
+    return _Table(
+        f"Coverage after {episodes_text(row.checkpoint)}: smarter or only faster?",
+        ["Comparison"] + [MEASURE_LABELS[m] for m in explore] + ["mean |a| (deg/s)"],
+        body,
+        "Novelty variants against the speed and noise controls, with both mean |a| beside.",
+    )
+
+
+def _coverage_tables(cov: CoverageTable, words: str) -> list[_Table]:
+    """The coverage tables of each checkpoint: the measures, then the comparisons there are."""
+    tables = []
+    for row in cov.rows:
+        tables.append(_coverage_measures_table(cov, row, words))
+        if row.vs_baseline:
+            tables.append(_coverage_vs_baseline_table(cov, row))
+        if row.vs_controls:
+            tables.append(_coverage_vs_controls_table(cov, row))
+    return tables
+
+
 def _tables(report: Report, spread: Spread = "sd") -> list[_Table]:
     """The report's tables, their numbers formatted; ``spread`` is what the thesis' tables show
     after ± (the coverage tables always show the standard deviation)."""
     tables: list[_Table] = [_verdict_table(report)] if report.verdicts else []
     thesis_words, coverage_words = _spread_words(report, spread), _spread_words(report, "sd")
-
-    t52 = report.table_5_2
-    if t52.rows:
-        rows = []
-        for row in t52.rows:
-            dims = max((len(cell.mean) for cell in row.cells.values() if cell.mean is not None), default=0)
-            for d in range(dims):
-                cells = [
-                    _stat_cell(row.cells[col.key], d, spread)
-                    if row.cells[col.key].mean is not None
-                    else _Cell(text="n/a")
-                    for col in t52.columns
-                ]
-                rows.append([_Cell(str(row.checkpoint)), _Cell(str(d + 1))] + _bold_best(cells, highest=True))
-        tables.append(
-            _Table(
-                f"Table 5.2 — {t52.title} (Eq. {t52.equation})",
-                ["Episodes", "Dimension"] + [c.label for c in t52.columns],
-                rows,
-                f"Entropy (1000 bins over each dimension's own range), {thesis_words}. Novelty data on its own "
-                "encoder; other data on the encoder of that kind of the same seed's novelty run (fitted on the "
-                "data itself without one). Best (highest) in bold.",
-            )
-        )
-
-    t53 = report.table_5_3
-    for kind in t53.encoder_kinds if t53.rows else ():
-        labels: list[str] = []
-        sources: dict[str, str] = {}
-        rows = []
-        for row in t53.rows:
-            cross = [c for c in row.cells if c.encoder == kind]
-            labels = [c.label for c in cross]
-            for c in cross:
-                sources.setdefault(c.label, c.encoder_source)
-            body = [_stat_cell(c, spread=spread) for c in cross]
-            rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, highest=False))
-        name = "autoencoder" if kind == "autoencoder" else "PCA"
-        tables.append(
-            _Table(
-                f"Table 5.3 ({name}) — {t53.title} under the {name} (Eq. {t53.equation})",
-                ["Episodes"] + labels,
-                rows,
-                f"Mean KDE density (bandwidth 0.5) of the codes, {thesis_words}. Best (lowest) in bold.",
-                [f"{label}: {source}" for label, source in sources.items()],
-            )
-        )
-
-    t56 = report.table_5_6
-    if t56.rows and t56.columns:
-        rows = []
-        for row in t56.rows:
-            body = [_stat_cell(row.cells[c.key], spread=spread) for c in t56.columns]
-            rows.append([_Cell(str(row.checkpoint))] + _bold_best(body, highest=False))
-        tables.append(
-            _Table(
-                f"Table 5.6 — {t56.title} (Eq. {t56.equation})",
-                ["Episodes"] + [c.label for c in t56.columns],
-                rows,
-                f"Reconstruction MSE of each novelty variant's own encoder on its data, {thesis_words}. "
-                "Best (lowest) in bold.",
-            )
-        )
-
-    shared = report.shared_encoder
-    if shared.rows:
-        rows = []
-        dims = 0
-        for row in shared.rows:
-            for variant, cell in row.cells.items():
-                h = cell.entropy_shared_range
-                dims = max(dims, len(h.mean) if h.mean is not None else 0)
-                body = [_stat_cell(h, d) for d in range(len(h.mean or []))]
-                rows.append(
-                    [_Cell(str(row.checkpoint)), _Cell(LABELS.get(variant, variant))]
-                    + body
-                    + [_stat_cell(cell.mean_density)]
-                )
-        tables.append(
-            _Table(
-                f"Shared encoder — {shared.title}",
-                ["Episodes", "Variant"] + [f"H dim {d + 1}" for d in range(dims)] + ["Mean density"],
-                rows,
-                "Every run encoded by one PCA fitted on all runs' data up to the checkpoint; entropy on fixed bins "
-                f"over the min..max of all runs' codes, so the columns compare variants directly; {coverage_words}.",
-            )
-        )
-
-    cov = report.coverage
-    measures = cov.measures
-    for row in cov.rows:
-        c = row.checkpoint
-        body = []
-        for variant, per_measure in row.variants.items():
-            cells = [_stat_cell(getattr(per_measure, m)) for m in measures]
-            body.append([_Cell(LABELS.get(variant, variant))] + cells)
-        best = "; ".join(
-            f"{MEASURE_LABELS[m]}: {', '.join(LABELS.get(v, v) for v in vs) or 'n/a'}" for m, vs in row.best
-        )
-        tables.append(
-            _Table(
-                f"Coverage after {episodes_text(c)}",
-                ["Variant"] + [MEASURE_LABELS[m] for m in measures],
-                body,
-                f"Encoder-independent measures, {coverage_words}.",
-                [f"Explores most — {best}"],
-            )
-        )
-        if row.vs_baseline:
-            body = []
-            for variant, comps in row.vs_baseline.items():
-                body.append(
-                    [_Cell(f"{LABELS.get(variant, variant)} − Baseline")]
-                    + [_comparison_cell(getattr(comps, m)) for m in measures]
-                )
-            tables.append(
-                _Table(
-                    f"Coverage after {episodes_text(c)}: each variant against the baseline",
-                    ["Comparison"] + [MEASURE_LABELS[m] for m in measures],
-                    body,
-                    f"Difference of means (verdict: beyond {cov.spread_factor:g} × pooled standard deviation of the "
-                    "seeds, or within that spread; none with one seed).",
-                )
-            )
-        if row.vs_controls:
-            explore = cov.exploration_measures
-            speeds = [c.mean_abs_action_deg_s for controls in row.vs_controls.values() for c in controls.values()]
-            speed_decimals = column_decimals([s.variant for s in speeds] + [s.control for s in speeds])
-            body = []
-            for variant, controls in row.vs_controls.items():
-                for ctrl, comp in controls.items():
-                    speed = comp.mean_abs_action_deg_s
-                    body.append(
-                        [_Cell(f"{LABELS.get(variant, variant)} − {LABELS.get(ctrl, ctrl)}")]
-                        + [_comparison_cell(getattr(comp.measures, m)) for m in explore]
-                        + [_Cell(f"{fixed(speed.variant, speed_decimals)} vs {fixed(speed.control, speed_decimals)}")]
-                    )
-            tables.append(
-                _Table(
-                    f"Coverage after {episodes_text(c)}: smarter or only faster?",
-                    ["Comparison"] + [MEASURE_LABELS[m] for m in explore] + ["mean |a| (deg/s)"],
-                    body,
-                    "Novelty variants against the speed and noise controls, with both mean |a| beside.",
-                )
-            )
+    if report.table_5_2.rows:
+        tables.append(_table_5_2(report.table_5_2, spread, thesis_words))
+    if report.table_5_3.rows:
+        tables += [_table_5_3(report.table_5_3, k, spread, thesis_words) for k in report.table_5_3.encoder_kinds]
+    if report.table_5_6.rows and report.table_5_6.columns:
+        tables.append(_table_5_6(report.table_5_6, spread, thesis_words))
+    if report.shared_encoder.rows:
+        tables.append(_shared_encoder_table(report.shared_encoder, coverage_words))
+    tables += _coverage_tables(report.coverage, coverage_words)
     if report.sweep is not None:
         tables += _sweep_tables(report.sweep)
     seeds = max(_seed_counts(report), default=1)
@@ -414,26 +440,30 @@ def _title(header: ReportHeader | None) -> str:
     return f"Experiment report: {header.name or header.experiment_id}" if header is not None else "Experiment report"
 
 
+def _markdown_table(table: _Table) -> list[str]:
+    """One table as Markdown lines: its title, caption, header, rows (bold where best) and notes."""
+    out = [f"## {table.title}", ""]
+    if table.caption:
+        out += [table.caption, ""]
+    out.append("| " + " | ".join(_md_escape(h) for h in table.header) + " |")
+    out.append("|" + "|".join("---" for _ in table.header) + "|")
+    for row in table.rows:
+        out.append("| " + " | ".join(f"**{_md_escape(c.text)}**" if c.bold else _md_escape(c.text) for c in row) + " |")
+    out.append("")
+    for note in table.notes:
+        out += [f"- {note}"]
+    if table.notes:
+        out.append("")
+    return out
+
+
 def render_markdown(report: Report, header: ReportHeader | None = None, spread: Spread = "sd") -> str:
     """The report in GitHub Markdown: what it is of, then its tables (``spread`` after ± in the
     thesis' tables), three significant digits per column."""
     out = [f"# {_title(header)}", ""] + _preamble(report, header) + ["", "Choices:", ""]
     out += [f"- {k}: {v}" for k, v in report.choices.items()] + [""]
     for table in _tables(report, spread):
-        out += [f"## {table.title}", ""]
-        if table.caption:
-            out += [table.caption, ""]
-        out.append("| " + " | ".join(_md_escape(h) for h in table.header) + " |")
-        out.append("|" + "|".join("---" for _ in table.header) + "|")
-        for row in table.rows:
-            out.append(
-                "| " + " | ".join(f"**{_md_escape(c.text)}**" if c.bold else _md_escape(c.text) for c in row) + " |"
-            )
-        out.append("")
-        for note in table.notes:
-            out += [f"- {note}"]
-        if table.notes:
-            out.append("")
+        out += _markdown_table(table)
     return "\n".join(out)
 
 
@@ -447,12 +477,8 @@ figcaption, .caption { color: #555; font-size: 0.9em; }
 """
 
 
-def render_html(
-    report: Report, figures: dict[str, bytes], header: ReportHeader | None = None, spread: Spread = "sd"
-) -> str:
-    """A self-contained HTML page: what render_markdown shows, every figure inline (base64 PNG)
-    beside the table it illustrates (FIGURES_BESIDE), the rest after the tables; the
-    experiment's name as text, whatever it holds."""
+def _html_header(report: Report, header: ReportHeader | None) -> list[str]:
+    """The page's head, title, what the report is of and its choices (folded), as HTML lines."""
     e = html.escape
     title = _title(header)
     out = [
@@ -469,43 +495,75 @@ def render_html(
     out += [f"<p>{e(line)}</p>" for line in _preamble(report, header)]
     out += ["<details><summary>Choices</summary><ul>"]
     out += [f"<li>{e(k)}: {e(v)}</li>" for k, v in report.choices.items()] + ["</ul></details>"]
+    return out
 
-    def figure(name: str) -> str:
-        caption = FIGURE_CAPTIONS.get(name, name)
-        data = base64.b64encode(figures[name]).decode("ascii")
-        return (
-            f'<figure id="{e(name)}"><img src="data:image/png;base64,{data}" alt="{e(caption)}">'
-            f"<figcaption>{e(caption)}</figcaption></figure>"
+
+def _html_table(table: _Table) -> list[str]:
+    """One table as HTML lines: its title, caption, header, rows (bold where best) and notes."""
+    e = html.escape
+    out = [f"<h2>{e(table.title)}</h2>"]
+    if table.caption:
+        out.append(f'<p class="caption">{e(table.caption)}</p>')
+    out.append("<table>")
+    out.append("<thead><tr>" + "".join(f"<th>{e(h)}</th>" for h in table.header) + "</tr></thead>")
+    out.append("<tbody>")
+    for row in table.rows:
+        out.append(
+            "<tr>"
+            + "".join(f"<td><b>{e(c.text)}</b></td>" if c.bold else f"<td>{e(c.text)}</td>" for c in row)
+            + "</tr>"
         )
+    out.append("</tbody></table>")
+    if table.notes:
+        out.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in table.notes) + "</ul>")
+    return out
 
+
+def _html_figure(name: str, png: bytes) -> str:
+    """A figure inline (base64 PNG) with its caption."""
+    e = html.escape
+    caption = FIGURE_CAPTIONS.get(name, name)
+    data = base64.b64encode(png).decode("ascii")
+    return (
+        f'<figure id="{e(name)}"><img src="data:image/png;base64,{data}" alt="{e(caption)}">'
+        f"<figcaption>{e(caption)}</figcaption></figure>"
+    )
+
+
+def _figures_beside(tables: list[_Table], figures: Collection[str]) -> list[list[str]]:
+    """The names of the figures shown after each table (FIGURES_BESIDE: after the last table of
+    its kind), each figure at most once."""
     placed: set[str] = set()
-    tables = _tables(report, spread)
+    after = []
     for i, table in enumerate(tables):
-        out.append(f"<h2>{e(table.title)}</h2>")
-        if table.caption:
-            out.append(f'<p class="caption">{e(table.caption)}</p>')
-        out.append("<table>")
-        out.append("<thead><tr>" + "".join(f"<th>{e(h)}</th>" for h in table.header) + "</tr></thead>")
-        out.append("<tbody>")
-        for row in table.rows:
-            out.append(
-                "<tr>"
-                + "".join(f"<td><b>{e(c.text)}</b></td>" if c.bold else f"<td>{e(c.text)}</td>" for c in row)
-                + "</tr>"
-            )
-        out.append("</tbody></table>")
-        if table.notes:
-            out.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in table.notes) + "</ul>")
         following = tables[i + 1].title if i + 1 < len(tables) else ""
-        for prefix, names in FIGURES_BESIDE:  # after the last table of its kind
+        here: list[str] = []
+        for prefix, names in FIGURES_BESIDE:
             if table.title.startswith(prefix) and not following.startswith(prefix):
                 beside = [n for n in names if n in figures and n not in placed]
-                out += [figure(n) for n in beside]
+                here += beside
                 placed.update(beside)
+        after.append(here)
+    return after
+
+
+def render_html(
+    report: Report, figures: dict[str, bytes], header: ReportHeader | None = None, spread: Spread = "sd"
+) -> str:
+    """A self-contained HTML page: what render_markdown shows, every figure inline (base64 PNG)
+    beside the table it illustrates (FIGURES_BESIDE), the rest after the tables; the
+    experiment's name as text, whatever it holds."""
+    out = _html_header(report, header)
+    tables = _tables(report, spread)
+    beside = _figures_beside(tables, figures)
+    for table, names in zip(tables, beside, strict=True):
+        out += _html_table(table)
+        out += [_html_figure(n, figures[n]) for n in names]
+    placed = {n for names in beside for n in names}
     rest = [n for n in FIGURE_NAMES if n in figures and n not in placed]
     rest += [n for n in figures if n not in FIGURE_NAMES and n not in placed]
     if rest:
         out.append("<h2>Figures</h2>")
-    out += [figure(n) for n in rest]
+    out += [_html_figure(n, figures[n]) for n in rest]
     out += ["</body>", "</html>", ""]
     return "\n".join(out)

@@ -10,6 +10,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from engine.config import N_JOINTS, ExperimentConfig
 from engine.density import gaussian_kde_log_density
@@ -124,14 +125,18 @@ class LiveHub:
                 info = RunInfo.from_config(run.id, run.variant, ExperimentConfig(**run.config), run.experiment_id)
                 live = LiveRecording(info, port=free_port(self.bind_ip), bind_ip=self.bind_ip)
                 if run.episodes_done:
-                    live.log_episode(self.catalog.pairs_table(run.id), self.catalog.control_steps_table(run.id))
+                    pairs = self.catalog.pairs_table(run.id)
+                    # the control steps of the same episodes: the run may store another between the reads
+                    last = pc.max(pairs.column("episode")).as_py()
+                    live.log_episode(pairs, self.catalog.control_steps_table(run.id, episode_to=last))
                 self._live[run.id] = live
             return live.url
 
     def episode_stored(self, run_id: str, pairs: pa.Table, control_steps: pa.Table) -> None:
         with self._lock:
             live = self._live.get(run_id)
-            if live is not None:
+            # an episode stored while open() read the tables is in the recording already
+            if live is not None and not set(pairs.column("episode").to_pylist()) <= set(live.episodes_logged):
                 try:
                     live.log_episode(pairs, control_steps)
                 except Exception:  # a viewer's trouble never stops the run

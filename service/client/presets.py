@@ -5,12 +5,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from engine.variants import TABLE_ORDER
+from engine.variants import VARIANTS, in_table_order
 
 PRESETS: dict[str, dict[str, Any]] = {
     "thesis": {  # Chapter 5 and A.8 (200 episodes x 200 steps), every strategy, 5 seeds (docs/fidelity.md)
         "name": "thesis",
-        "variants": list(TABLE_ORDER),
+        "variants": in_table_order(VARIANTS),
         "seeds": [0, 1, 2, 3, 4],
         "config": {},
     },

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from engine.variants import LABELS, TABLE_ORDER
+from engine.variants import LABELS, in_table_order
 from evaluation.models import COVERAGE_MEASURES
 from service.api.schemas import Experiment, ExperimentSettings
 from service.api.views import experiment_view
@@ -125,7 +125,7 @@ def compare(catalog: Catalog, views: list[Experiment], measure: str, checkpoint:
                 "n": stat.n,
             }
             present.add(variant)
-    out.variants = [v for v in TABLE_ORDER if v in present]
+    out.variants = in_table_order(present)
     return out
 
 

@@ -2,10 +2,11 @@
 
 It is the one queue manager: the only caller of the catalog's claims, leases, resume points and
 attempt endings, and the only writer of episodes, for embedded and standalone workers alike (the
-worker routes call it, never the catalog). Each slot thread claims the oldest queued run,
-submits it to the executor, stores every episode the job hands back (one transaction each) and
-answers whether to go on. A lost worker or a job that raised ends the attempt; the run is queued
-again and resumes after its last stored episode, until its attempts are used up.
+worker routes call it, never the catalog). Each slot thread claims the oldest queued run and
+``execute``s it: submits it to the executor, stores every episode the job hands back (one
+transaction each) and answers whether to go on. A lost worker or a job that raised ends the
+attempt; the run is queued again and resumes after its last stored episode, until its attempts
+are used up. ``sanex run`` executes its own run the same way, in its own thread.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Protocol
 import pyarrow as pa
 
 from engine.config import ExperimentConfig
+from engine.records import EpisodeResult
 from engine.runner import JobSpec, ResumeState
 from evaluation.progress import episode_summary
 from storage.catalog import Catalog, Claim, RunRecord, StaleAttempt
@@ -28,14 +30,6 @@ from workers.executors import Episode, Executor, Failed, Finished, JobHandle
 log = logging.getLogger("sanex.jobs")
 
 POLL_SECONDS = 0.2  # how often an idle slot looks for queued runs, and a busy one for its job's events
-
-
-def finish_outcome(catalog: Catalog, run_id: str, attempt: int) -> RunRecord:
-    """A job ended by itself (one of the manager's, or ``sanex run``'s own): succeeded if every
-    episode is stored, else it was stopped (cancelled)."""
-    run = catalog.get_run(run_id)
-    done = run is not None and run.episodes_done == run.episodes_total
-    return catalog.finish_attempt(run_id, attempt, Outcome.SUCCEEDED if done else Outcome.CANCELLED)
 
 
 class EpisodeListener(Protocol):
@@ -90,7 +84,7 @@ class JobManager:
                 self._stop.wait(POLL_SECONDS)
                 continue
             try:
-                self._execute(claim)
+                self.execute(claim)
             except Exception:
                 log.exception("run %s: the job manager failed", claim.run.id)
 
@@ -114,7 +108,9 @@ class JobManager:
         """Extend the attempt's lease; returns whether a cancel was requested."""
         return self.catalog.renew_lease(run_id, attempt, self.lease_seconds)
 
-    def _execute(self, claim: Claim) -> None:
+    def execute(self, claim: Claim) -> None:
+        """Run a claimed job to the end of its attempt: each episode stored as it comes, the
+        attempt ended by how the job ended."""
         run, attempt = claim.run, claim.attempt
         spec = JobSpec(run.id, run.variant, ExperimentConfig(**run.config))
         try:
@@ -139,10 +135,7 @@ class JobManager:
                         last_renewal = time.monotonic()
                     continue
                 if isinstance(event, Episode):
-                    r = event.result
-                    stop = self.store_episode(
-                        run.id, attempt, r.episode, r.pairs, r.control_steps, r.checkpoint, r.timings, r.train_losses
-                    )
+                    stop = self.store_episode(run.id, attempt, event.result)
                     last_renewal = time.monotonic()
                     handle.reply(not stop)
                 elif isinstance(event, Finished):
@@ -158,44 +151,23 @@ class JobManager:
             with self._lock:
                 self._handles.pop(run.id, None)
 
-    def store_episode(
-        self,
-        run_id: str,
-        attempt: int,
-        episode: int,
-        pairs: pa.Table,
-        control_steps: pa.Table,
-        checkpoint: bytes,
-        timings: dict[str, float],
-        train_losses: list[float],
-    ) -> bool:
+    def store_episode(self, run_id: str, attempt: int, result: EpisodeResult) -> bool:
         """Store one episode (for embedded and standalone workers alike); True: the job should stop.
         Its event carries the per-episode metrics of ``evaluation.progress.episode_summary``."""
-        summary = episode_summary(self.catalog.pairs_table(run_id), pairs, train_losses)
-        stop = self.catalog.store_episode(
-            run_id,
-            attempt,
-            episode,
-            pairs,
-            control_steps,
-            checkpoint,
-            timings,
-            train_losses,
-            self.lease_seconds,
-            summary=summary,
-        )
+        summary = episode_summary(self.catalog.pairs_table(run_id), result.pairs, result.train_losses)
+        stop = self.catalog.store_episode(run_id, attempt, result, self.lease_seconds, summary=summary)
         for listener in self.listeners:
-            listener.episode_stored(run_id, pairs, control_steps)
+            listener.episode_stored(run_id, result.pairs, result.control_steps)
         return stop
 
     def finish(self, run_id: str, attempt: int, outcome: Outcome | None = None, error: str | None = None) -> RunRecord:
         """End an attempt: ``outcome`` None means the job ended by itself (succeeded if every
         episode is stored, else cancelled); else ``lost``, ``error`` or ``interrupted``."""
-        run = (
-            finish_outcome(self.catalog, run_id, attempt)
-            if outcome is None
-            else self.catalog.finish_attempt(run_id, attempt, outcome, error)
-        )
+        if outcome is None:
+            run = self.catalog.get_run(run_id)
+            done = run is not None and run.episodes_done == run.episodes_total
+            outcome = Outcome.SUCCEEDED if done else Outcome.CANCELLED
+        run = self.catalog.finish_attempt(run_id, attempt, outcome, error)
         if run.status in TERMINAL:
             for listener in self.listeners:
                 listener.run_ended(run_id)

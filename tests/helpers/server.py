@@ -114,6 +114,23 @@ class Server:
         return httpx.Client(base_url=self.url, timeout=30.0, headers=headers)
 
 
+def stored_counts(client: httpx.Client) -> tuple[int, int]:
+    """How many experiments and runs the service holds (their lists' X-Total-Count)."""
+    return tuple(
+        int(client.get(path, params={"limit": 1}).headers["X-Total-Count"]) for path in ("/experiments", "/runs")
+    )
+
+
+DUCKDB_UNITS = {"bytes": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30, "TiB": 2**40, "PiB": 2**50}
+
+
+def duckdb_bytes(size: str) -> int:
+    """A size as DuckDB prints it (and /health shows its memory cap: "512.0 MiB"), in bytes, to
+    the one decimal DuckDB prints."""
+    number, unit = size.split()
+    return round(float(number) * DUCKDB_UNITS[unit])
+
+
 def wait_experiment(client: httpx.Client, exp_id: str, timeout: float = 180.0) -> dict:
     def done():
         body = client.get(f"/experiments/{exp_id}").json()

@@ -3,8 +3,6 @@ x grid point)."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import AsyncIterator
 from typing import Annotated
 
@@ -12,8 +10,6 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from engine.provenance import code_version, package_versions
-from engine.variants import DEAREST_FIRST
 from service.api.deps import CatalogDep, Digits, ExperimentDep, LastEventId, Offset, SettingsDep
 from service.api.event_streams import experiment_stream
 from service.api.schemas import (
@@ -31,26 +27,26 @@ from service.api.schemas import (
     GridError,
 )
 from service.api.views import experiment_status, experiment_view
-from storage.catalog import ExperimentActive, NewRun
+from service.jobs.submission import Submission, TooLarge, submit
+from storage.catalog import ExperimentActive
 from storage.states import TERMINAL, RunStatus
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 
-def spec_of(body: ExperimentCreate) -> dict:
-    """What an idempotent submission compares. The grid is part of it only when there is one, so
-    an experiment without a grid keeps the spec (and hash) it had before grids existed."""
-    spec = {
-        "name": body.name,
-        "variants": list(body.variants),
-        "seeds": list(body.seeds),
-        "config": body.config.model_dump(mode="json", exclude={"seed"}),
-    }
+def submission_of(body: ExperimentCreate) -> Submission:
+    """The body as the service layer takes it; GridError for a grid that cannot be run."""
     grid = body.grid_values()
-    if grid:
-        spec["grid"] = body.grid.model_dump(mode="json", include=set(grid))
-        spec["grid_mode"] = str(body.grid_mode)
-    return spec
+    return Submission(
+        name=body.name,
+        variants=list(body.variants),
+        seeds=list(body.seeds),
+        config=body.config.model_dump(mode="json", exclude={"seed"}),
+        grid=body.grid.model_dump(mode="json", include=set(grid)) if grid else {},
+        grid_mode=str(body.grid_mode),
+        runs=body.run_configs(),
+        force=body.force,
+    )
 
 
 def _invalid(loc: tuple[str, ...], message: str) -> RequestValidationError:
@@ -73,36 +69,15 @@ def create_experiment(
     x 1000 seeds a `422` naming `grid`, a grid point the config refuses one naming `grid.<field>`; the same
     specification again answers the existing experiment (`200`) unless `force`."""
     try:
-        configs = body.run_configs()
+        submission = submission_of(body)
     except GridError as exc:
         raise _invalid(exc.loc, str(exc)) from None
-    work = sum(c.episodes * c.steps_per_episode for _, c, _ in configs)
-    if work > settings.max_decision_steps:
-        raise _invalid(
-            ("body", "config", "episodes"),
-            "experiment too large: variants x seeds x grid points x episodes x steps_per_episode = "
-            f"{work} decision steps, above the cap of {settings.max_decision_steps}",
+    try:
+        experiment, created = submit(
+            catalog, submission, max_decision_steps=settings.max_decision_steps, max_attempts=settings.max_attempts
         )
-    spec = spec_of(body)
-    spec_hash = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
-    # Queued dearest variant first (see DEAREST_FIRST), then seeds and grid points in their order.
-    runs = sorted(
-        (
-            NewRun(variant, c.seed, c.model_dump(mode="json"), c.config_hash(), c.episodes, point)
-            for variant, c, point in configs
-        ),
-        key=lambda run: DEAREST_FIRST.index(run.variant),
-    )
-    experiment, created = catalog.create_experiment(
-        body.name,
-        spec,
-        spec_hash,
-        runs,
-        code_version=code_version(),
-        package_versions=package_versions(),
-        max_attempts=settings.max_attempts,
-        force=body.force,
-    )
+    except TooLarge as exc:
+        raise _invalid(("body", "config", "episodes"), str(exc)) from None
     if not created:
         response.status_code = status.HTTP_200_OK
     return experiment_view(catalog, experiment)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import pyarrow as pa
 from fastapi import APIRouter, HTTPException, Response, status
 
-from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA
+from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA, EpisodeResult
 from service.api.deps import JobsDep, RunDep
 from service.api.schemas import INVALID, NOT_FOUND, Run
 from service.api.views import run_view
@@ -94,10 +94,9 @@ def store_episode(run: RunDep, body: EpisodeUpload, jobs: JobsDep) -> GoOn:
     be base64 Arrow IPC streams of the engine's schemas holding this run's rows of this one
     episode, and `checkpoint` base64 (a `422` naming the field otherwise)."""
     pairs, control_steps, checkpoint = _episode_tables(run, body)
+    result = EpisodeResult(body.episode, pairs, control_steps, checkpoint, body.train_losses, body.timings)
     try:
-        stop = jobs.store_episode(
-            run.id, body.attempt, body.episode, pairs, control_steps, checkpoint, body.timings, body.train_losses
-        )
+        stop = jobs.store_episode(run.id, body.attempt, result)
     except StaleAttempt as exc:
         raise _stale(exc) from None
     return GoOn(go_on=not stop)

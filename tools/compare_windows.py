@@ -3,21 +3,22 @@
 Not a test: a small comparison of what the novelty variants explore, run on this tree's engine
 and, with ``--rev``, on another commit's (checked out into a temporary git worktree), so that a
 change of the algorithm can be seen in what it explores. Each run is one child process with its
-tree's packages first on ``sys.path``; the metrics are this tree's (``evaluation.metrics``), on
-all pairs of a run:
+tree's packages first on ``sys.path`` (tools.other_tree); the metrics are this tree's
+(``evaluation.metrics``), on all pairs of a run:
 
 - joint-grid cells: occupied cells of ``metrics.joint_grid_cells`` (4 bins per joint, 7 joints,
   over the joint limits), and the fraction of the 10^4 cells of 10 bins over joints 1-4;
 - EE voxels: occupied 5 cm voxels of the end effector (``metrics.workspace_voxels``);
 - kNN entropy: ``metrics.knn_entropy`` of the 21-D (state, action) pairs, in nats.
 
-    .venv/bin/python benchmarks/compare_windows.py [--rev REV] [--episodes 30] [--steps 50] \\
+    .venv/bin/python tools/compare_windows.py [--rev REV] [--episodes 30] [--steps 50] \\
         [--kde-window 5] [--pca-window 10] [--seeds 1 2 3] [--search cma] [--jobs 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import subprocess
 import sys
@@ -32,6 +33,8 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from tools.other_tree import commit, enter, run_child, worktree  # noqa: E402
+
 VARIANTS = ("baseline", "pca", "autoencoder", "max_speed")
 COLUMNS = [f"q{i}" for i in range(1, 8)] + [f"dq{i}" for i in range(1, 8)] + [f"a{i}" for i in range(1, 8)]
 COLUMNS += ["ee_x", "ee_y", "ee_z"]
@@ -40,7 +43,7 @@ FINE_JOINTS, FINE_BINS = 4, 10  # the issue's grid: joints 1-4, 10 bins each ove
 
 def child(tree: str, variant: str, config_json: str, out: str) -> None:
     """One run of ``tree``'s engine; its pairs (q, dq, a, ee: n x 24) saved to ``out``."""
-    sys.path.insert(0, tree)
+    enter(tree)
     import pyarrow as pa
 
     from engine.config import ExperimentConfig
@@ -49,16 +52,13 @@ def child(tree: str, variant: str, config_json: str, out: str) -> None:
     config = ExperimentConfig.model_validate_json(config_json)
     table = pa.concat_tables([r.pairs for r in run_job(JobSpec("compare", variant, config))])
     np.save(out, np.column_stack([table.column(c).to_numpy() for c in COLUMNS]))
+    print(json.dumps(out))
 
 
 def run_one(tree: Path, variant: str, config, tmp: Path) -> tuple[np.ndarray, float]:
     out = tmp / f"{tree.name}-{variant}-{config.seed}.npy"
     start = time.perf_counter()
-    subprocess.run(
-        [sys.executable, __file__, "--child", str(tree), variant, config.model_dump_json(), str(out)],
-        check=True,
-        cwd=tree,
-    )
+    run_child(__file__, tree, variant, config.model_dump_json(), out)
     return np.load(out), time.perf_counter() - start
 
 
@@ -151,17 +151,12 @@ def main(argv: list[str] | None = None) -> int:
     measured: dict[str, dict[str, list[dict]]] = {}
     with tempfile.TemporaryDirectory(prefix="sanex-compare-") as tmp:
         if args.rev:
-            sha = subprocess.run(
-                ["git", "rev-parse", "--verify", f"{args.rev}^{{commit}}"], cwd=ROOT, capture_output=True, text=True
-            )
-            if sha.returncode != 0:
-                parser.error(f"rev: {args.rev!r} is not a commit of this repository")
-            other = Path(tmp) / sha.stdout.strip()[:7]
-            subprocess.run(["git", "worktree", "add", "--detach", str(other), sha.stdout.strip()], cwd=ROOT, check=True)
             try:
+                rev = commit(args.rev)
+            except ValueError as error:
+                parser.error(f"rev: {error}")
+            with worktree(rev) as other:
                 measured[other.name] = measure(other, args, Path(tmp))
-            finally:
-                subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True)
         measured[f"{head.stdout.strip()}{'+' if dirty.stdout.strip() else ''} (this tree)"] = measure(

@@ -1,5 +1,6 @@
-"""The ``sanex`` command line: run one experiment locally, serve the API, run a worker,
-submit to a running service, print reports."""
+"""The commands that ask a running service: submit an experiment and follow it, list, show,
+cancel and delete them, and write out what their runs stored (report, recording, pairs, datasets;
+the last two of these straight from a DuckDB file no service holds, with ``--db``)."""
 
 from __future__ import annotations
 
@@ -12,21 +13,11 @@ from typing import Any, TypeVar, get_args
 
 from pydantic import ValidationError
 
+from service.cli.usage import SEARCH_HELP, URL_HELP, fail, load_config_file, search_choices
 from storage.states import RunStatus
 
 T = TypeVar("T")
-USAGE_ERROR = 2  # argparse's own exit code for bad input
 REPORT_FORMATS = {"markdown": "markdown", "md": "markdown", "json": "json", "html": "html"}  # sanex's -> the service's
-URL_HELP = "the service (default $SANEX_URL, else http://127.0.0.1:8000; the token of $SANEX_TOKEN)"
-
-
-def _fail(message: str) -> None:
-    print(f"sanex: error: {message}", file=sys.stderr)
-    raise SystemExit(USAGE_ERROR)
-
-
-def _validation_message(error: ValidationError) -> str:
-    return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'config'}: {e['msg']}" for e in error.errors())
 
 
 def with_service(url: str | None, timeout: float | None, call: Callable[[Any], T]) -> T:
@@ -43,23 +34,11 @@ def with_service(url: str | None, timeout: float | None, call: Callable[[Any], T
             return call(client)
     except ServiceError as exc:
         if exc.status in (404, 422):
-            _fail(str(exc))
+            fail(str(exc))
         print(f"sanex: the service answered {exc.status}: {exc}", file=sys.stderr)
     except httpx.HTTPError as exc:
         print(f"sanex: cannot reach the service at {client.url}: {exc}", file=sys.stderr)
     raise SystemExit(1)
-
-
-def load_config_file(path: str | None) -> dict:
-    if path is None:
-        return {}
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        _fail(f"--config {path}: {exc}")
-    if not isinstance(data, dict):
-        _fail(f"--config {path}: a JSON object of config fields is expected")
-    return data
 
 
 BOOLEANS = {"true": True, "false": False}
@@ -81,10 +60,10 @@ def _grid_value(field: str, text: str) -> Any:
             return float(text)
     except (KeyError, ValueError):
         kind = "true or false" if annotation is bool else f"a{'n' if annotation is int else ''} {annotation.__name__}"
-        _fail(f"grid.{field}: {text!r} is not {kind}")
+        fail(f"grid.{field}: {text!r} is not {kind}")
     if get_args(annotation) and all(isinstance(choice, str) for choice in get_args(annotation)):
         return text
-    _fail(f"grid.{field}: a field of this type is swept through the API's JSON body, not --grid")
+    fail(f"grid.{field}: a field of this type is swept through the API's JSON body, not --grid")
 
 
 def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
@@ -97,142 +76,23 @@ def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
         field, sep, values = item.partition("=")
         field = field.strip()
         if not sep:
-            _fail(f"--grid {item}: FIELD=V1,V2,... is expected")
+            fail(f"--grid {item}: FIELD=V1,V2,... is expected")
         if field not in GRID_FIELDS:
-            _fail(f"grid.{field}: not a config field to sweep; fields: {', '.join(GRID_FIELDS)}")
+            fail(f"grid.{field}: not a config field to sweep; fields: {', '.join(GRID_FIELDS)}")
         if field in grid:
-            _fail(f"grid.{field}: given twice")
+            fail(f"grid.{field}: given twice")
         grid[field] = [_grid_value(field, v) for v in values.split(",") if v.strip()]
     try:
         Grid.model_validate(grid)
     except ValidationError as exc:
-        _fail("; ".join(f"grid.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()))
+        fail("; ".join(f"grid.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()))
     return grid
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def grid_mode_choices() -> tuple[str, ...]:
+    from engine.grid import GridMode
 
-    from engine.config import ExperimentConfig
-    from engine.provenance import code_version, package_versions
-    from engine.runner import JobSpec, run_job
-    from engine.variants import VARIANTS
-    from service.jobs.manager import finish_outcome
-    from storage.catalog import Catalog, new_id
-
-    if args.variant not in VARIANTS:
-        _fail(f"variant: unknown variant {args.variant!r}; known: {', '.join(VARIANTS)}")
-    overrides = load_config_file(args.config)
-    try:  # the file is as strict as an HTTP body: "3" is no number, 1 no boolean
-        ExperimentConfig.model_validate(overrides, strict=True)
-    except ValidationError as exc:
-        _fail(f"--config {args.config}: {_validation_message(exc)}")
-    for field, value in (
-        ("episodes", args.episodes),
-        ("steps_per_episode", args.steps),
-        ("seed", args.seed),
-        ("search", args.search),
-    ):
-        if value is not None:
-            overrides[field] = value
-    try:
-        config = ExperimentConfig(**overrides)
-    except ValidationError as exc:
-        _fail(_validation_message(exc))
-    catalog = Catalog(args.db)
-    run_id = new_id("run")
-    catalog.create_run(
-        run_id,
-        args.variant,
-        config.seed,
-        config.model_dump(mode="json"),
-        config.config_hash(),
-        config.episodes,
-        code_version=code_version(),
-        package_versions=package_versions(),
-    )
-    with tqdm(
-        total=config.episodes, desc=f"{args.variant} seed {config.seed}", unit="episode", disable=args.quiet
-    ) as bar:
-        for result in run_job(JobSpec(run_id, args.variant, config)):
-            catalog.store_episode(
-                run_id,
-                1,
-                result.episode,
-                result.pairs,
-                result.control_steps,
-                result.checkpoint,
-                result.timings,
-                result.train_losses,
-            )
-            bar.update(1)
-    finish_outcome(catalog, run_id, 1)
-    print(f"run {run_id}: {catalog.count_pairs(run_id)} pairs in {args.db}")
-    catalog.close()
-    return 0
-
-
-def cmd_serve(args: argparse.Namespace) -> int:
-    import logging
-
-    import uvicorn
-
-    from service.api.app import create_app
-    from service.api.observability import configure_logging
-    from service.api.security import is_loopback
-    from service.api.settings import Settings
-
-    overrides = {
-        k: v
-        for k, v in (
-            ("host", args.host),
-            ("port", args.port),
-            ("data_dir", args.data_dir),
-            ("workers", args.workers),
-            ("executor", args.executor),
-            ("ray_address", args.ray_address),
-            ("duckdb_memory_limit", args.duckdb_memory_limit),
-            ("log_format", args.log_format),
-        )
-        if v is not None
-    }
-    try:
-        settings = Settings(**overrides)
-    except ValidationError as exc:
-        _fail(_validation_message(exc))
-    if settings.token is None and not is_loopback(settings.host):
-        _fail(
-            f"--host {settings.host} is beyond loopback: anyone who reaches the port could submit, delete and "
-            f"post episodes. Set SANEX_TOKEN to a secret (every request then needs Authorization: Bearer <token>)"
-        )
-    log_config = configure_logging(settings.log_format)
-    logging.getLogger("sanex.serve").info(
-        "serving on http://%s:%s (docs at /docs), %s %s workers, catalog %s",
-        settings.host,
-        settings.port,
-        settings.workers,
-        settings.executor,
-        settings.database,
-    )
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=log_config)
-    return 0
-
-
-def cmd_worker(args: argparse.Namespace) -> int:
-    import logging
-    import signal
-
-    from workers.remote import RemoteWorker
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from service.client.http_client import auth_headers, service_url
-
-    url = service_url(args.url)
-    worker = RemoteWorker(url, args.name, headers=auth_headers())
-    signal.signal(signal.SIGTERM, lambda *_: worker.stop())
-    print(f"sanex worker {worker.name}: taking jobs from {url}", flush=True)
-    worker.serve_forever(max_jobs=args.max_jobs)
-    return 0
+    return tuple(GridMode)
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
@@ -246,7 +106,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
         try:
             body["seeds"] = [int(s) for s in args.seeds.split(",") if s.strip()]
         except ValueError:
-            _fail(f"--seeds: a comma-separated list of integers is expected, got {args.seeds!r}")
+            fail(f"--seeds: a comma-separated list of integers is expected, got {args.seeds!r}")
     body["config"] = {**body.get("config", {}), **load_config_file(args.config)}
     grid = parse_grid(args.grid)
     if grid:
@@ -258,7 +118,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     if args.name:
         body["name"] = args.name
     if not body["variants"] or not body["seeds"]:
-        _fail("variants and seeds: give --preset, or --variants and --seeds")
+        fail("variants and seeds: give --preset, or --variants and --seeds")
     body["force"] = args.force
 
     def submit_and_follow(client):
@@ -295,13 +155,13 @@ def cmd_report(args: argparse.Namespace) -> int:
         try:
             checkpoints = [int(c) for c in args.checkpoints.split(",") if c.strip()]
         except ValueError:
-            _fail(f"--checkpoints: a comma-separated list of integers is expected, got {args.checkpoints!r}")
+            fail(f"--checkpoints: a comma-separated list of integers is expected, got {args.checkpoints!r}")
     out = None if args.output is None else Path(args.output)
     if out is not None and (out.is_dir() or not out.parent.is_dir()):
-        _fail(f"-o {out}: not a file in an existing directory")
+        fail(f"-o {out}: not a file in an existing directory")
     figures = None if args.figures is None else Path(args.figures)
     if figures is not None and figures.exists() and not figures.is_dir():
-        _fail(f"--figures {figures}: not a directory")
+        fail(f"--figures {figures}: not a directory")
     fmt = REPORT_FORMATS[args.format]
 
     def fetch(client: Any) -> Any:
@@ -325,7 +185,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     try:
         out.write_text(text, encoding="utf-8")
     except OSError as exc:
-        _fail(f"-o {out}: {exc}")
+        fail(f"-o {out}: {exc}")
     print(f"wrote {out} ({len(text.encode()) / 1e3:.0f} kB)")
     return 0
 
@@ -339,11 +199,11 @@ def cmd_record(args: argparse.Namespace) -> int:
         from storage.catalog import Catalog
 
         if not Path(args.db).exists():
-            _fail(f"--db: no such file {args.db}")
+            fail(f"--db: no such file {args.db}")
         catalog = Catalog(args.db, read_only=True)
         run = catalog.get_run(args.run_id)
         if run is None or run.episodes_done == 0:
-            _fail(
+            fail(
                 f"run_id: {args.run_id} is not in {args.db}"
                 if run is None
                 else f"run_id: {args.run_id} has no episode yet"
@@ -410,12 +270,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     from service.artifacts.datasets import FORMATS
 
     if args.format not in FORMATS:
-        _fail(f"--format: {args.format!r} is not one of {', '.join(FORMATS)}")
+        fail(f"--format: {args.format!r} is not one of {', '.join(FORMATS)}")
     out = Path(args.output)
     if out.exists() and not out.is_dir():
-        _fail(f"--output: {out} is not a directory")
+        fail(f"--output: {out} is not a directory")
     if out.exists() and any(out.iterdir()) and not args.force:
-        _fail(f"--output: {out} exists and is not empty (--force writes into it, replacing these runs' datasets)")
+        fail(f"--output: {out} exists and is not empty (--force writes into it, replacing these runs' datasets)")
     staging = Path(tempfile.mkdtemp(prefix="sanex-export-"))
     try:
         written = _export_db(args, staging) if args.db else _export_service(args, staging)
@@ -469,7 +329,7 @@ def _export_db(args: argparse.Namespace, staging: Path) -> list[Path]:
     from storage.catalog import Catalog
 
     if not Path(args.db).exists():
-        _fail(f"--db: no such file {args.db}")
+        fail(f"--db: no such file {args.db}")
     catalog = Catalog(args.db, read_only=True)
     try:
         if args.id.startswith("run_"):
@@ -478,7 +338,7 @@ def _export_db(args: argparse.Namespace, staging: Path) -> list[Path]:
         else:
             runs = catalog.list_runs(args.id) if catalog.get_experiment(args.id) is not None else []
         if not runs:
-            _fail(f"id: no run or experiment {args.id!r} in {args.db}")
+            fail(f"id: no run or experiment {args.id!r} in {args.db}")
         by_id = {r.id: r for r in runs}
         stored = _stored(args.id, [(r.id, r.episodes_done) for r in runs])
         for run_id in stored:
@@ -488,55 +348,7 @@ def _export_db(args: argparse.Namespace, staging: Path) -> list[Path]:
         catalog.close()
 
 
-SEARCH_HELP = "the action search: lean (default), a compiled CMA-ES with pycma's constants; or cma, pycma itself"
-
-
-def search_choices() -> tuple[str, ...]:
-    """The config's ``search`` values (engine.config), for --search."""
-    from engine.config import ExperimentConfig
-
-    return get_args(ExperimentConfig.model_fields["search"].annotation)
-
-
-def grid_mode_choices() -> tuple[str, ...]:
-    from engine.grid import GridMode
-
-    return tuple(GridMode)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sanex", description=__doc__)
-    parser.add_argument("--version", action=VersionAction, nargs=0, help="print sanex's version and exit")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    run = sub.add_parser("run", help="run one experiment in this process, without the service")
-    run.add_argument("--variant", required=True, help="baseline, pca, autoencoder, uniform, max_speed, pink or ou")
-    run.add_argument("--episodes", type=int, help="N (default 200)")
-    run.add_argument("--steps", type=int, help="M decision steps per episode (default 200)")
-    run.add_argument("--seed", type=int, help="the run's seed (default 0)")
-    run.add_argument("--config", help="a JSON file of config fields")
-    run.add_argument("--search", choices=search_choices(), help=SEARCH_HELP)
-    run.add_argument("--db", default="runs.duckdb", help="the DuckDB file to write (default runs.duckdb)")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
-    run.set_defaults(func=cmd_run)
-
-    serve = sub.add_parser("serve", help="start the API with embedded workers and a local DuckDB file")
-    serve.add_argument("--host", help="bind address (default 127.0.0.1)")
-    serve.add_argument("--port", type=int, help="port (default 8000)")
-    serve.add_argument("--data-dir", help="where the DuckDB file lives (default ./data)")
-    serve.add_argument("--workers", type=int, help="embedded worker processes (default: one per core)")
-    serve.add_argument("--executor", help="local (default) or ray")
-    serve.add_argument("--ray-address", help="the Ray cluster to run jobs on, with --executor ray")
-    serve.add_argument("--duckdb-memory-limit", help="cap on DuckDB's buffer pool, e.g. 1GiB (default 512MiB)")
-    serve.add_argument("--log-format", choices=["text", "json"], help="json: one JSON object per log line")
-    serve.set_defaults(func=cmd_serve)
-
-    worker = sub.add_parser("worker", help="a standalone worker taking jobs from a running service over HTTP")
-    worker.add_argument("--url", help=URL_HELP)
-    worker.add_argument("--name", help="how the worker shows in runs (default host:pid)")
-    worker.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: run until stopped)")
-    worker.set_defaults(func=cmd_worker)
-
+def add_commands(sub: argparse._SubParsersAction) -> None:
     submit = sub.add_parser("submit", help="submit an experiment to a running service and follow its progress")
     submit.add_argument(
         "--preset",
@@ -623,31 +435,3 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--url", help=URL_HELP)
     export.add_argument("--db", help="read a DuckDB file directly instead (no service may hold it)")
     export.set_defaults(func=cmd_export)
-    return parser
-
-
-class VersionAction(argparse.Action):
-    """``--version``, asking git for the code's version only when given (argparse's own version
-    action needs the string when the parser is built, i.e. on every command)."""
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        print(f"sanex {version()}")
-        parser.exit()
-
-
-def version() -> str:
-    """The installed distribution's version and the code's (git) version."""
-    from importlib.metadata import version as installed
-
-    from engine.provenance import code_version
-
-    return f"{installed('sanex')} ({code_version()})"
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

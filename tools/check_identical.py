@@ -3,11 +3,11 @@
 Not a test (a change of what the engine computes, made on purpose, must not fail CI): a script
 that prints one digest row per (variant, search) for both trees and says whether they agree.
 
-    .venv/bin/python benchmarks/check_identical.py REV [--episodes 3] [--steps 12] [--seed 3]
+    .venv/bin/python tools/check_identical.py REV [--episodes 3] [--steps 12] [--seed 3]
 
 ``REV`` is checked out into a temporary git worktree; each tree runs every variant with both
-searches in a child process with its own packages first on ``sys.path`` (the engine lived in
-``workers/`` before the renovation, in ``engine/`` since). Every job also runs a second time
+searches in a child process with its own packages first on ``sys.path`` (tools.other_tree; the
+engine lived in ``workers/`` before the renovation, in ``engine/`` since). Every job also runs a second time
 resumed from its first episode's checkpoint, and that resumed run must equal the whole one.
 A variant the other commit lacks is listed as new: its resume is checked, it has nothing to equal.
 A checkpoint is compared by content (arrays, tensors and scalars, walked in order), so two
@@ -20,13 +20,16 @@ import argparse
 import hashlib
 import json
 import pickle
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from tools.other_tree import commit, enter, run_child, worktree  # noqa: E402
+
 SEARCHES = ("cma", "lean")
 
 
@@ -56,7 +59,7 @@ def _canonical(value: Any, out: hashlib._Hash) -> None:
 
 def child(tree: str, episodes: int, steps: int, seed: int) -> None:
     """Digests of every (variant, search) job of ``tree``'s engine, printed as one JSON line."""
-    sys.path.insert(0, tree)
+    enter(tree)
     try:
         from engine.config import ExperimentConfig
         from engine.runner import JobSpec, ResumeState, run_job
@@ -103,14 +106,7 @@ def child(tree: str, episodes: int, steps: int, seed: int) -> None:
 
 
 def run_tree(tree: Path, args: argparse.Namespace) -> dict:
-    out = subprocess.run(
-        [sys.executable, __file__, "--child", str(tree), str(args.episodes), str(args.steps), str(args.seed)],
-        check=True,
-        capture_output=True,
-        text=True,
-        cwd=tree,
-    ).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    return run_child(__file__, tree, args.episodes, args.steps, args.seed)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,21 +122,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 2 or args.steps < 1 or args.seed < 0:
         parser.error("--episodes must be >= 2 (a resume needs one), --steps >= 1, --seed >= 0")
-    sha = subprocess.run(
-        ["git", "rev-parse", "--verify", f"{args.rev}^{{commit}}"], cwd=ROOT, capture_output=True, text=True
-    )
-    if sha.returncode != 0:
-        parser.error(f"rev: {args.rev!r} is not a commit of this repository")
-    rev = sha.stdout.strip()
-    with tempfile.TemporaryDirectory(prefix="sanex-identical-") as tmp:
-        other = Path(tmp) / "tree"
-        subprocess.run(
-            ["git", "worktree", "add", "--detach", str(other), rev], cwd=ROOT, check=True, capture_output=True
-        )
-        try:
-            theirs = run_tree(other, args)
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
+    try:
+        rev = commit(args.rev)
+    except ValueError as error:
+        parser.error(f"rev: {error}")
+    with worktree(rev) as other:
+        theirs = run_tree(other, args)
     ours = run_tree(ROOT, args)
     print(f"{args.episodes} episodes x {args.steps} steps, seed {args.seed}; {rev[:7]} against this tree")
     print(f"{'job':24} {'pairs':>18} {'control steps':>18} {'checkpoints':>18}  resume  identical")

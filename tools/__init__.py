@@ -1,0 +1,1 @@
+"""Tools for developers: comparisons of this tree with another commit's (not tests, not benchmarks)."""
