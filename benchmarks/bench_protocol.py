@@ -9,7 +9,9 @@ the preset (``--episodes`` / ``--steps`` shrink it for a smoke run), follows it 
 stops the service. Wall time runs from the submission to the experiment's last stored episode.
 Per run: its duration and worker; per worker process: its peak RSS (``getrusage`` maximum,
 reported with every episode, ``peak_rss_mb`` of ``GET /runs/{id}``); the service process's own
-peak (VmHWM of /proc, Linux) at the end.
+peak (VmHWM of /proc, Linux) at the end. Then it waits for the report, which evaluation jobs
+compute on the same workers as the runs go, and prints how long after the last run's end it was
+stored, and each stage's jobs and worker time (``--seeds 0``: the thesis preset of one seed).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from service.cli.commands import search_choices  # noqa: E402
+from service.cli.usage import search_choices  # noqa: E402
 from service.client.presets import PRESETS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -95,6 +97,33 @@ def wait_until_up(client: httpx.Client, proc: subprocess.Popen, log: Path, timeo
     raise SystemExit(f"sanex serve did not come up within {timeout:.0f} s: {log}")
 
 
+def evaluation_stages(database: Path, experiment_id: str) -> dict:
+    """Per stage of the evaluation: jobs, worker seconds (their successful attempts), the longest,
+    and how many ran after the last run ended; and when the report was stored."""
+    from storage.catalog import Catalog
+
+    catalog = Catalog(database)
+    try:
+        runs = catalog.list_runs(experiment_id)
+        last = max(r.finished_at for r in runs if r.finished_at)
+        out: dict = {}
+        for job in catalog.evaluation_jobs(experiment_id):
+            (attempt,) = [a for a in catalog.evaluation_attempts(job.id) if a["outcome"] == "succeeded"]
+            seconds = (attempt["finished_at"] - attempt["started_at"]).total_seconds()
+            count, total, longest, after = out.get(job.stage, (0, 0.0, 0.0, 0))
+            out[job.stage] = (
+                count + 1,
+                total + seconds,
+                max(longest, seconds),
+                after + (attempt["finished_at"] > last),
+            )
+            if job.stage == "experiment":
+                out["report_stored_at"] = attempt["finished_at"]
+        return out
+    finally:
+        catalog.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="thesis")
@@ -102,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="embedded worker processes (default 2)")
     parser.add_argument("--episodes", type=int, help="override the preset's episodes (a smoke run)")
     parser.add_argument("--steps", type=int, help="override the preset's steps_per_episode (a smoke run)")
+    parser.add_argument("--seeds", help="comma-separated seeds instead of the preset's (e.g. 0: one seed of each run)")
     parser.add_argument("--poll", type=float, default=10.0, help="seconds between progress lines (default 10)")
     parser.add_argument(
         "--data-dir", type=Path, help="keep the DuckDB file here (default: a temporary directory, removed)"
@@ -122,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         body["config"]["episodes"] = args.episodes
     if args.steps:
         body["config"]["steps_per_episode"] = args.steps
+    if args.seeds:
+        body["seeds"] = [int(s) for s in args.seeds.split(",") if s.strip()]
     body["force"] = True
 
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="sanex-protocol-"))
@@ -159,14 +191,21 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 time.sleep(args.poll)
             runs = [client.get(f"/runs/{r['id']}").json() for r in experiment["runs"]]
+            # The report is computed by evaluation jobs as the runs go: wait until it is stored.
+            while (answer := client.get(f"/experiments/{experiment['id']}/report")).status_code == 202:
+                time.sleep(0.5)
+            answer.raise_for_status()
             service_rss_peak = peak_rss_mib(proc.pid)
             cpu = {"service": cpu_seconds(proc.pid) - cpu_at_submit["service"]}
             for worker in (w for w in health["workers"] if w["pid"]):
                 cpu[f"worker pid {worker['pid']}"] = cpu_seconds(worker["pid"]) - cpu_at_submit.get(worker["pid"], 0.0)
         last_finish = max(dt.datetime.fromisoformat(r["finished_at"]) for r in runs if r["finished_at"])
         wall_s = (last_finish - started_at).total_seconds()
-    finally:
         stop_service(proc)
+        stages = evaluation_stages(data_dir / "sanex.duckdb", experiment["id"])
+    finally:
+        if proc.poll() is None:
+            stop_service(proc)
         if args.data_dir is None:
             shutil.rmtree(data_dir, ignore_errors=True)
 
@@ -191,6 +230,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     for worker, rss in sorted(workers.items()):
         print(f"  worker {worker}: peak RSS {rss:.0f} MiB")
+    report_at = stages.pop("report_stored_at")
+    ready_s = (report_at - last_finish).total_seconds()
+    print(f"  the report stored {ready_s:.1f} s after the last run ended (evaluation jobs on the same workers)")
+    for stage, (count, total, longest, after) in stages.items():
+        print(
+            f"  {stage:<10} stage: {count:>4} jobs, {total:7.1f} s of worker time, longest {longest:6.1f} s, "
+            f"{after:>3} ran after the last run ended"
+        )
     print(f"  service process: peak RSS {service_rss_peak:.0f} MiB")
     print(
         "  CPU time from submission to the end: "
@@ -236,6 +283,11 @@ def main(argv: list[str] | None = None) -> int:
                 "worker_peak_rss_mb": workers,
                 "service_peak_rss_mb": service_rss_peak,
                 "cpu_s": cpu,
+                "report_ready_after_last_run_s": ready_s,
+                "evaluation_stages": {
+                    k: dict(zip(("jobs", "total_s", "longest_s", "after_last_run"), v, strict=True))
+                    for k, v in stages.items()
+                },
             },
             indent=1,
         )

@@ -1,22 +1,29 @@
-"""Wall time of an experiment's first report, nothing cached, through the service.
+"""Wall time of an experiment's evaluation from cold: through the evaluation jobs of a real
+service, or (``--synchronous``) in one process as the first report computed it before them.
 
 Not a test: prints figures and writes JSON (default benchmarks/results/bench_report.json).
 
-    .venv/bin/python benchmarks/bench_report.py --data-dir DIR [--experiment ID] [--publish OUT]
-                                                [--profile | --kernels]
+    .venv/bin/python benchmarks/bench_report.py --data-dir DIR [--experiment ID] [--workers N]
+                                                [--publish OUT | --synchronous [--profile] | --kernels]
 
-It copies DIR's DuckDB file (a stored experiment, e.g. of `sanex submit --preset thesis`) to
-a temporary directory, drops the copy's stored metrics and reports of the experiment
-(``Catalog.forget_results``) and starts a real `sanex serve --workers 1` on it. Then, timed one
-after the other: the report as JSON (every metric computed from the pairs), as HTML (its
-figures rendered as well), and the JSON again (from the cache). CPU is the service process's
-user + system time over each request. ``--profile`` instead computes the JSON report in this
-process under cProfile and prints where the time goes. ``--publish DIR`` then writes the report
-(JSON, Markdown, HTML) and its figures into DIR with `sanex report`, from the cache.
-``--kernels`` times the report's two O(n^2) measures on the pairs of the experiment's first run
-at each quarter of its episodes, against the reference computation of each (the whole kernel
-matrix through BLAS and numpy's exp, as ``mean_kde_density`` did; scipy's KD-tree): Eq. 5.2 on
-the pairs' 5-D PCA codes, the k-NN entropy on the pairs.
+It copies DIR's DuckDB file (a stored experiment, e.g. of `sanex submit --preset thesis`) to a
+temporary directory and drops the copy's stored metrics, reports, figures and evaluation jobs of
+the experiment (``Catalog.forget_results``). By default it then starts a real `sanex serve
+--workers N` (default 2) on the copy: at start-up the service queues the evaluation of every
+experiment whose runs have ended, and its workers compute it as jobs. Timed: from the first
+evaluation job's start to the report being stored (the experiment stage's end, both from the
+copy's evaluation attempts), and from the service's launch; per stage, its jobs, their worker
+seconds and the longest; then the HTML and the JSON, from the store. CPU is the service's and its
+worker processes' user + system time since the launch. ``--publish DIR`` then writes the report
+(JSON, Markdown, HTML) and its figures into DIR with `sanex report`, from the store.
+``--synchronous`` instead times, in this process, what the first report's request computed
+before evaluation jobs (the reference of docs/performance.md, "The first report"): loading every
+run, then ``evaluate_experiment`` with nothing known and every figure in both formats;
+``--profile`` runs that under cProfile and prints where the time goes. ``--kernels`` times the
+report's two O(n^2) measures on the pairs of the experiment's first run at each quarter of its
+episodes, against the reference computation of each (the whole kernel matrix through BLAS and
+numpy's exp, as ``mean_kde_density`` did; scipy's KD-tree): Eq. 5.2 on the pairs' 5-D PCA
+codes, the k-NN entropy on the pairs.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import json
 import os
 import platform
 import pstats
+import resource
 import shutil
 import subprocess
 import sys
@@ -45,6 +53,7 @@ from benchmarks.bench_protocol import (  # noqa: E402
     RESULTS,
     SANEX,
     cpu_seconds,
+    evaluation_stages,
     peak_rss_mib,
     start_service,
     stop_service,
@@ -53,7 +62,7 @@ from benchmarks.bench_protocol import (  # noqa: E402
 from service.api.settings import Settings  # noqa: E402
 from storage.catalog import Catalog  # noqa: E402
 
-REQUESTS = (("json, nothing cached", "json"), ("html with its figures", "html"), ("json again, cached", "json"))
+FROM_THE_STORE = (("html with its figures", "html"), ("json", "json"))  # once the report is stored
 
 
 def newest_experiment(catalog: Catalog) -> str:
@@ -63,20 +72,46 @@ def newest_experiment(catalog: Catalog) -> str:
     return experiments[0].id
 
 
-def profile(db: Path, experiment_id: str) -> None:
-    from service.jobs.stored_evaluation import report_cached
+def synchronous(db: Path, experiment_id: str, profile: bool) -> dict:
+    """The whole evaluation in this process, nothing known: every run loaded (with its commanded
+    velocities, for the smoothness), the report and every figure in both formats."""
+    from evaluation.data import first_runs
+    from evaluation.figure_data import window_run
+    from evaluation.report import Known
+    from service.jobs import evaluations
+    from service.jobs.evaluation_tasks import ExperimentTask
+    from service.jobs.stored_evaluation import load_run, sweep_spec
 
-    catalog = Catalog(db)
+    start = time.perf_counter()
+    catalog = Catalog(db, read_only=True)
     try:
-        profiler = cProfile.Profile()
-        start = time.perf_counter()
-        profiler.runcall(report_cached, catalog, experiment_id, None)
-        print(f"report of {experiment_id} in this process: {time.perf_counter() - start:.1f} s")
+        target = evaluations.target(catalog, experiment_id)
+        runs = [load_run(catalog, r) for r in target.runs]
+        tables = [r for r, p in zip(runs, target.planned, strict=True) if p.in_tables]
+        shown = window_run(first_runs(tables))
+        window = None if shown is None else catalog.control_steps_table(shown.run_id, episode_from=0, episode_to=0)
+    finally:
+        catalog.close()
+    loaded = time.perf_counter()
+    task = ExperimentTask(runs, target.checkpoints, sweep_spec(target.experiment.spec, target.runs), Known(), window)
+    profiler = cProfile.Profile() if profile else None
+    result = task() if profiler is None else profiler.runcall(task)
+    done = time.perf_counter()
+    print(f"  loading {len(runs)} runs: {loaded - start:.1f} s")
+    print(
+        f"  evaluate_experiment and every figure in both formats ({len(result.figures)} files): {done - loaded:.1f} s"
+    )
+    print(f"  the evaluation in this process: {done - start:.1f} s", flush=True)
+    if profiler is not None:
         stats = pstats.Stats(profiler)
         stats.sort_stats("cumulative").print_stats(r"/(engine|evaluation|service)/", 30)  # ours, by total
         stats.sort_stats("tottime").print_stats(15)  # anyone's own time (a thread's kernel: its lock's wait)
-    finally:
-        catalog.close()
+    return {
+        "load_s": loaded - start,
+        "evaluate_s": done - loaded,
+        "total_s": done - start,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # KiB on Linux
+    }
 
 
 def kernels(db: Path, experiment_id: str) -> None:
@@ -131,7 +166,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data-dir", type=Path, required=True, help="the directory of a stored DuckDB file")
     parser.add_argument("--experiment", help="the experiment's id (default: the newest)")
-    parser.add_argument("--profile", action="store_true", help="profile the JSON report in this process instead")
+    parser.add_argument("--workers", type=int, default=2, help="the service's worker processes (default 2)")
+    parser.add_argument(
+        "--synchronous", action="store_true", help="time the whole evaluation in this process instead (no service)"
+    )
+    parser.add_argument("--profile", action="store_true", help="with --synchronous: under cProfile")
     parser.add_argument("--kernels", action="store_true", help="time Eq. 5.2 and the k-NN entropy against references")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_report.json")
     parser.add_argument(
@@ -141,6 +180,10 @@ def main(argv: list[str] | None = None) -> int:
     source = Settings(data_dir=args.data_dir).database
     if not source.is_file():
         parser.error(f"--data-dir: no {source.name} in {args.data_dir}")
+    if args.workers < 1:
+        parser.error("--workers: at least 1 (the evaluation jobs run on the service's workers)")
+    if args.profile and not args.synchronous:
+        parser.error("--profile: profiles the --synchronous evaluation")
 
     copy_dir = Path(tempfile.mkdtemp(prefix="sanex-report-"))
     try:
@@ -154,63 +197,103 @@ def main(argv: list[str] | None = None) -> int:
         runs = catalog.list_runs(experiment_id)
         pairs = sum(catalog.count_pairs(r.id) for r in runs)
         catalog.close()
-        print(f"{experiment_id}: {len(runs)} runs, {pairs:,} pairs; its stored metrics and reports dropped", flush=True)
-        if args.profile or args.kernels:
-            (profile if args.profile else kernels)(db, experiment_id)
+        print(f"{experiment_id}: {len(runs)} runs, {pairs:,} pairs; its stored results and evaluation jobs dropped")
+        started_at = dt.datetime.now(dt.UTC).isoformat()
+        if args.kernels:
+            kernels(db, experiment_id)
             return 0
-        timings = serve_and_time(copy_dir, experiment_id, args.publish)
+        if args.synchronous:
+            timings = {"mode": "synchronous", **synchronous(db, experiment_id, args.profile)}
+        else:
+            timings = {"mode": "jobs", "workers": args.workers, **through_jobs(copy_dir, experiment_id, args)}
     finally:
         shutil.rmtree(copy_dir, ignore_errors=True)
 
-    print()
-    for label, wall, cpu in timings["requests"]:
-        print(f"  {label:<24} {wall:7.1f} s wall  {cpu:7.1f} s service CPU")
-    print(f"  service peak RSS {timings['service_peak_rss_mib']:.0f} MiB; {os.cpu_count()} CPUs")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-        json.dumps(
-            {
-                "experiment": experiment_id,
-                "runs": len(runs),
-                "pairs": pairs,
-                "started_at": timings["started_at"],
-                "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
-                "requests": [{"request": r[0], "wall_s": r[1], "service_cpu_s": r[2]} for r in timings["requests"]],
-                "service_peak_rss_mib": timings["service_peak_rss_mib"],
-            },
-            indent=2,
-        )
-    )
+    machine = {"cpus": os.cpu_count(), "platform": platform.platform()}
+    summary = {"experiment": experiment_id, "runs": len(runs), "pairs": pairs, "started_at": started_at}
+    args.out.write_text(json.dumps({**summary, "machine": machine, **timings}, indent=2))
     print(f"wrote {args.out}")
     return 0
 
 
 def publish(url: str, experiment_id: str, out: Path) -> None:
-    """The report as `sanex report` writes it, in three formats, and every figure: from the cache."""
+    """The report as `sanex report` writes it, in three formats, and every figure: from the store."""
     out.mkdir(parents=True, exist_ok=True)
     for fmt, more in (("json", []), ("md", ["--figures", str(out / "figures")]), ("html", [])):
         command = [SANEX, "report", experiment_id, "--format", fmt, "-o", str(out / f"report.{fmt}"), *more]
         subprocess.run([*command, "--url", url], check=True)
 
 
-def serve_and_time(data_dir: Path, experiment_id: str, publish_to: Path | None) -> dict:
-    proc, port, log = start_service(data_dir, 1)
+def first_job_started(db: Path, experiment_id: str) -> dt.datetime:
+    catalog = Catalog(db, read_only=True)
+    try:
+        jobs = catalog.evaluation_jobs(experiment_id)
+        return min(a["started_at"] for job in jobs for a in catalog.evaluation_attempts(job.id))
+    finally:
+        catalog.close()
+
+
+def through_jobs(data_dir: Path, experiment_id: str, args: argparse.Namespace) -> dict:
+    """The evaluation the service queues at start-up, computed by its workers: until its report
+    is stored, then the report from the store."""
+    launched = time.monotonic()
+    proc, port, log = start_service(data_dir, args.workers)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=None) as client:
             wait_until_up(client, proc, log)
-            started_at = dt.datetime.now(dt.UTC).isoformat()
+            print(f"  sanex serve --workers {args.workers} up after {time.monotonic() - launched:.1f} s", flush=True)
+            shown = None
+            while True:
+                evaluation = client.get(f"/experiments/{experiment_id}/evaluation").json()
+                if evaluation["status"] in ("succeeded", "failed"):
+                    break
+                line = f"{evaluation['jobs_done']}/{evaluation['jobs_total']} jobs done"
+                if line != shown:
+                    elapsed = time.monotonic() - launched
+                    print(f"  {elapsed:7.1f} s  {line}, {evaluation['jobs_running']} running", flush=True)
+                    shown = line
+                time.sleep(0.5)
+            after_launch = time.monotonic() - launched
+            if evaluation["status"] == "failed":
+                raise SystemExit(f"the evaluation failed: job {evaluation['failed_job']}: {evaluation['error']}")
+            workers = [w["pid"] for w in client.get("/health").json()["workers"] if w["pid"]]
+            cpu = {"service": cpu_seconds(proc.pid), **{f"worker pid {pid}": cpu_seconds(pid) for pid in workers}}
             requests = []
-            for label, fmt in REQUESTS:
-                cpu, start = cpu_seconds(proc.pid), time.monotonic()
+            for label, fmt in FROM_THE_STORE:
+                start = time.monotonic()
                 response = client.get(f"/experiments/{experiment_id}/report", params={"format": fmt})
-                response.raise_for_status()
-                requests.append((label, time.monotonic() - start, cpu_seconds(proc.pid) - cpu))
-                print(f"  {label}: {requests[-1][1]:.1f} s", flush=True)
-            if publish_to is not None:
-                publish(f"http://127.0.0.1:{port}", experiment_id, publish_to)
-            return {"started_at": started_at, "requests": requests, "service_peak_rss_mib": peak_rss_mib(proc.pid)}
+                if response.status_code != 200:
+                    raise SystemExit(f"the stored report answered {response.status_code}: {response.text[:300]}")
+                requests.append({"request": label, "wall_s": time.monotonic() - start})
+            if args.publish is not None:
+                publish(f"http://127.0.0.1:{port}", experiment_id, args.publish)
+            service_rss = peak_rss_mib(proc.pid)
     finally:
         stop_service(proc)
+    db = Settings(data_dir=data_dir).database
+    stages = evaluation_stages(db, experiment_id)
+    stored_after = (stages.pop("report_stored_at") - first_job_started(db, experiment_id)).total_seconds()
+
+    print(f"\n  the report stored {stored_after:.1f} s after the first evaluation job started")
+    print(f"  ({after_launch:.1f} s after the service's launch, seen by polling GET .../evaluation)")
+    for stage, (count, total, longest, _) in stages.items():
+        print(f"  {stage:<10} stage: {count:>4} jobs, {total:7.1f} s of worker time, longest {longest:6.1f} s")
+    for request in requests:
+        print(f"  then {request['request']} from the store: {request['wall_s']:.2f} s")
+    print("  CPU since the launch: " + ", ".join(f"{k} {v:.1f} s" for k, v in cpu.items()))
+    print(f"  service peak RSS {service_rss:.0f} MiB; {os.cpu_count()} CPUs")
+    return {
+        "report_stored_after_first_job_s": stored_after,
+        "report_stored_after_launch_s": after_launch,
+        "stages": {
+            k: {"jobs": count, "worker_s": total, "longest_s": longest}
+            for k, (count, total, longest, _) in stages.items()
+        },
+        "from_the_store": requests,
+        "cpu_s": cpu,
+        "service_peak_rss_mib": service_rss,
+    }
 
 
 if __name__ == "__main__":

@@ -26,23 +26,23 @@ class VariantFacts:
     # Cost per decision step, 0 the dearest (novelty search and, for the autoencoder, training at every
     # episode end; benchmarks/bench_decision_step.py). The runs of one experiment are queued dearest first:
     # with the long ones started first, two workers finish a protocol of unequal runs close together
-    # (longest-processing-time-first). The rest cost about the physics alone: pink and ou draw an episode's
-    # actions once, at its first step.
+    # (longest-processing-time-first). Of the rest, pink and ou take longer than baseline, uniform and
+    # max_speed, which cost about the physics alone (the thesis preset's run times, docs/performance.md).
     cost_rank: int
 
 
 # In the order of the ``Variant`` type (the API's enum) and the strategies' registry.
 TABLE: tuple[VariantFacts, ...] = (
-    VariantFacts("baseline", "Baseline", "BL", "baseline", None, table_position=2, cost_rank=2),
+    VariantFacts("baseline", "Baseline", "BL", "baseline", None, table_position=2, cost_rank=4),
     # Variant II and Variant I of the novelty search.
     VariantFacts("pca", "PCA", "PCA", "novelty", "pca", table_position=1, cost_rank=1),
     VariantFacts("autoencoder", "Autoencoder", "AE", "novelty", "autoencoder", table_position=0, cost_rank=0),
     # Is novelty search "smarter" or only "faster" than the baseline (uniform, max_speed), and better
     # than well-made noise (pink, ou)?
-    VariantFacts("uniform", "Uniform", "UNI", "control", None, table_position=3, cost_rank=3),
-    VariantFacts("max_speed", "Max speed", "MAX", "control", None, table_position=4, cost_rank=4),
-    VariantFacts("pink", "Pink noise", "PINK", "control", None, table_position=5, cost_rank=5),
-    VariantFacts("ou", "OU noise", "OU", "control", None, table_position=6, cost_rank=6),
+    VariantFacts("uniform", "Uniform", "UNI", "control", None, table_position=3, cost_rank=5),
+    VariantFacts("max_speed", "Max speed", "MAX", "control", None, table_position=4, cost_rank=6),
+    VariantFacts("pink", "Pink noise", "PINK", "control", None, table_position=5, cost_rank=2),
+    VariantFacts("ou", "OU noise", "OU", "control", None, table_position=6, cost_rank=3),
 )
 _IN_TABLE_ORDER: tuple[VariantFacts, ...] = tuple(sorted(TABLE, key=lambda f: f.table_position))
 

@@ -153,7 +153,7 @@ def reconstruction_mse(inputs: np.ndarray, reconstructions: np.ndarray) -> float
     return float(np.mean((inputs - reconstructions) ** 2))
 
 
-def _grid_cells(joint_positions: np.ndarray, lower: np.ndarray, upper: np.ndarray, bins: int) -> np.ndarray:
+def grid_cells(joint_positions: np.ndarray, lower: np.ndarray, upper: np.ndarray, bins: int) -> np.ndarray:
     """Each row's cell of a ``bins``-per-joint grid over the box [lower, upper], (n, joints)."""
     q = np.asarray(joint_positions, dtype=np.float64)
     if q.ndim == 1:
@@ -181,7 +181,7 @@ def joint_grid_cells(
     Positions on the upper edge go into the last bin; positions outside the box are
     clipped into the edge cells.
     """
-    cells = _grid_cells(joint_positions, lower, upper, bins)
+    cells = grid_cells(joint_positions, lower, upper, bins)
     return int(np.unique(cells, axis=0).shape[0]) if len(cells) else 0
 
 
@@ -194,15 +194,15 @@ def joint_grid_cells_over_time(
 ) -> np.ndarray:
     """``joint_grid_cells`` of the first e rows for each e in ``ends`` (e.g. every episode's end),
     in one pass: a cell counts from the first row that occupies it."""
-    cells = _grid_cells(joint_positions, lower, upper, bins)
+    cells = grid_cells(joint_positions, lower, upper, bins)
     if not len(cells):
         return np.zeros(len(ends), dtype=np.int64)
     _, first = np.unique(cells, axis=0, return_index=True)
     return np.searchsorted(np.sort(first), np.asarray(ends), side="left").astype(np.int64)
 
 
-def workspace_voxels(positions: np.ndarray, voxel_size: float = VOXEL_SIZE) -> int:
-    """Number of occupied cubic voxels (edge ``voxel_size`` m, anchored at the origin) of (n, 3) positions."""
+def voxels(positions: np.ndarray, voxel_size: float = VOXEL_SIZE) -> np.ndarray:
+    """Each row's cubic voxel (edge ``voxel_size`` m, anchored at the origin) of (n, 3) positions, (n, 3)."""
     p = np.asarray(positions, dtype=np.float64)
     if p.ndim == 1:
         p = p[None, :]
@@ -210,10 +210,13 @@ def workspace_voxels(positions: np.ndarray, voxel_size: float = VOXEL_SIZE) -> i
         raise ValueError("positions must be (n, 3)")
     if not voxel_size > 0:
         raise ValueError("voxel_size must be positive")
-    if p.shape[0] == 0:
-        return 0
-    voxels = np.floor(p / voxel_size).astype(np.int64)
-    return int(np.unique(voxels, axis=0).shape[0])
+    return np.floor(p / voxel_size).astype(np.int64)
+
+
+def workspace_voxels(positions: np.ndarray, voxel_size: float = VOXEL_SIZE) -> int:
+    """Number of occupied ``voxels`` of (n, 3) positions."""
+    occupied = voxels(positions, voxel_size)
+    return int(np.unique(occupied, axis=0).shape[0]) if len(occupied) else 0
 
 
 def kth_neighbour_distances(x: np.ndarray, k: int) -> np.ndarray:

@@ -29,9 +29,10 @@ Choices where the thesis is silent (also in ``CHOICES``, which every report carr
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import dataclasses
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -207,16 +208,36 @@ def coverage_metrics(
     )
 
 
-class _Memo:
-    """Encoders and metrics of one evaluation, each computed once."""
+EntryKey = tuple[str, int, str, "str | None"]  # run id, checkpoint, encoder, the encoder's run (cross)
+CoverageKey = tuple[str, int]  # run id, checkpoint
 
-    def __init__(self, joint_lower: np.ndarray | None, joint_upper: np.ndarray | None) -> None:
+
+@dataclass(frozen=True)
+class Known:
+    """Entries and coverage computed already (by an earlier stage of a staged evaluation, in
+    another process): an evaluation takes each from here when it asks for it, instead of
+    computing it again. ``strict``: a coverage missing here is an error, not computed (the
+    caller loaded no commanded velocities, so a computed smoothness would differ)."""
+
+    entries: Mapping[EntryKey, MetricEntry] = dataclasses.field(default_factory=dict)
+    coverage: Mapping[CoverageKey, CoverageMetrics] = dataclasses.field(default_factory=dict)
+    strict: bool = False
+
+
+class Memo:
+    """Encoders and metrics of one evaluation, each computed once (or taken from ``known``)."""
+
+    def __init__(
+        self, joint_lower: np.ndarray | None, joint_upper: np.ndarray | None, known: Known | None = None
+    ) -> None:
         if joint_lower is None or joint_upper is None:
             joint_lower, joint_upper = default_joint_limits()
         self.lower, self.upper = np.asarray(joint_lower, float), np.asarray(joint_upper, float)
+        self.known = known or Known()
         self._encoders: dict[tuple, Encoder | None] = {}
-        self._coverage: dict[tuple, CoverageMetrics] = {}
-        self._entries: dict[tuple, MetricEntry] = {}
+        self._coverage: dict[CoverageKey, CoverageMetrics] = {}
+        self._entries: dict[EntryKey, MetricEntry] = {}
+        self.computed = Known(entries={}, coverage={})  # what this evaluation computed itself
 
     def own(self, run: RunData, c: int) -> Encoder | None:
         key = ("own", run.run_id, c)
@@ -233,7 +254,12 @@ class _Memo:
     def coverage(self, run: RunData, c: int) -> CoverageMetrics:
         key = (run.run_id, c)
         if key not in self._coverage:
-            self._coverage[key] = coverage_metrics(run, c, self.lower, self.upper)
+            if key in self.known.coverage:
+                self._coverage[key] = self.known.coverage[key]
+            elif self.known.strict:
+                raise KeyError(f"the coverage of run {run.run_id} after {c} episodes was not computed before")
+            else:
+                self._coverage[key] = self.computed.coverage[key] = coverage_metrics(run, c, self.lower, self.upper)
         return self._coverage[key]
 
     def entry(
@@ -249,6 +275,9 @@ class _Memo:
         ``encoder_run``), "shared" (``shared[c]``)."""
         key = (run.run_id, c, encoder, encoder_run.run_id if encoder_run is not None else None)
         if key in self._entries:
+            return self._entries[key]
+        if key in self.known.entries:
+            self._entries[key] = self.known.entries[key]
             return self._entries[key]
         value_ranges = None
         if encoder == "own":
@@ -286,7 +315,7 @@ class _Memo:
             **dict(encoded_metrics(enc, run.data(c), run.config.kde_bandwidth, value_ranges)),
             **dict(self.coverage(run, c)),
         )
-        self._entries[key] = entry
+        self._entries[key] = self.computed.entries[key] = entry
         return entry
 
     def entries(self, runs: Sequence[RunData]) -> dict[str, list[MetricEntry]]:
@@ -312,7 +341,7 @@ def run_metrics(
     "shared" -- ``shared[c]`` from fit_shared_encoders), and the coverage metrics."""
     if encoder not in ENCODER_CHOICES:
         raise ValueError(f"unknown encoder {encoder!r}; known: {', '.join(ENCODER_CHOICES)}")
-    memo = _Memo(joint_lower, joint_upper)
+    memo = Memo(joint_lower, joint_upper)
     return [memo.entry(run, c, encoder, shared=shared) for c in check_run_checkpoints(run, checkpoints)]
 
 
@@ -341,15 +370,33 @@ def table_5_2_columns(variants: Iterable[str]) -> list[EntropyColumn]:
     return columns
 
 
-def _cross_entry(memo: _Memo, by: dict[str, dict[int, RunData]], run: RunData, kind: str, c: int) -> MetricEntry:
-    """``run``'s data under the ``kind`` encoder (Tables 5.2 and 5.3): the own encoder of the same
-    seed's ``kind`` run, the run's own if it is that run, else one fitted on its data."""
+class _Run(Protocol):
+    @property
+    def run_id(self) -> str: ...
+    @property
+    def seed(self) -> int: ...
+
+
+R = TypeVar("R", bound=_Run)
+
+
+def cross_encoder(by: Mapping[str, Mapping[int, R]], run: _Run, kind: str) -> tuple[str, R | None]:
+    """The encoder of ``run``'s data under the ``kind`` encoder (Tables 5.2 and 5.3), as
+    (encoder, encoder run): the own encoder of the same seed's ``kind`` run ("cross"), the run's
+    own if it is that run ("own"), else one fitted on its data (``kind``). ``by`` holds the runs
+    of the tables by variant and seed: their data, or only their ids (a staged evaluation's plan)."""
     owner = by.get(kind, {}).get(run.seed)
     if owner is None:
-        return memo.entry(run, c, kind)  # fitted on the data itself
-    if owner is run:
-        return memo.entry(run, c, "own")
-    return memo.entry(run, c, "cross", encoder_run=owner)
+        return kind, None  # fitted on the data itself
+    if owner.run_id == run.run_id:
+        return "own", None
+    return "cross", owner
+
+
+def _cross_entry(memo: Memo, by: dict[str, dict[int, RunData]], run: RunData, kind: str, c: int) -> MetricEntry:
+    """``run``'s data under the ``kind`` encoder (Tables 5.2 and 5.3), by ``cross_encoder``."""
+    encoder, owner = cross_encoder(by, run, kind)
+    return memo.entry(run, c, encoder, encoder_run=owner)
 
 
 def _summary_source(entries: Sequence[MetricEntry]) -> str:
@@ -376,13 +423,13 @@ def _by_seed(seeds: dict[int, RunData]) -> list[RunData]:
 
 
 def _column_entry(
-    memo: _Memo, by: dict[str, dict[int, RunData]], col: EntropyColumn, run: RunData, c: int
+    memo: Memo, by: dict[str, dict[int, RunData]], col: EntropyColumn, run: RunData, c: int
 ) -> MetricEntry:
     """``run``'s entry in the Table 5.2 column ``col``: on its own encoder, or under the column's kind."""
     return memo.entry(run, c, "own") if col.encoder == "own" else _cross_entry(memo, by, run, col.encoder, c)
 
 
-def _table_5_2_row(memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequence[EntropyColumn], c: int) -> StatRow:
+def _table_5_2_row(memo: Memo, by: dict[str, dict[int, RunData]], columns: Sequence[EntropyColumn], c: int) -> StatRow:
     """Table 5.2 at checkpoint c: entropy per compressed dimension (Eq. 5.1) of each column's data."""
     cells = {}
     for col in columns:
@@ -391,7 +438,7 @@ def _table_5_2_row(memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequ
     return StatRow(checkpoint=c, cells=cells)
 
 
-def _table_5_3_row(memo: _Memo, by: dict[str, dict[int, RunData]], c: int) -> CrossRow:
+def _table_5_3_row(memo: Memo, by: dict[str, dict[int, RunData]], c: int) -> CrossRow:
     """Table 5.3 at checkpoint c: mean density (Eq. 5.2) of every variant's data under every encoder kind."""
     cells = []
     for kind in ENCODER_KINDS:
@@ -415,7 +462,7 @@ def _table_5_6_columns(by: dict[str, dict[int, RunData]]) -> list[Column]:
     return [Column(key=v, label=LABELS[v]) for v in ("autoencoder", "pca") if v in by]
 
 
-def _table_5_6_row(memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequence[Column], c: int) -> StatRow:
+def _table_5_6_row(memo: Memo, by: dict[str, dict[int, RunData]], columns: Sequence[Column], c: int) -> StatRow:
     """Table 5.6 at checkpoint c: reconstruction MSE (Eq. 5.3) of each novelty variant's own encoder on its data."""
     cells = {}
     for col in columns:
@@ -424,7 +471,7 @@ def _table_5_6_row(memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequ
     return StatRow(checkpoint=c, cells=cells)
 
 
-def _shared_encoder_row(memo: _Memo, by: dict[str, dict[int, RunData]], shared: SharedEncoders, c: int) -> SharedRow:
+def _shared_encoder_row(memo: Memo, by: dict[str, dict[int, RunData]], shared: SharedEncoders, c: int) -> SharedRow:
     """The shared-encoder table at checkpoint c: every run on one PCA (``shared[c]``) and fixed bins."""
     cells = {}
     for v, seeds in by.items():
@@ -449,7 +496,7 @@ class _EncoderRows:
 
 
 def _encoder_rows(
-    memo: _Memo,
+    memo: Memo,
     runs: Sequence[RunData],
     by: dict[str, dict[int, RunData]],
     columns_52: Sequence[EntropyColumn],
@@ -481,7 +528,7 @@ class _EncoderTables:
 
 
 def _encoder_tables(
-    memo: _Memo, runs: Sequence[RunData], by: dict[str, dict[int, RunData]], cps: Sequence[int]
+    memo: Memo, runs: Sequence[RunData], by: dict[str, dict[int, RunData]], cps: Sequence[int]
 ) -> _EncoderTables:
     """The tables of the codes of the runs ``by`` variant and seed, at each checkpoint."""
     columns_52, columns_56 = table_5_2_columns(by), _table_5_6_columns(by)
@@ -526,7 +573,7 @@ def _coverage_stats(runs: Sequence[RunData], covs: Sequence[CoverageMetrics]) ->
     return CoverageMeasures[SeedStat](**{m: seed_stat([v[m] for v in values], ids) for m in COVERAGE_MEASURES})
 
 
-def _coverage_row(memo: _Memo, by: dict[str, dict[int, RunData]], c: int) -> CoverageRow:
+def _coverage_row(memo: Memo, by: dict[str, dict[int, RunData]], c: int) -> CoverageRow:
     """Coverage at checkpoint c: encoder-independent measures, best variant, comparisons against spread."""
     per_variant = {}
     for v, seeds in by.items():
@@ -565,7 +612,7 @@ def _coverage_row(memo: _Memo, by: dict[str, dict[int, RunData]], c: int) -> Cov
     )
 
 
-def _coverage_table(memo: _Memo, by: dict[str, dict[int, RunData]], cps: Sequence[int]) -> CoverageTable:
+def _coverage_table(memo: Memo, by: dict[str, dict[int, RunData]], cps: Sequence[int]) -> CoverageTable:
     """The coverage comparisons of the runs ``by`` variant and seed, at each checkpoint."""
     return CoverageTable(
         measures=list(COVERAGE_MEASURES),
@@ -599,7 +646,7 @@ def _sweep_choices(mode: GridMode) -> dict[str, str]:
     }
 
 
-def _sweep_measures(memo: _Memo, run: RunData, c: int) -> dict[str, int | float | None]:
+def _sweep_measures(memo: Memo, run: RunData, c: int) -> dict[str, int | float | None]:
     """Every measure of a sweep for one run at checkpoint c, under the run's own config."""
     entry = memo.entry(run, c, "own" if run.variant in NOVELTY_VARIANTS else SWEEP_ENCODER_KIND)
     return {
@@ -617,10 +664,10 @@ def _in_order(values: Iterable[Any]) -> list[Any]:
     return sorted(distinct) if numbers else distinct
 
 
-def sweep_section(runs: Sequence[RunData], sweep: SweepSpec, c: int, memo: _Memo | None = None) -> SweepSection:
+def sweep_section(runs: Sequence[RunData], sweep: SweepSpec, c: int, memo: Memo | None = None) -> SweepSection:
     """Each measure (SWEEP_MEASURES) against each value of each swept field, per variant, at
     checkpoint c: mean ± sample sd over the runs at the value (``SWEEP_MEMBERS[sweep.mode]``)."""
-    memo = memo or _Memo(None, None)
+    memo = memo or Memo(None, None)
     measured = {r.run_id: _sweep_measures(memo, r, c) for r in sorted(runs, key=run_order)}
     curves = []
     for field in sweep.fields:
@@ -678,7 +725,7 @@ class FigureInputs:
 
 
 def _latent_columns(
-    memo: _Memo, by: dict[str, dict[int, RunData]], columns: Sequence[EntropyColumn], c: int
+    memo: Memo, by: dict[str, dict[int, RunData]], columns: Sequence[EntropyColumn], c: int
 ) -> list[LatentColumn]:
     """Fig. 5.5: each Table 5.2 column's data of its lowest seed at checkpoint c, on the column's encoder."""
     latent = []
@@ -705,7 +752,7 @@ def _coverage_over_episodes(
 
 
 def _figure_inputs(
-    memo: _Memo,
+    memo: Memo,
     runs: Sequence[RunData],
     by: dict[str, dict[int, RunData]],
     cps: list[int],
@@ -762,6 +809,7 @@ def _assemble_report(
 class ExperimentEvaluation:
     report: Report
     figures: FigureInputs
+    computed: Known  # the entries and coverage this evaluation computed (not taken from ``known``)
 
 
 def evaluate_experiment(
@@ -770,25 +818,27 @@ def evaluate_experiment(
     joint_lower: np.ndarray | None = None,
     joint_upper: np.ndarray | None = None,
     sweep: SweepSpec | None = None,
+    known: Known | None = None,
 ) -> ExperimentEvaluation:
     """The report of one experiment (all runs, all variants present, any seeds): Tables 5.2, 5.3,
     5.6, a shared-encoder table, coverage comparisons and the per-run metrics; and its figures'
     inputs, each encoder fitted once for both. With a ``sweep``, the tables and figures are of
-    the runs at its reference point and the sweep section of every run."""
+    the runs at its reference point and the sweep section of every run. What ``known`` holds is
+    taken from there (evaluation/stages.py computed it), so the report is the same either way."""
     cps = check_runs_checkpoints(runs, checkpoints)
     every_run = list(runs)
     if sweep is not None:
         runs = [r for r in runs if sweep.points[r.run_id] == sweep.reference_point]
     by = runs_by_variant(runs)
     check_compatible(runs)
-    memo = _Memo(joint_lower, joint_upper)
+    memo = Memo(joint_lower, joint_upper, known)
     tables = _encoder_tables(memo, runs, by, cps)
     coverage = _coverage_table(memo, by, cps)
     # Fig. 5.5: the columns of Table 5.2 at the last checkpoint with encoder tables.
     latent = _latent_columns(memo, by, tables.table_5_2.columns, max(tables.checkpoints)) if tables.checkpoints else []
     section = None if sweep is None else sweep_section(every_run, sweep, max(cps), memo)
     report = _assemble_report(cps, by, tables, coverage, memo.entries(every_run), section)
-    return ExperimentEvaluation(report, _figure_inputs(memo, runs, by, cps, latent, section))
+    return ExperimentEvaluation(report, _figure_inputs(memo, runs, by, cps, latent, section), memo.computed)
 
 
 def experiment_report(

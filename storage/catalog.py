@@ -7,6 +7,8 @@ halves of what it holds:
   episode, and the status changes of storage/states.py;
 * the results (storage/results.py): the stored pairs, control steps, episodes and checkpoints,
   and the caches of metric values and reports;
+* the evaluation's jobs (storage/evaluation_queue.py): the stages of an experiment's
+  evaluation, queued and leased like runs, their results stored with their end;
 * the event log (storage/events.py): one event per change of a run, which the queue appends in
   the change's own transaction.
 
@@ -16,6 +18,7 @@ The records and errors its methods hand out are importable from here.
 from __future__ import annotations
 
 from storage.database import UnopenableDatabase
+from storage.evaluation_queue import EvaluationClaim, EvaluationJob, EvaluationQueue
 from storage.events import EventLog
 from storage.queue import (
     Claim,
@@ -34,6 +37,8 @@ from storage.states import IllegalTransition
 __all__ = [
     "Catalog",
     "Claim",
+    "EvaluationClaim",
+    "EvaluationJob",
     "ExperimentActive",
     "ExperimentRecord",
     "IllegalTransition",
@@ -46,5 +51,5 @@ __all__ = [
 ]
 
 
-class Catalog(RunQueue, Results, EventLog):
+class Catalog(RunQueue, EvaluationQueue, Results, EventLog):
     """One DuckDB file: its queue, its results and its event log, over one connection and one write lock."""

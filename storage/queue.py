@@ -8,8 +8,9 @@
 * **What is durable when.** ``store_episode`` commits an episode's pairs, its control-step
   trajectory, its episode row, the strategy checkpoint and the run's progress in one
   transaction: an episode is stored whole or not at all, and a committed episode survives a
-  crash of any process (DuckDB's write-ahead log). A run resumes after its last committed
-  episode, from the checkpoint stored with it.
+  crash of any process (DuckDB's write-ahead log). Episodes of other runs handed in meanwhile
+  share that transaction (group commit); none is answered before it is committed. A run
+  resumes after its last committed episode, from the checkpoint stored with it.
 * **Leases.** A claim holds the run for ``lease_seconds``; every stored episode and every
   renewal extends it. A holder that stops renewing loses its attempt (``expire_leases``), and so
   do the attempts left running by a process that is gone (``requeue_orphans``).
@@ -25,9 +26,11 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import threading
 import uuid
 from collections.abc import Sized
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import duckdb
@@ -54,7 +57,7 @@ EXPERIMENT_COLUMNS = "id, name, spec_hash, spec, created_at, tags, notes"
 FAILURES = (Outcome.LOST, Outcome.ERROR)  # the outcomes that use up one of a run's attempts
 # Every table holding rows of a run, and the tables keyed by experiment, that a delete empties.
 RUN_TABLES = ("pairs", "control_steps", "checkpoints", "episodes", "attempts", "metrics")
-EXPERIMENT_TABLES = ("reports", "events")
+EXPERIMENT_TABLES = ("reports", "events", "evaluation_jobs")
 
 
 class StaleAttempt(Exception):
@@ -164,9 +167,14 @@ def _marks(values: Sized) -> str:
     return ", ".join("?" * len(values))
 
 
-def _insert(cur: duckdb.DuckDBPyConnection, table: str, row: dict[str, Any]) -> None:
-    """One row, by column name (the columns left out take their default: NULL, or the queue order)."""
-    cur.execute(f"INSERT INTO {table} ({', '.join(row)}) VALUES ({_marks(row)})", list(row.values()))
+def _insert(cur: duckdb.DuckDBPyConnection, table: str, *rows: dict[str, Any]) -> None:
+    """Rows of the same columns, by column name, in one statement (the columns left out take their
+    default: NULL, or the queue order)."""
+    columns = list(rows[0])
+    values = ", ".join(f"({_marks(columns)})" for _ in rows)
+    cur.execute(
+        f"INSERT INTO {table} ({', '.join(columns)}) VALUES {values}", [row[c] for row in rows for c in columns]
+    )
 
 
 def _experiment_status_sql() -> str:
@@ -212,7 +220,96 @@ def _run_filter(
     )
 
 
+CURRENT_COLUMNS = "status, attempts, episodes_done, episodes_total, cancel_requested, max_attempts"
+
+
+def _fenced(run_id: str, attempt: int, row: tuple | None) -> tuple:
+    """The run's ``CURRENT_COLUMNS`` if ``attempt`` is its running attempt; else ``StaleAttempt``."""
+    if row is None or row[0] != RunStatus.RUNNING or row[1] != attempt:
+        raise StaleAttempt(f"run {run_id} attempt {attempt} is not the running attempt")
+    return row
+
+
+@dataclass(eq=False)
+class _Upload:
+    """An episode handed to ``store_episode``, and once committed or refused its outcome: whether
+    its run should stop, or the error."""
+
+    run_id: str
+    attempt: int
+    result: NewEpisode
+    lease_seconds: float
+    summary: dict[str, Any]
+    outcome: bool | Exception | None = None
+
+
+def _first_of_each_run(waiting: list[_Upload]) -> tuple[list[_Upload], list[_Upload]]:
+    """The uploads of one commit (the first waiting of each run, the order kept) and the rest."""
+    runs: set[str] = set()
+    batch, rest = [], []
+    for upload in waiting:
+        (rest if upload.run_id in runs else batch).append(upload)
+        runs.add(upload.run_id)
+    return batch, rest
+
+
+def _next_episode(upload: _Upload, row: tuple | None) -> bool:
+    """Whether the run should stop, if ``upload`` is its running attempt's next episode (``row``:
+    the run's ``CURRENT_COLUMNS``); else ``StaleAttempt``."""
+    _, _, done, total, cancel, _ = _fenced(upload.run_id, upload.attempt, row)
+    episode = upload.result.episode
+    if episode != done or episode >= total:
+        raise StaleAttempt(f"run {upload.run_id} expects episode {done}, got {episode}")
+    return bool(cancel)
+
+
+def _write_episodes(cur: duckdb.DuckDBPyConnection, uploads: list[_Upload], stored: dt.datetime) -> None:
+    """The rows of episodes of distinct runs, each its run's next: pairs, control steps, episode
+    rows, checkpoints, the runs' progress and leases, and one event each."""
+    results = [u.result for u in uploads]
+    cur.from_arrow(pa.concat_tables([r.pairs for r in results])).insert_into("pairs")
+    cur.from_arrow(pa.concat_tables([r.control_steps for r in results])).insert_into("control_steps")
+    rows = [
+        {
+            "run_id": u.run_id,
+            "episode": u.result.episode,
+            "attempt": u.attempt,
+            "stored_at": stored,
+            "seconds": u.result.timings.get("total", 0.0),
+            "physics_s": u.result.timings.get("physics", 0.0),
+            "decide_s": u.result.timings.get("decide", 0.0),
+            "fit_s": u.result.timings.get("fit", 0.0),
+            "train_losses": list(u.result.train_losses),
+            "peak_rss_mb": u.result.timings.get("peak_rss_mb"),
+        }
+        for u in uploads
+    ]
+    _insert(cur, "episodes", *rows)
+    _insert(
+        cur,
+        "checkpoints",
+        *({"run_id": u.run_id, "episode": u.result.episode, "state": u.result.checkpoint} for u in uploads),
+    )
+    leases = [(u.run_id, stored + dt.timedelta(seconds=u.lease_seconds)) for u in uploads]
+    cur.execute(
+        "UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = leases.lease, updated_at = ? "
+        f"FROM (VALUES {', '.join(['(?, ?)'] * len(leases))}) AS leases(id, lease) WHERE runs.id = leases.id",
+        [stored, *(value for lease in leases for value in lease)],
+    )
+    extras = [
+        {"episode": row["episode"], "attempt": row["attempt"], "seconds": row["seconds"], **u.summary}
+        for row, u in zip(rows, uploads, strict=True)
+    ]
+    events.record_runs(cur, [u.run_id for u in uploads], events.EPISODE, stored, extras)
+
+
 class RunQueue(Database):
+    def __init__(self, path: str | Path, **options: Any) -> None:
+        super().__init__(path, **options)
+        self._waiting: list[_Upload] = []  # episodes handed in, not yet taken by a commit
+        self._waiting_lock = threading.Lock()
+        self._storing = threading.Lock()  # held by the thread committing the waiting episodes
+
     # -- experiments and runs --------------------------------------------------------------
     def create_experiment(
         self,
@@ -335,9 +432,10 @@ class RunQueue(Database):
 
     def delete_experiment(self, experiment_id: str) -> bool:
         """Remove an experiment, its runs and everything stored for them (pairs, control steps,
-        episodes, attempts, checkpoints, cached metrics and reports, event-log rows) in one
-        transaction; returns whether it existed. Raises ``ExperimentActive`` while any of its
-        runs is queued or running (nothing is removed then)."""
+        episodes, attempts, checkpoints, cached metrics and reports, evaluation jobs, event-log
+        rows) in one transaction; returns whether it existed. Raises ``ExperimentActive`` while
+        any of its runs is queued or running, or an evaluation job of it runs (nothing is removed
+        then; its queued evaluation jobs go with it)."""
         runs = "SELECT id FROM runs WHERE experiment_id = ?"
         with self._transaction() as cur:
             if not cur.execute("SELECT count(*) FROM experiments WHERE id = ?", [experiment_id]).fetchall()[0][0]:
@@ -350,6 +448,19 @@ class RunQueue(Database):
             if active:
                 counts = ", ".join(f"{n} {status}" for status, n in active)
                 raise ExperimentActive(f"experiment {experiment_id} has runs not yet ended ({counts}); cancel it first")
+            evaluating = cur.execute(
+                "SELECT count(*) FROM evaluation_jobs WHERE experiment_id = ? AND status = 'running'", [experiment_id]
+            ).fetchall()[0][0]
+            if evaluating:
+                raise ExperimentActive(
+                    f"experiment {experiment_id} is being evaluated ({evaluating} evaluation jobs running); "
+                    "delete it once they end"
+                )
+            cur.execute(
+                "DELETE FROM evaluation_attempts WHERE job_id IN "
+                "(SELECT id FROM evaluation_jobs WHERE experiment_id = ?)",
+                [experiment_id],
+            )
             for table in RUN_TABLES:
                 cur.execute(f"DELETE FROM {table} WHERE run_id IN ({runs})", [experiment_id])
             for table in EXPERIMENT_TABLES:
@@ -454,7 +565,7 @@ class RunQueue(Database):
 
     def attempts(self, run_id: str) -> list[dict[str, Any]]:
         cur = self._cursor().execute(
-            "SELECT attempt, worker, first_episode, started_at, finished_at, outcome, error FROM attempts "
+            "SELECT attempt, worker, node, first_episode, started_at, finished_at, outcome, error FROM attempts "
             "WHERE run_id = ? ORDER BY attempt",
             [run_id],
         )
@@ -498,16 +609,8 @@ class RunQueue(Database):
         return Claim(run, attempt)
 
     def _current(self, cur: duckdb.DuckDBPyConnection, run_id: str, attempt: int) -> tuple:
-        row = first(
-            cur.execute(
-                "SELECT status, attempts, episodes_done, episodes_total, cancel_requested, max_attempts "
-                "FROM runs WHERE id = ?",
-                [run_id],
-            ).fetchall()
-        )
-        if row is None or row[0] != RunStatus.RUNNING or row[1] != attempt:
-            raise StaleAttempt(f"run {run_id} attempt {attempt} is not the running attempt")
-        return row
+        row = first(cur.execute(f"SELECT {CURRENT_COLUMNS} FROM runs WHERE id = ?", [run_id]).fetchall())
+        return _fenced(run_id, attempt, row)
 
     def resume_point(self, run_id: str) -> tuple[int, bytes | None]:
         """(episodes stored, the checkpoint written with the last one: None before the first)."""
@@ -532,11 +635,15 @@ class RunQueue(Database):
             )
             return bool(row[4])
 
-    def set_worker(self, run_id: str, attempt: int, worker: str) -> None:
+    def set_worker(self, run_id: str, attempt: int, worker: str, node: str | None) -> None:
+        """Who runs the attempt, and on which node (a Ray node id; the host for the local pool)."""
         with self._transaction() as cur:
             self._current(cur, run_id, attempt)
             cur.execute("UPDATE runs SET worker = ? WHERE id = ?", [worker, run_id])
-            cur.execute("UPDATE attempts SET worker = ? WHERE run_id = ? AND attempt = ?", [worker, run_id, attempt])
+            cur.execute(
+                "UPDATE attempts SET worker = ?, node = ? WHERE run_id = ? AND attempt = ?",
+                [worker, node, run_id, attempt],
+            )
 
     def store_episode(
         self,
@@ -548,45 +655,59 @@ class RunQueue(Database):
     ) -> bool:
         """Commit one whole episode of the run's current attempt; returns whether the run should
         stop (cancel requested). ``summary`` (numbers such as per-episode metrics) goes into the
-        episode's event."""
-        episode, timings = result.episode, result.timings
+        episode's event. The episodes that threads hand in while a commit runs wait for the next
+        one and go in together (group commit): one transaction of a few statements for them all,
+        each episode whole in it; each call returns once its own episode is committed, or raises
+        what refused it (``StaleAttempt``) or failed it."""
+        upload = _Upload(run_id, attempt, result, lease_seconds, summary or {})
+        with self._waiting_lock:
+            self._waiting.append(upload)
+        with self._storing:
+            while upload.outcome is None:
+                with self._waiting_lock:
+                    batch, self._waiting = _first_of_each_run(self._waiting)
+                self._settle(batch)
+        if isinstance(upload.outcome, Exception):
+            raise upload.outcome
+        return upload.outcome
+
+    def _settle(self, batch: list[_Upload]) -> None:
+        """Commit ``batch`` and give each upload its outcome; should the transaction fail, each
+        is committed again alone, so that an episode's failure is its own."""
+        try:
+            outcomes = self._commit_episodes(batch)
+        except Exception as exc:
+            if len(batch) > 1:
+                for upload in batch:
+                    self._settle([upload])
+                return
+            outcomes = [exc]
+        except BaseException:  # the committing thread is stopped: the others must not wait for it
+            for upload in batch:
+                upload.outcome = RuntimeError("the commit of this episode was interrupted")
+            raise
+        for upload, outcome in zip(batch, outcomes, strict=True):
+            upload.outcome = outcome
+
+    def _commit_episodes(self, batch: list[_Upload]) -> list[bool | Exception]:
+        """One transaction storing the uploads (of distinct runs) that are their run's running
+        attempt and next episode; the others are refused with ``StaleAttempt``."""
         with self._transaction() as cur:
-            _, _, done, total, cancel, _ = self._current(cur, run_id, attempt)
-            if episode != done or episode >= total:
-                raise StaleAttempt(f"run {run_id} expects episode {done}, got {episode}")
-            cur.register("_pairs", result.pairs)
-            cur.register("_control", result.control_steps)
-            try:
-                cur.execute("INSERT INTO pairs SELECT * FROM _pairs")
-                cur.execute("INSERT INTO control_steps SELECT * FROM _control")
-            finally:
-                cur.unregister("_pairs")
-                cur.unregister("_control")
-            stored = now()
-            _insert(
-                cur,
-                "episodes",
-                {
-                    "run_id": run_id,
-                    "episode": episode,
-                    "attempt": attempt,
-                    "stored_at": stored,
-                    "seconds": timings.get("total", 0.0),
-                    "physics_s": timings.get("physics", 0.0),
-                    "decide_s": timings.get("decide", 0.0),
-                    "fit_s": timings.get("fit", 0.0),
-                    "train_losses": list(result.train_losses),
-                    "peak_rss_mb": timings.get("peak_rss_mb"),
-                },
-            )
-            _insert(cur, "checkpoints", {"run_id": run_id, "episode": episode, "state": result.checkpoint})
-            cur.execute(
-                "UPDATE runs SET episodes_done = episodes_done + 1, lease_expires_at = ?, updated_at = ? WHERE id = ?",
-                [stored + dt.timedelta(seconds=lease_seconds), stored, run_id],
-            )
-            episode_event = {"episode": episode, "attempt": attempt, "seconds": timings.get("total", 0.0)}
-            events.record(cur, run_id, events.EPISODE, stored, {**episode_event, **(summary or {})})
-            return bool(cancel)
+            rows = cur.execute(
+                f"SELECT id, {CURRENT_COLUMNS} FROM runs WHERE list_contains(?, id)", [[u.run_id for u in batch]]
+            ).fetchall()
+            current = {row[0]: row[1:] for row in rows}
+            outcomes: list[bool | Exception] = []
+            accepted = []
+            for upload in batch:
+                try:
+                    outcomes.append(_next_episode(upload, current.get(upload.run_id)))
+                    accepted.append(upload)
+                except StaleAttempt as exc:
+                    outcomes.append(exc)
+            if accepted:
+                _write_episodes(cur, accepted, now())
+        return outcomes
 
     def finish_attempt(self, run_id: str, attempt: int, outcome: Outcome, error: str | None = None) -> RunRecord:
         """End the current attempt (see ``Outcome``): ``succeeded`` (every episode stored) and

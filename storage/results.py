@@ -151,13 +151,16 @@ class Results(Database):
             )
 
     def forget_results(self, experiment_id: str) -> None:
-        """Drops the stored metrics of the experiment's runs and its reports and figures, so the
-        next request computes them from the pairs (what a first report costs,
+        """Drops the stored metrics of the experiment's runs, its reports and figures and its
+        evaluation jobs, so the next evaluation computes them from the pairs (what a first report costs,
         benchmarks/bench_report.py). Nothing else changes."""
         with self._transaction() as cur:
             runs = "SELECT id FROM runs WHERE experiment_id = ?"
             cur.execute(f"DELETE FROM metrics WHERE run_id IN ({runs})", [experiment_id])
             cur.execute("DELETE FROM reports WHERE experiment_id = ?", [experiment_id])
+            jobs = "SELECT id FROM evaluation_jobs WHERE experiment_id = ?"
+            cur.execute(f"DELETE FROM evaluation_attempts WHERE job_id IN ({jobs})", [experiment_id])
+            cur.execute("DELETE FROM evaluation_jobs WHERE experiment_id = ?", [experiment_id])
 
     def get_report(self, experiment_id: str, key: str, version: str, data_key: str) -> bytes | None:
         row = first(

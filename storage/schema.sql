@@ -47,8 +47,10 @@ CREATE TABLE IF NOT EXISTS attempts (
     finished_at    TIMESTAMPTZ,
     outcome        VARCHAR,
     error          VARCHAR,
+    node           VARCHAR,   -- where the attempt ran: a Ray node id, or the host for the local pool
     PRIMARY KEY (run_id, attempt)
 );
+ALTER TABLE attempts ADD COLUMN IF NOT EXISTS node VARCHAR;  -- files written before it existed
 CREATE TABLE IF NOT EXISTS episodes (
     run_id        VARCHAR NOT NULL,
     episode       INTEGER NOT NULL,
@@ -105,13 +107,47 @@ CREATE TABLE IF NOT EXISTS reports (
     PRIMARY KEY (experiment_id, key)
 );
 -- The event log of the server-sent event streams (storage/events.py): one row per change of a
--- run, appended in the transaction that made it; id is the stream's event id.
+-- run, appended in the transaction that made it, or of an experiment's evaluation; id is the
+-- stream's event id.
 CREATE SEQUENCE IF NOT EXISTS event_order;
 CREATE TABLE IF NOT EXISTS events (
     id             BIGINT PRIMARY KEY,
     experiment_id  VARCHAR,
-    run_id         VARCHAR NOT NULL,
-    kind           VARCHAR NOT NULL,   -- 'run' (status, attempts, cancel request) or 'episode' (one stored)
+    run_id         VARCHAR,            -- NULL: an evaluation event
+    kind           VARCHAR NOT NULL,   -- 'run' (status, attempts, cancel request), 'episode' (one stored), 'evaluation'
     logged_at      TIMESTAMPTZ NOT NULL,
-    data           JSON NOT NULL       -- the run's state after the change (+ an episode's numbers)
+    data           JSON NOT NULL       -- the run's state after the change (+ an episode's numbers), or the progress
+);
+ALTER TABLE events ALTER run_id DROP NOT NULL;  -- files written before evaluation events existed
+-- The evaluation's jobs (storage/evaluation_queue.py): the stages of an experiment's evaluation, queued,
+-- leased and ended like runs; their results go into metrics and reports with their end.
+CREATE SEQUENCE IF NOT EXISTS evaluation_order;
+CREATE TABLE IF NOT EXISTS evaluation_jobs (
+    id                VARCHAR PRIMARY KEY,  -- experiment, stage and what it is of: enqueued once
+    queue_order       BIGINT NOT NULL DEFAULT nextval('evaluation_order'),
+    experiment_id     VARCHAR NOT NULL,
+    stage             VARCHAR NOT NULL,     -- 'run', 'seed' or 'experiment'
+    spec              JSON NOT NULL,
+    status            VARCHAR NOT NULL,
+    attempts          INTEGER NOT NULL,
+    max_attempts      INTEGER NOT NULL,
+    error             VARCHAR,
+    worker            VARCHAR,
+    node              VARCHAR,              -- where the current attempt runs (a Ray node id, or the host)
+    lease_expires_at  TIMESTAMPTZ,
+    created_at        TIMESTAMPTZ NOT NULL,
+    started_at        TIMESTAMPTZ,
+    finished_at       TIMESTAMPTZ,
+    updated_at        TIMESTAMPTZ NOT NULL
+);
+CREATE TABLE IF NOT EXISTS evaluation_attempts (
+    job_id       VARCHAR NOT NULL,
+    attempt      INTEGER NOT NULL,
+    worker       VARCHAR,
+    node         VARCHAR,
+    started_at   TIMESTAMPTZ NOT NULL,
+    finished_at  TIMESTAMPTZ,
+    outcome      VARCHAR,
+    error        VARCHAR,
+    PRIMARY KEY (job_id, attempt)
 );

@@ -79,3 +79,28 @@ def check_transition(old: RunStatus, new: RunStatus) -> None:
     """Raise ``IllegalTransition`` unless a run may go from ``old`` to ``new``."""
     if new not in TRANSITIONS[RunStatus(old)]:
         raise IllegalTransition(f"{old} -> {new}")
+
+
+class EvaluationStatus(StrEnum):
+    """The states of an evaluation job (storage/evaluation_queue.py): queued -> running (a claim);
+    running -> succeeded (its results stored), queued (lost, raised with attempts left, or
+    interrupted) or failed (its attempts used up); failed -> queued (a retry asked for)."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+
+
+EVALUATION_TRANSITIONS: Mapping[EvaluationStatus, frozenset[EvaluationStatus]] = {
+    EvaluationStatus.QUEUED: frozenset({EvaluationStatus.RUNNING}),
+    EvaluationStatus.RUNNING: frozenset({EvaluationStatus.QUEUED, EvaluationStatus.SUCCEEDED, EvaluationStatus.FAILED}),
+    EvaluationStatus.FAILED: frozenset({EvaluationStatus.QUEUED}),
+    EvaluationStatus.SUCCEEDED: frozenset(),
+}
+
+
+def check_evaluation_transition(old: EvaluationStatus, new: EvaluationStatus) -> None:
+    """Raise ``IllegalTransition`` unless an evaluation job may go from ``old`` to ``new``."""
+    if new not in EVALUATION_TRANSITIONS[EvaluationStatus(old)]:
+        raise IllegalTransition(f"evaluation {old} -> {new}")

@@ -107,6 +107,13 @@ QUEUE_METHODS = {
     "finish_attempt",
     "requeue_orphans",
     "expire_leases",
+    # the evaluation jobs' queue (storage/evaluation_queue.py) has the same one manager
+    "claim_evaluation",
+    "renew_evaluation_lease",
+    "set_evaluation_worker",
+    "finish_evaluation",
+    "requeue_orphan_evaluations",
+    "expire_evaluation_leases",
 }
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import threading
+import time
 
 import duckdb
 import pyarrow as pa
@@ -165,6 +167,59 @@ def test_an_episode_is_stored_whole_or_not_at_all(catalog, episodes):
     assert catalog.get_run(run_id).episodes_done == 1
 
 
+def hand_in_together(catalog: Catalog, uploads: dict[str, tuple[int, EpisodeResult]]) -> dict[str, object]:
+    """Store the uploads from a thread each while a commit runs, so that they wait and are committed
+    together; what each store returned or raised."""
+    outcomes: dict[str, object] = {}
+
+    def hand_in(run_id: str) -> None:
+        try:
+            outcomes[run_id] = catalog.store_episode(run_id, *uploads[run_id])
+        except Exception as exc:
+            outcomes[run_id] = exc
+
+    threads = [threading.Thread(target=hand_in, args=(run_id,)) for run_id in uploads]
+    with catalog._storing:  # the commit that runs meanwhile
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 30
+        while len(catalog._waiting) < len(uploads) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    for t in threads:
+        t.join()
+    return outcomes
+
+
+def test_episodes_handed_in_during_a_commit_are_committed_together_each_whole_or_refused(catalog, episodes):
+    runs = new_experiment(catalog, n_runs=5)
+    for _ in runs:
+        catalog.claim_next("w", 60)
+    a, b, stale, early, broken = runs
+    r = episodes[0]
+    uploads = {
+        a: (1, of_run(r, a)),
+        b: (1, of_run(r, b)),
+        stale: (2, of_run(r, stale)),  # not the running attempt
+        early: (1, of_run(episodes[1], early)),  # episode 0 comes first
+    }
+    outcomes = hand_in_together(catalog, uploads)
+    assert outcomes[a] is False and outcomes[b] is False
+    assert isinstance(outcomes[stale], StaleAttempt) and isinstance(outcomes[early], StaleAttempt)
+    assert [catalog.count_pairs(run_id) for run_id in (a, b, stale, early)] == [3, 3, 0, 0]
+    assert [catalog.get_run(run_id).episodes_done for run_id in (a, b, stale, early)] == [1, 1, 0, 0]
+    stored = [e for e in catalog.events_after(0, experiment_id=catalog.get_run(a).experiment_id) if e.kind == "episode"]
+    assert [e.run_id for e in stored] == [a, b] and stored[0].at == stored[1].at  # one commit
+    assert [e.data["episodes_done"] for e in stored] == [1, 1]
+
+    # One episode that fails its insert fails alone: the others of its commit are stored.
+    wrong = dataclasses.replace(of_run(r, broken), control_steps=of_run(r, broken).control_steps.drop_columns(["v7"]))
+    outcomes = hand_in_together(catalog, {a: (1, of_run(episodes[1], a)), broken: (1, wrong)})
+    assert outcomes[a] is False and isinstance(outcomes[broken], Exception)
+    assert not isinstance(outcomes[broken], StaleAttempt)
+    assert catalog.count_pairs(a) == 6 and catalog.count_pairs(broken) == 0
+    assert catalog.get_run(a).episodes_done == 2 and catalog.get_run(broken).episodes_done == 0
+
+
 def test_lost_attempts_are_retried_then_failed_with_the_reason(catalog, episodes):
     (run_id,) = new_experiment(catalog, max_attempts=2)
     catalog.claim_next("w", 60)
@@ -278,11 +333,16 @@ def test_deleting_an_experiment_removes_all_it_stored_and_nothing_else(catalog, 
     for run_id, experiment_id in ((gone[0], gone_id), (kept[0], kept_id)):
         catalog.put_metrics(run_id, 2, "pca", "v", "k", {"x": 1})
         catalog.put_report(experiment_id, "report:2", "v", "k", b"{}")
+        catalog.enqueue_evaluation(f"{experiment_id}/run/{run_id}/c2", experiment_id, "run", {}, 1)
+        claim = catalog.claim_evaluation("w", 60)
+        catalog.finish_evaluation(claim.job.id, claim.attempt, error="an attempt on record")
     kept_before = _rows(catalog, kept_id, kept)
     assert all(kept_before.values()) and all(_rows(catalog, gone_id, gone).values())
 
+    gone_jobs = [j.id for j in catalog.evaluation_jobs(gone_id)]
     assert catalog.delete_experiment(gone_id) is True
     assert not any(_rows(catalog, gone_id, gone).values())
+    assert gone_jobs and all(catalog.evaluation_attempts(j) == [] for j in gone_jobs)
     assert _rows(catalog, kept_id, kept) == kept_before
     assert catalog.get_experiment(gone_id) is None and catalog.get_run(gone[0]) is None
     assert catalog.delete_experiment(gone_id) is False  # unknown now

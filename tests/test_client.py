@@ -4,8 +4,11 @@ SANEX_URL and SANEX_TOKEN as a user sets them, one error type carrying the servi
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 import subprocess
+import time
 import zipfile
 from importlib import metadata
 from pathlib import Path
@@ -13,8 +16,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from service.client.http_client import Client, ServiceError
-from tests.helpers.server import SANEX, served_pairs
+from service.client.http_client import Client, EvaluationFailed, NotReady, ServiceError
+from tests.helpers.server import SANEX, served_pairs, wait_experiment, wait_for, wait_report
 
 ROOT = Path(__file__).resolve().parent.parent
 TOKEN = "client-test-token-0123456789"
@@ -136,3 +139,72 @@ def test_the_client_and_the_cli_delete_an_experiment_that_has_ended(idle):
                 sanex.experiment(exp["id"])
             assert gone.value.status == 404
         assert cli(idle, "rm", by_cli["id"], token="").returncode == 2  # no such experiment any more
+
+
+def test_the_client_waits_for_the_evaluation_jobs_that_compute_the_report(serve, tmp_path):
+    """A service with no embedded worker runs no evaluation job (a standalone worker ran the run):
+    the report is not stored, at once or after a timeout; a service with a worker computes it."""
+    data = tmp_path / "data"
+    queued = serve(data, workers=0)
+    with Client(queued.url) as sanex:
+        exp = sanex.submit({**SMALL, "seeds": [0], "name": "evaluated later"})
+        env = {**queued.env, "SANEX_URL": queued.url}
+        subprocess.run([SANEX, "worker", "--max-jobs", "1"], env=env, check=True, timeout=300, capture_output=True)
+        assert sanex.experiment(exp["id"])["status"] == "succeeded"
+        with pytest.raises(NotReady) as at_once:
+            sanex.report(exp["id"], wait=False)
+        evaluation = at_once.value.evaluation
+        assert evaluation["status"] == "pending" and evaluation["jobs_total"] > evaluation["jobs_done"] == 0
+        assert at_once.value.retry_after == 5  # the service's Retry-After
+        assert sanex.evaluation(exp["id"]) == evaluation
+        seen, start = [], time.monotonic()
+        with pytest.raises(NotReady):
+            sanex.figure(exp["id"], "coverage", "png", tmp_path / "coverage.png", timeout=1.0, progress=seen.append)
+        assert seen == [evaluation] and 1.0 <= time.monotonic() - start < 5
+        assert not (tmp_path / "coverage.png").exists()
+    queued.stop()
+    computing = serve(data, workers=1)
+    with Client(computing.url) as sanex:
+        assert sanex.report(exp["id"], timeout=300)["checkpoints"] == [1, 2]
+        assert sanex.evaluation(exp["id"])["status"] == "succeeded"
+        path = sanex.figure(exp["id"], "coverage", "png", tmp_path / "coverage.png", wait=False)
+        assert path.read_bytes().startswith(b"\x89PNG")
+
+
+@pytest.mark.slow
+def test_a_failed_evaluation_is_named_and_the_cli_retries_it(serve):
+    """One attempt per job: killing the worker processes during the experiment stage fails it.
+    The client raises EvaluationFailed with the job, `sanex report` exits 1 naming it and saying
+    how to retry, and `sanex report --retry` queues it again and prints the report."""
+    server = serve(workers=2, env={"SANEX_MAX_ATTEMPTS": "1"})
+    with Client(server.url) as sanex:
+        exp = wait_experiment(sanex.http, sanex.submit({**SMALL, "name": "fails"})["id"])
+        assert wait_report(sanex.http, exp["id"]).status_code == 200
+        # A report no one asked for yet: only its experiment stage is left to compute.
+        with pytest.raises(NotReady):
+            sanex.report(exp["id"], checkpoints=[1], wait=False)
+
+        def failed() -> dict | None:
+            for worker in sanex.http.get("/health").json()["workers"]:
+                if worker["pid"]:
+                    try:
+                        os.kill(worker["pid"], signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
+            evaluation = sanex.evaluation(exp["id"], [1])
+            return evaluation if evaluation["status"] == "failed" else None
+
+        evaluation = wait_for(failed, 120, interval=0.3, what="the evaluation to fail")
+        assert evaluation["jobs_failed"] == 1 and "/experiment/" in evaluation["failed_job"]
+        with pytest.raises(EvaluationFailed) as refused:
+            sanex.report(exp["id"], checkpoints=[1])
+        assert refused.value.status == 409 and refused.value.evaluation == evaluation
+        assert evaluation["failed_job"] in str(refused.value)
+    env = {**server.env, "SANEX_URL": server.url}
+    command = [SANEX, "report", exp["id"], "--checkpoints", "1"]
+    proc = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and evaluation["failed_job"] in proc.stderr
+    assert f"sanex report {exp['id']} --retry" in proc.stderr
+    proc = subprocess.run([*command, "--retry"], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "## Coverage after 1 episode" in proc.stdout

@@ -1,11 +1,14 @@
 """The dashboard in a real headless Chromium (Debian's, driven by Playwright) against a real
-`sanex serve`: submit through the form and watch it finish live, open the report, a figure and
-the Rerun viewer, see the service's 422 beside the field it names, a hostile name shown as text
-everywhere; and on every page no console error and no request to another origin."""
+`sanex serve`: submit through the form and watch it finish live, its evaluation's progress and
+then the report's link, open the report, a figure, a comparison that loads again until its
+report is there, and the Rerun viewer; see the service's 422 beside the field it names, a hostile
+name shown as text everywhere; and on every page no console error and no request to another
+origin."""
 
 from __future__ import annotations
 
 import base64
+import re
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -109,9 +112,24 @@ def test_the_form_shows_the_services_422_beside_the_field_it_names(watched, serv
     assert page.url.endswith("/ui/new")  # nothing submitted: the form stays
 
 
+# What the experiment page's evaluation line showed, each time it changed: its text, and whether
+# the report's links were hidden then.
+RECORD_EVALUATION = """
+document.addEventListener("DOMContentLoaded", () => {
+  const text = document.getElementById("evaluation-progress-text");
+  if (!text) return;
+  window.evaluationShown = [];
+  const links = document.getElementById("report-links");
+  const record = () => window.evaluationShown.push({ text: text.textContent, linksHidden: links.hidden });
+  new MutationObserver(record).observe(text, { childList: true, characterData: true, subtree: true });
+});
+"""
+
+
 @pytest.mark.slow
 def test_the_demo_preset_runs_to_100_percent_live_and_opens_its_report_figures_comparison_and_viewer(watched, server):
     page = watched.page
+    page.add_init_script(RECORD_EVALUATION)
     page.goto(server.url + "/")
     page.click("text=New experiment")
     page.select_option("#preset", "demo")
@@ -129,6 +147,16 @@ def test_the_demo_preset_runs_to_100_percent_live_and_opens_its_report_figures_c
     expect(page.locator('tr[data-run] [data-metric="joint_grid_cells"]').first).not_to_be_empty()
     experiment_page = page.url
 
+    # The evaluation's jobs done of its total while they ran, the report's links only once it is stored.
+    expect(page.locator("#report-link")).to_be_visible()
+    expect(page.locator("#evaluation-status")).to_have_text("succeeded")
+    expect(page.locator("#report-pending")).to_be_hidden()
+    shown = page.evaluate("window.evaluationShown")
+    counts = [re.fullmatch(r"(\d+) of (\d+) jobs done", s["text"]) for s in shown]
+    assert shown and all(counts), shown
+    done, total = int(counts[-1][1]), int(counts[-1][2])
+    assert done == total > 1 and not shown[-1]["linksHidden"]
+    assert any(int(m[1]) < int(m[2]) and s["linksHidden"] for m, s in zip(counts, shown, strict=True)), shown
     page.click("#report-link")
     expect(page.locator("h1")).to_have_text("Experiment report: demo")
     expect(page.locator("figure img")).to_have_count(len(FIGURE_NAMES))
@@ -141,6 +169,10 @@ def test_the_demo_preset_runs_to_100_percent_live_and_opens_its_report_figures_c
     page.click("text=with other experiments")
     page.select_option('select[name="measure"]', "ee_voxels")
     page.click('form.compare button[type="submit"]')
+    # Its report at the last checkpoint alone is not the experiment's: asked for now, and the page
+    # loads again by itself until it is there.
+    expect(page.locator(".field-error").first).to_contain_text("being computed")
+    expect(page.locator("body")).to_have_attribute("data-reload-after", re.compile(r"\d+"))
     expect(page.locator("table.comparison tbody tr")).to_have_count(5)  # the strategies side by side
     expect(page.locator("#comparison-figure rect")).to_have_count(5)
 
@@ -168,7 +200,7 @@ def test_a_hostile_name_shows_as_text_on_every_page_and_never_runs(watched, serv
         "/?name=script": f'tr[data-experiment="{exp["id"]}"] td a',
         f"/ui/experiments/{exp['id']}": "h1",
         f"/ui/runs/{exp['runs'][0]['id']}": "main p a",
-        f"/ui/compare?experiment={exp['id']}": "table.comparison th",
+        f"/ui/compare?experiment={exp['id']}": "table.comparison th",  # it loads again until its report is there
         f"/experiments/{exp['id']}/report?format=html": "h1",
     }
     for path, where in pages.items():

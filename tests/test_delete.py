@@ -1,6 +1,7 @@
 """Deleting an experiment through a real `sanex serve` with real workers: refused while it runs,
 then everything it stored is gone from the DuckDB file (pairs, control steps, checkpoints,
-episodes, attempts, cached metrics and reports, event-log rows) and nothing of another one."""
+episodes, attempts, stored metrics and reports, evaluation jobs and their attempts, event-log
+rows) and nothing of another one."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import duckdb
 import pytest
 
 from storage.queue import EXPERIMENT_TABLES, RUN_TABLES
-from tests.helpers.server import wait_experiment
+from tests.helpers.server import wait_experiment, wait_report
 
 CONFIG = {"episodes": 4, "steps_per_episode": 10}
 
@@ -27,6 +28,9 @@ def rows_of(db, experiment_id: str, run_ids: list[str]) -> dict[str, int]:
         for table in EXPERIMENT_TABLES:
             sql = f"SELECT count(*) FROM {table} WHERE experiment_id = ?"
             counts[table] = con.execute(sql, [experiment_id]).fetchall()[0][0]
+        # evaluation jobs' attempts, by their ids (which start with the experiment's)
+        sql = "SELECT count(*) FROM evaluation_attempts WHERE starts_with(job_id, ?)"
+        counts["evaluation_attempts"] = con.execute(sql, [f"{experiment_id}/"]).fetchall()[0][0]
         counts["runs"] = con.execute(f"SELECT count(*) FROM runs WHERE id IN ({marks})", run_ids).fetchall()[0][0]
         counts["experiments"] = con.execute(
             "SELECT count(*) FROM experiments WHERE id = ?", [experiment_id]
@@ -51,10 +55,10 @@ def test_an_experiment_is_deleted_with_all_it_stored_in_one_go_and_nothing_else(
         assert refused.status_code == 409 and "not yet ended" in refused.json()["detail"], refused.text
         for exp in exps.values():
             assert wait_experiment(client, exp["id"])["status"] == "succeeded"
-            # fill the caches: per-run metrics and the report with its figures
+            # fill the caches: per-run metrics, and the report with its figures (its evaluation jobs)
             run_id = exp["runs"][0]["id"]
             assert client.get(f"/runs/{run_id}/metrics", params={"encoder": "pca"}).status_code == 200
-            assert client.get(f"/experiments/{exp['id']}/report", params={"format": "html"}).status_code == 200
+            assert wait_report(client, exp["id"], {"format": "html"}).status_code == 200
         kept_pairs = client.get(f"/runs/{kept['runs'][0]['id']}/pairs", params={"format": "csv"}).text
     server.stop()
     run_ids = {name: [r["id"] for r in exp["runs"]] for name, exp in exps.items()}

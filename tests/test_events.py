@@ -1,6 +1,8 @@
 """The event log behind the server-sent event streams: one event per change of a run, written
-with the change, resumable after any id; and the streams of a real `sanex serve`, where a client
-that reconnects with Last-Event-ID misses nothing and sees nothing twice."""
+with the change, resumable after any id, and the evaluation's progress each time it moves; and
+the streams of a real `sanex serve`, where a client that reconnects with Last-Event-ID misses
+nothing and sees nothing twice, and the evaluation's events come after the runs' until its report
+is stored."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import dataclasses
 import json
 import subprocess
 
+import duckdb
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -15,7 +18,7 @@ import pytest
 from engine.config import ExperimentConfig
 from engine.records import A
 from engine.runner import JobSpec, run_job
-from evaluation.progress import episode_summary
+from evaluation.progress import Coverage, episode_summary
 from service.client.http_client import stream_events
 from storage.catalog import Catalog, NewRun, StaleAttempt
 from tests.helpers.server import SANEX
@@ -83,10 +86,43 @@ def test_every_change_of_a_run_logs_one_event_with_the_state_after_it(catalog, e
     assert catalog.last_event_id(experiment_id=exp.id) == ids[-1]
 
 
+def test_the_evaluations_progress_is_logged_each_time_it_moves_and_only_then(catalog):
+    runs = [NewRun("baseline", 0, CONFIG.model_dump(mode="json"), CONFIG.config_hash(), 2)]
+    exp, _ = catalog.create_experiment("e", {}, "h", runs, code_version="t", package_versions={}, max_attempts=2)
+    queued = catalog.last_event_id(experiment_id=exp.id)
+    running = {"status": "running", "jobs_total": 3, "jobs_done": 1, "jobs_failed": 0, "jobs_running": 1}
+    first = catalog.log_evaluation(exp.id, running)
+    assert first is not None and (first.run_id, first.kind, first.data) == (None, "evaluation", running)
+    assert catalog.log_evaluation(exp.id, dict(running)) is None  # the same progress again: nothing logged
+    done = {**running, "status": "succeeded", "jobs_done": 3, "jobs_running": 0}
+    last = catalog.log_evaluation(exp.id, done)
+    assert last is not None and last.id > first.id > queued
+    assert catalog.events_after(queued, experiment_id=exp.id) == [first, last]
+    assert catalog.latest_evaluation(exp.id) == last and catalog.latest_evaluation(exp.id, up_to=last.id - 1) == first
+    assert catalog.latest_evaluation(exp.id, up_to=queued) is None
+    assert catalog.latest_events(exp.id, "run").keys() == {catalog.list_runs(exp.id)[0].id}
+
+
+def test_a_file_from_before_evaluation_events_takes_them(tmp_path):
+    path = tmp_path / "old.duckdb"
+    old = duckdb.connect(str(path))
+    old.execute(
+        "CREATE TABLE events (id BIGINT PRIMARY KEY, experiment_id VARCHAR, run_id VARCHAR NOT NULL, "
+        "kind VARCHAR NOT NULL, logged_at TIMESTAMPTZ NOT NULL, data JSON NOT NULL)"
+    )
+    old.close()
+    c = Catalog(path)
+    try:
+        event = c.log_evaluation("exp_old", {"status": "pending"})
+        assert event is not None and c.latest_evaluation("exp_old") == event
+    finally:
+        c.close()
+
+
 def test_an_episodes_summary_counts_coverage_over_every_pair_stored_so_far(episodes):
     first, second = episodes
-    alone = episode_summary(first.pairs.slice(0, 0), first.pairs, [])
-    both = episode_summary(first.pairs, second.pairs, second.train_losses)
+    alone, after_first = episode_summary(Coverage.of(first.pairs.slice(0, 0)), first.pairs, [])
+    both, _ = episode_summary(after_first, second.pairs, second.train_losses)
     assert set(alone) == {"joint_grid_cells", "ee_voxels", "mean_abs_action_deg_s"}  # no training, no loss
     assert both["joint_grid_cells"] >= alone["joint_grid_cells"] and both["ee_voxels"] >= alone["ee_voxels"]
     actions = np.column_stack([second.pairs.column(c).to_numpy() for c in A])
@@ -136,6 +172,20 @@ def test_a_client_reconnecting_with_last_event_id_misses_nothing_and_sees_nothin
         assert all({"joint_grid_cells", "ee_voxels", "mean_abs_action_deg_s"} <= d.keys() for d in stored)
         changes = [d["status"] for _, k, d in everything if k == "run" and d["run_id"] == run["id"]]
         assert changes == ["queued", "running", "succeeded"]
+
+    # The evaluation's progress as its jobs end, never going back, on after the runs' last event
+    # until the report is stored; a fresh connection then gets it in the snapshot, and the end.
+    evaluation = [(int(i), d) for i, k, d in everything if k == "evaluation"]
+    runs_ended = max(int(i) for i, k, _ in everything if k in ("run", "episode"))
+    assert evaluation and evaluation[-1][0] > runs_ended and everything[-2][1] == "evaluation"
+    done = evaluation[-1][1]
+    assert done["status"] == "succeeded" and done["jobs_done"] == done["jobs_total"] > 1 and done["jobs_failed"] == 0
+    assert [d["jobs_done"] for _, d in evaluation] == sorted(d["jobs_done"] for _, d in evaluation)
+    assert any(d["jobs_done"] < d["jobs_total"] for _, d in evaluation)
+    assert {"at": done["at"], **client.get(f"/experiments/{exp['id']}/evaluation").json()} == done
+    assert client.get(f"/experiments/{exp['id']}/report").status_code == 200
+    fresh = list(stream_events(client, path))
+    assert [k for _, k, _ in fresh] == ["experiment", "end"] and fresh[0][2]["evaluation"] == done
 
 
 def test_the_run_stream_has_ids_and_skips_what_a_reconnecting_client_saw(client):

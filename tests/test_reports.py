@@ -26,9 +26,9 @@ from evaluation.figure_data import control_window, first_dimension_codes, window
 from evaluation.fitted_encoders import own_encoder
 from evaluation.models import ReportHeader
 from evaluation.report import evaluate_experiment, experiment_report
-from service.artifacts.plots import FIGURE_DPI, FIGURE_NAMES, PLACEHOLDER_ID, figures, loss_episodes
+from service.artifacts.plots import FIGURE_DPI, FIGURE_NAMES, PLACEHOLDER_ID, figure_names, figures, loss_episodes
 from service.artifacts.rendering import column_decimals, fixed, render_html, render_markdown
-from tests.helpers.server import SANEX, wait_experiment
+from tests.helpers.server import SANEX, wait_experiment, wait_for, wait_report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CHECKPOINTS = [1, 3]
@@ -303,6 +303,7 @@ def experiment(server):
     with server.client() as c:
         body = {"name": "figures", "variants": ["baseline", "autoencoder"], "seeds": [0], "config": TINY}
         exp = wait_experiment(c, c.post("/experiments", json=body).json()["id"])
+        assert wait_report(c, exp["id"]).status_code == 200  # its evaluation jobs stored every figure with it
     assert exp["status"] == "succeeded"
     return exp
 
@@ -398,19 +399,22 @@ def test_html_places_figures_beside_the_tables_they_illustrate(report, figs):
     assert set(figures_at) == set(FIGURE_NAMES)  # every figure once
 
 
-def test_one_evaluation_stores_the_report_and_every_figure_in_both_formats(tmp_path, monkeypatch):
-    """The evaluation is what a first report costs: the JSON's computes every figure as PNG
-    and SVG too, so the HTML and any figure after it come from the store, not a second one."""
-    from service.jobs import stored_evaluation as evaluation
+def test_one_experiment_job_stores_the_report_and_every_figure_in_both_formats(tmp_path):
+    """The experiment stage is what a report costs once its runs' stages are stored: its one job
+    stores the report with every figure as PNG and SVG, so the HTML and any figure come from the
+    store; asking for the report again queues and computes nothing."""
+    from service.jobs import evaluations
+    from service.jobs.manager import JobManager
     from storage.catalog import Catalog
     from storage.queue import NewRun
-    from storage.states import Outcome
+    from storage.states import ACTIVE
+    from workers.executors import InProcessExecutor
 
     config = ExperimentConfig(episodes=3, steps_per_episode=8)
     catalog = Catalog(tmp_path / "sanex.duckdb")
     try:
         experiment, _ = catalog.create_experiment(
-            "cache",
+            "stored",
             {},
             "hash",
             [NewRun(v, 0, config.model_dump(mode="json"), config.config_hash(), 3) for v in ("pca", "baseline")],
@@ -418,20 +422,29 @@ def test_one_evaluation_stores_the_report_and_every_figure_in_both_formats(tmp_p
             package_versions={},
             max_attempts=1,
         )
-        while (claim := catalog.claim_next("test", 600.0)) is not None:
-            for r in run_job(JobSpec(claim.run.id, claim.run.variant, config)):
-                catalog.store_episode(claim.run.id, claim.attempt, r)
-            catalog.finish_attempt(claim.run.id, claim.attempt, Outcome.SUCCEEDED)
-        evaluations = []
-        monkeypatch.setattr(
-            evaluation, "evaluate_experiment", lambda *a, **kw: evaluations.append(1) or evaluate_experiment(*a, **kw)
-        )
-        report, _ = evaluation.report_cached(catalog, experiment.id, None)
-        again, pngs = evaluation.report_cached(catalog, experiment.id, None, FIGURE_NAMES)
-        svg = evaluation.figure_cached(catalog, experiment.id, None, FIGURE_NAMES[0], "svg")
-        assert evaluations == [1] and again == report
-        assert set(pngs) == set(FIGURE_NAMES) and all(p.startswith(b"\x89PNG") for p in pngs.values())
-        assert b"<svg" in svg[:400]
+        manager = JobManager(catalog, InProcessExecutor("test"), lease_seconds=600.0)
+
+        def evaluated() -> evaluations.Target | None:
+            if any(r.status in ACTIVE for r in catalog.list_runs(experiment.id)):
+                return None
+            target = evaluations.target(catalog, experiment.id)
+            return target if evaluations.progress(catalog, target).status in ("succeeded", "failed") else None
+
+        manager.start()  # its one slot runs the runs, then the evaluation jobs their ends queued
+        try:
+            target = wait_for(evaluated, 300, what="the evaluation")
+        finally:
+            manager.stop()
+        jobs = catalog.evaluation_jobs(experiment.id)
+        assert [j.stage for j in jobs].count("experiment") == 1
+        assert all(j.status == "succeeded" and j.attempts == 1 for j in jobs)
+        assert evaluations.stored_report(catalog, target) is not None
+        for name in figure_names(False):
+            assert evaluations.stored_figure(catalog, target, name, "png").startswith(PNG_MAGIC), name
+            assert_valid_svg(evaluations.stored_figure(catalog, target, name, "svg"))
+        assert manager.request_report(target).status == "succeeded"
+        assert catalog.claim_evaluation("test", 600.0) is None  # nothing queued
+        assert catalog.evaluation_jobs(experiment.id) == jobs  # no new job, no new attempt
     finally:
         catalog.close()
 

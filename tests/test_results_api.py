@@ -25,7 +25,7 @@ from service.artifacts.plots import FIGURE_NAMES
 from storage.catalog import Catalog
 from tests.helpers import rrd
 from tests.helpers.browser import CHROMIUM, CHROMIUM_FLAGS
-from tests.helpers.server import SANEX, wait_experiment, wait_for
+from tests.helpers.server import SANEX, wait_experiment, wait_for, wait_report
 
 CONFIG = {"episodes": 4, "steps_per_episode": 10}
 VARIANTS = ["baseline", "pca", "autoencoder", "uniform", "max_speed", "pink", "ou"]
@@ -45,6 +45,7 @@ def experiment(server):
             "/experiments", json={"name": "results", "variants": VARIANTS, "seeds": [0, 1], "config": CONFIG}
         ).json()
         exp = wait_experiment(c, exp["id"], timeout=300)
+        assert wait_report(c, exp["id"]).status_code == 200  # the report and its figures, stored by its jobs
     assert exp["status"] == "succeeded"
     return exp
 
@@ -123,7 +124,7 @@ def test_a_baseline_run_has_no_own_encoder(client, experiment):
 
 
 def test_the_report_aggregates_the_per_run_metrics_over_seeds_as_by_hand(client, experiment):
-    report = client.get(f"/experiments/{experiment['id']}/report", params={"checkpoints": "2,4"}).json()
+    report = wait_report(client, experiment["id"], {"checkpoints": "2,4"}).json()
     for variant in ("autoencoder", "pca"):
         per_seed = [
             client.get(
@@ -159,21 +160,29 @@ def test_a_one_seed_report_has_no_variance(client):
         },
     ).json()
     wait_experiment(client, exp["id"])
-    report = client.get(f"/experiments/{exp['id']}/report").json()
+    report = wait_report(client, exp["id"]).json()
     cells = [c for row in report["table_5_2"]["rows"] for c in row["cells"].values()]
     assert cells and all(c["variance"] is None and c["sd"] is None for c in cells)
     md = client.get(f"/experiments/{exp['id']}/report", params={"format": "markdown"}).text
     assert md.count("n = 1") == 1 and "± n/a" not in md  # said once, not in every cell
 
 
-def test_sanex_report_prints_the_markdown_tables(server, experiment):
-    proc = subprocess.run(
-        [SANEX, "report", experiment["id"], "--url", server.url, "--checkpoints", "4"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+def test_sanex_report_waits_for_its_evaluation_with_a_progress_bar_and_prints_the_tables(server, experiment):
+    """Each of these checkpoint lists is a report no one asked for yet: its evaluation job is
+    queued by the first ask, so ``--no-wait`` finds it not stored, and a plain ``sanex report``
+    waits for it."""
+
+    def report(*args):
+        command = [SANEX, "report", experiment["id"], "--url", server.url, *args]
+        return subprocess.run(command, capture_output=True, text=True, timeout=300)
+
+    asked = report("--checkpoints", "3", "--no-wait")
+    assert asked.returncode == 0, asked.stderr
+    (line,) = asked.stdout.splitlines()
+    assert re.fullmatch(rf"{experiment['id']}: the report is not stored yet: its evaluation is \w+, .*", line)
+    proc = report("--checkpoints", "4")
     assert proc.returncode == 0, proc.stderr
+    assert f"evaluating {experiment['id']}" in proc.stderr and "stored" in proc.stderr  # the progress bar
     assert "Table 5.2" in proc.stdout and "Table 5.3" in proc.stdout and "Table 5.6" in proc.stdout
     assert "| 4 |" in proc.stdout
 

@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.helpers.pairs import reference_pairs
-from tests.helpers.server import duckdb_bytes, free_port, served_pairs, wait_experiment, wait_for
+from tests.helpers.server import duckdb_bytes, free_port, served_pairs, wait_experiment, wait_for, wait_report
 
 SMALL = {"episodes": 3, "steps_per_episode": 4}
 
@@ -335,7 +335,7 @@ def test_an_experiment_too_small_for_an_encoder_gets_a_report_without_encoder_ta
     exp = wait_experiment(client, client.post("/experiments", json=body).json()["id"])
     assert exp["status"] == "succeeded"
     url = f"/experiments/{exp['id']}/report"
-    report = client.get(url)
+    report = wait_report(client, exp["id"])
     assert report.status_code == 200, report.text
     report = report.json()
     assert report["checkpoints"] == [1] and report["encoder_checkpoints"] == []

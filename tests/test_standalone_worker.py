@@ -6,10 +6,14 @@ import os
 import signal
 import subprocess
 
+import pyarrow as pa
 import pytest
 
+from engine.config import ExperimentConfig
+from engine.runner import JobSpec, run_job
 from tests.helpers.pairs import reference_pairs
 from tests.helpers.server import SANEX, served_pairs, wait_experiment, wait_for
+from workers.protocol import EpisodeUpload, arrow_to_b64
 
 pytestmark = pytest.mark.slow  # a service and its workers per test, jobs run to the end
 
@@ -72,7 +76,19 @@ def test_an_upload_that_is_not_an_episode_of_the_run_is_refused(server):
         bad = {"attempt": 1, "episode": 0, "pairs": "not base64!", "control_steps": "", "checkpoint": ""}
         response = c.post(f"/worker/runs/{run_id}/episodes", json=bad)
         assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "pairs"]
+        (episode,) = run_job(JobSpec(run_id, "baseline", ExperimentConfig(episodes=1, steps_per_episode=2)))
+        upload = EpisodeUpload.of(1, episode).model_dump(mode="json")
+        for field in ("pairs", "control_steps"):
+            table = getattr(episode, field)
+            n = table.num_rows
+            for column, value in (("run_id", pa.array(["run_other"] * n)), ("episode", pa.array([1] * n, pa.int32()))):
+                other = table.set_column(table.schema.get_field_index(column), column, value)
+                response = c.post(f"/worker/runs/{run_id}/episodes", json={**upload, field: arrow_to_b64(other)})
+                assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", field]
+                assert "another run or episode" in response.json()["detail"][0]["msg"]
         stale = c.post(f"/worker/runs/{run_id}/heartbeat", json={"attempt": 7})
         assert stale.status_code == 409
         assert c.get(f"/runs/{run_id}").json()["episodes_done"] == 0
         assert c.post("/worker/claim", json={"worker": "test"}).status_code == 204  # nothing else queued
+        stored = c.post(f"/worker/runs/{run_id}/episodes", json=upload)  # the episode as it is
+        assert stored.status_code == 200 and c.get(f"/runs/{run_id}").json()["episodes_done"] == 1

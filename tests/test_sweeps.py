@@ -26,7 +26,7 @@ from service.artifacts.rendering import column_decimals, fixed, render_markdown
 from service.client.presets import PRESETS
 from service.jobs.submission import specification
 from storage.catalog import Catalog, NewRun
-from tests.helpers.server import SANEX, stored_counts, wait_experiment
+from tests.helpers.server import SANEX, stored_counts, wait_experiment, wait_report
 
 CAP = 5000  # decision steps per experiment on this server
 TINY = {"episodes": 2, "steps_per_episode": 2}
@@ -276,14 +276,18 @@ def running(serve):
 
 @pytest.fixture(scope="module")
 def swept(running):
-    """A one-at-a-time sweep and the same experiment without a grid, both run to their end."""
+    """A one-at-a-time sweep and the same experiment without a grid, both run to their end, and
+    their reports with their figures stored."""
     with running.client() as client:
         spec = {"variants": ["pca", "baseline"], "seeds": [0, 1], "config": SWEPT}
         grid = client.post(
             "/experiments", json={**spec, "name": "sweep", "grid": SWEEP_GRID, "grid_mode": "one_at_a_time"}
         ).json()
         plain = client.post("/experiments", json={**spec, "name": "no sweep"}).json()
-        return wait_experiment(client, grid["id"], 300), wait_experiment(client, plain["id"], 300)
+        ended = wait_experiment(client, grid["id"], 300), wait_experiment(client, plain["id"], 300)
+        for exp in ended:
+            assert wait_report(client, exp["id"]).status_code == 200
+        return ended
 
 
 def without_ids(value):

@@ -15,7 +15,7 @@ import socket
 import threading
 import traceback
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
@@ -39,11 +39,27 @@ class Failed:
     lost: bool  # the worker itself is gone (killed, node lost), rather than the job raising
 
 
-Event = Episode | Finished | Failed
+@dataclass(frozen=True)
+class Returned:
+    """A call's value (an evaluation job's result): the call's one event, its end."""
+
+    value: object
+
+
+Event = Episode | Finished | Failed | Returned
+
+
+@dataclass(frozen=True)
+class Call:
+    """A job that is one function call (an evaluation stage): ``fn()``, picklable, returning a
+    picklable value. The executor runs it where it runs runs, in the same slots."""
+
+    fn: Callable[[], object]
 
 
 class JobHandle(ABC):
     worker: str  # who runs it, e.g. "host:pid"
+    node: str | None = None  # the node it runs on: the host for the local pool, the node id on Ray
 
     @abstractmethod
     def next_event(self, timeout: float) -> Event | None:
@@ -68,6 +84,11 @@ class Executor(ABC):
     def submit(self, spec: JobSpec, resume: ResumeState | None) -> JobHandle:
         """Start a job; at most ``capacity`` at a time."""
 
+    @abstractmethod
+    def submit_call(self, call: Call) -> JobHandle:
+        """Start a call; its handle's one event is ``Returned`` or ``Failed``. Calls and jobs share
+        the ``capacity``."""
+
     def workers(self) -> list[dict]:
         """What the executor runs on, for /health."""
         return []
@@ -90,7 +111,8 @@ class _InProcessHandle(JobHandle):
         if self._stopped:
             return Finished(stopped=True)
         try:
-            return Episode(next(self._job))
+            item = next(self._job)
+            return item if isinstance(item, Returned) else Episode(item)
         except StopIteration:
             return Finished(stopped=False)
         except Exception:  # the job raised: reported as a pool process reports it
@@ -116,6 +138,13 @@ class InProcessExecutor(Executor):
     def submit(self, spec: JobSpec, resume: ResumeState | None) -> JobHandle:
         return _InProcessHandle(self.worker, run_job(spec, resume))
 
+    def submit_call(self, call: Call) -> JobHandle:
+        return _InProcessHandle(self.worker, _returned(call))
+
+
+def _returned(call: Call) -> Iterator[Returned]:
+    yield Returned(call.fn())
+
 
 # -- the local pool -----------------------------------------------------------------------------
 
@@ -129,6 +158,14 @@ def worker_main(conn: Connection) -> None:
             return
         if message is None:
             return
+        if isinstance(message, Call):
+            try:
+                conn.send(Returned(message.fn()))
+            except (EOFError, BrokenPipeError):
+                return
+            except Exception:  # the call raised (or its value does not pickle): report it
+                conn.send(Failed(traceback.format_exc(limit=20), lost=False))
+            continue
         spec, resume = message
         try:
             stopped = False
@@ -162,6 +199,7 @@ class _LocalHandle(JobHandle):
     def __init__(self, pool: LocalPoolExecutor, proc: _PoolProcess) -> None:
         self._pool, self._proc = pool, proc
         self.worker = proc.name
+        self.node = socket.gethostname()
         self._done = False
 
     def next_event(self, timeout: float) -> Event | None:
@@ -229,17 +267,24 @@ class LocalPoolExecutor(Executor):
             self._add(proc.index)
 
     def submit(self, spec: JobSpec, resume: ResumeState | None) -> JobHandle:
+        proc = self._send((spec, resume))
+        proc.run_id = spec.run_id
+        return _LocalHandle(self, proc)
+
+    def submit_call(self, call: Call) -> JobHandle:
+        return _LocalHandle(self, self._send(call))
+
+    def _send(self, message: object) -> _PoolProcess:
+        """An idle process that took ``message``."""
         while True:
             proc = self._idle.get(timeout=60.0)
             try:
                 if proc.process.is_alive():
-                    proc.conn.send((spec, resume))
-                    break
+                    proc.conn.send(message)
+                    return proc
             except (BrokenPipeError, OSError):
                 pass
             self._release(proc, alive=False)  # it died while idle: replaced, and the job goes to another
-        proc.run_id = spec.run_id
-        return _LocalHandle(self, proc)
 
     def workers(self) -> list[dict]:
         with self._lock:

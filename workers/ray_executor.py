@@ -11,6 +11,10 @@ Retries are the service queue's business, not Ray's: the task runs with ``max_re
 worker process or node surfaces as ``Failed(lost=True)``, and the job manager requeues the run,
 which resumes after its last stored episode from the stored checkpoint, as with the local pool.
 
+Jobs are spread over the cluster's nodes (Ray's ``SPREAD``), not packed onto the service's own
+node first, as Ray's default does for the node a task is submitted from: that node is the
+writer's. Each attempt records the Ray node id it ran on (``JobHandle.node``).
+
 The service must run on a node of the cluster (``ray start --address=HEAD:6379`` first, or let
 the service start a local instance): Ray Client (``ray://``) cannot carry streaming generators.
 Importing this module imports Ray; nothing else in sanex does.
@@ -30,11 +34,15 @@ import ray
 from ray import exceptions as rex
 
 from engine.runner import JobSpec, ResumeState, run_job
-from workers.executors import Episode, Event, Executor, Failed, Finished, JobHandle
+from workers.executors import Call, Episode, Event, Executor, Failed, Finished, JobHandle, Returned
 
-HELLO_SECONDS = 10.0  # how long submit waits for the task to start and name its process
+# How long submit waits for the task to start and name its process and node. A node's first job
+# starts a cold worker process that imports sanex (torch, PyBullet) first, which can take tens of
+# seconds on a busy node; a job that starts later records no node. Well below the default lease.
+HELLO_SECONDS = 60.0
 CANCEL_GRACE_SECONDS = 15.0  # after a stop, how long the task may take to end before it is killed
 PROBE_SECONDS = 5.0  # TCP connect timeout when checking that the cluster's GCS answers
+SCHEDULING = "SPREAD"  # over the nodes with a free CPU, rather than the submitting node first
 
 
 @dataclass(frozen=True)
@@ -46,11 +54,24 @@ class _Hello:
     node_id: str
 
 
-@ray.remote(num_returns="streaming", max_retries=0, num_cpus=1, _generator_backpressure_num_objects=1)
+@ray.remote(
+    num_returns="streaming",
+    max_retries=0,
+    num_cpus=1,
+    scheduling_strategy=SCHEDULING,
+    _generator_backpressure_num_objects=1,
+)
 def sanex_job(spec: JobSpec, resume: ResumeState | None):
     """One job on a Ray worker: its process first, then one EpisodeResult per episode."""
     yield _Hello(socket.gethostname(), os.getpid(), ray.get_runtime_context().get_node_id())
     yield from run_job(spec, resume)  # configures torch's threads and determinism itself
+
+
+@ray.remote(num_returns="streaming", max_retries=0, num_cpus=1, scheduling_strategy=SCHEDULING)
+def sanex_call(call: Call):
+    """One call (an evaluation stage) on a Ray worker: its process first, then its value."""
+    yield _Hello(socket.gethostname(), os.getpid(), ray.get_runtime_context().get_node_id())
+    yield Returned(call.fn())
 
 
 def _probe(address: str) -> None:
@@ -68,16 +89,15 @@ def _probe(address: str) -> None:
 
 
 class _RayHandle(JobHandle):
-    def __init__(self, executor: RayExecutor, spec: JobSpec, gen: ray.ObjectRefGenerator) -> None:
+    def __init__(self, executor: RayExecutor, run_id: str | None, gen: ray.ObjectRefGenerator) -> None:
         self._executor, self._gen = executor, gen
-        self.run_id = spec.run_id
+        self.run_id = run_id
         try:
             self.task_id = gen.completed().task_id().hex()
         except Exception:  # noqa: BLE001 - only a name
             self.task_id = "?"
         self.worker = f"ray-task:{self.task_id[:16]}"
         self.pid: int | None = None
-        self.node_id: str | None = None
         self.done = False
         self._stop_deadline: float | None = None  # set once the caller said stop
         self._pending: Event | None = None  # an end met while waiting for the hello
@@ -109,10 +129,10 @@ class _RayHandle(JobHandle):
         except Exception:  # noqa: BLE001 - e.g. a result this process cannot unpickle
             return Failed(traceback.format_exc(limit=20), lost=False)
         if isinstance(item, _Hello):
-            self.pid, self.node_id = item.pid, item.node_id
+            self.pid, self.node = item.pid, item.node_id
             self.worker = f"{item.host}:{item.pid}"
             return item
-        return Episode(item)
+        return item if isinstance(item, Returned) else Episode(item)
 
     def await_hello(self, timeout: float) -> None:
         event = self._read(timeout)
@@ -204,7 +224,12 @@ class RayExecutor(Executor):
             raise RuntimeError(f"cannot reach the Ray cluster at {address}: {type(exc).__name__}: {exc}") from exc
 
     def submit(self, spec: JobSpec, resume: ResumeState | None) -> JobHandle:
-        handle = _RayHandle(self, spec, sanex_job.remote(spec, resume))
+        return self._started(_RayHandle(self, spec.run_id, sanex_job.remote(spec, resume)))
+
+    def submit_call(self, call: Call) -> JobHandle:
+        return self._started(_RayHandle(self, None, sanex_call.remote(call)))
+
+    def _started(self, handle: _RayHandle) -> JobHandle:
         with self._lock:
             self._active[id(handle)] = handle
         handle.await_hello(HELLO_SECONDS)

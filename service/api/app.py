@@ -48,7 +48,13 @@ def create_app(settings: Settings) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         catalog = Catalog(settings.database, memory_limit=settings.duckdb_memory_limit)
         live = LiveHub(catalog)
-        jobs = JobManager(catalog, make_executor(settings), settings.lease_seconds, listeners=[live])
+        jobs = JobManager(
+            catalog,
+            make_executor(settings),
+            settings.lease_seconds,
+            listeners=[live],
+            evaluation_attempts=settings.max_attempts,
+        )
         app.state.settings, app.state.catalog, app.state.jobs, app.state.live = settings, catalog, jobs, live
         app.state.web_viewer = WebViewerFiles(settings.data_dir)
         registry.register(CatalogCollector(catalog, jobs.executor.workers))

@@ -169,6 +169,7 @@ class ExperimentPatch(BaseModel):
 class Attempt(BaseModel):
     attempt: int
     worker: str | None
+    node: str | None = Field(description="where it ran: the Ray node id on Ray, the host for the local pool")
     first_episode: int
     started_at: dt.datetime
     finished_at: dt.datetime | None
@@ -301,3 +302,17 @@ INVALID: dict[int | str, dict[str, Any]] = {
 }
 # The same, for routes whose success is not JSON (server-sent events): their 422 still is.
 INVALID_JSON: dict[int | str, dict[str, Any]] = {422: {**INVALID[422], "content": {"application/json": {}}}}
+
+
+class Evaluation(BaseModel):
+    """How far an experiment's evaluation (its report) is: its jobs (service/jobs/evaluations.py)."""
+
+    status: Literal["pending", "running", "succeeded", "failed"]
+    jobs_total: int = Field(
+        description="the stages of the evaluation: per run and checkpoint, per seed and checkpoint, and the report"
+    )
+    jobs_done: int
+    jobs_failed: int
+    jobs_running: int
+    error: str | None = Field(None, description="why the first failed job failed")
+    failed_job: str | None = Field(None, description="the first failed job")

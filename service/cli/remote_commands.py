@@ -142,6 +142,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
         f"  status: {url}/experiments/{experiment['id']}\n"
         f"  pairs:  {url}/runs/<run id>/pairs?format=csv"
         f"   (run ids: {url}/runs?experiment_id={experiment['id']})\n"
+        f"  report: {url}/experiments/{experiment['id']}/report"
+        f"   (evaluated on the workers: `sanex report {experiment['id']}` waits for it)\n"
         f"  docs:   {url}/docs"
     )
     return 0 if experiment["status"] == RunStatus.SUCCEEDED else 1
@@ -149,7 +151,9 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """The experiment's report from the service, printed or written to ``-o`` (replaced if it
-    exists, as ``sanex pairs`` and ``record`` do); the HTML is one self-contained file."""
+    exists, as ``sanex pairs`` and ``record`` do); the HTML is one self-contained file. Evaluation
+    jobs on the service's workers compute it: this waits for them with a progress bar on stderr
+    (``--no-wait``: asks once, and prints the evaluation's status if it is not stored yet)."""
     checkpoints = None
     if args.checkpoints:
         try:
@@ -162,10 +166,34 @@ def cmd_report(args: argparse.Namespace) -> int:
     figures = None if args.figures is None else Path(args.figures)
     if figures is not None and figures.exists() and not figures.is_dir():
         fail(f"--figures {figures}: not a directory")
+    if args.timeout is not None and args.timeout <= 0:
+        fail("--timeout: a number of seconds > 0 is expected")
     fmt = REPORT_FORMATS[args.format]
 
     def fetch(client: Any) -> Any:
-        body = client.report(args.experiment_id, checkpoints, fmt)
+        from service.client.http_client import EvaluationFailed, NotReady, evaluation_line
+
+        if args.retry:
+            client.retry_evaluation(args.experiment_id, checkpoints)
+        try:
+            with EvaluationBar(args.experiment_id) as bar:
+                body = client.report(
+                    args.experiment_id, checkpoints, fmt, wait=not args.no_wait, timeout=args.timeout, progress=bar.show
+                )
+        except NotReady as not_ready:
+            status = evaluation_line(not_ready.evaluation)
+            if args.no_wait:
+                print(f"{args.experiment_id}: the report is not stored yet: its evaluation is {status}")
+                return None
+            waited = f"the report is not stored after {args.timeout:g} s"
+            print(f"sanex: {args.experiment_id}: {waited}: its evaluation is {status}", file=sys.stderr)
+            raise SystemExit(1) from None
+        except EvaluationFailed as failed:
+            print(
+                f"sanex: {failed}\nsanex: retry it with `sanex report {args.experiment_id} --retry`",
+                file=sys.stderr,
+            )
+            raise SystemExit(1) from None
         if figures is not None:  # the report is stored now: its figures come from the same evaluation
             from service.artifacts.plots import FIGURE_FORMATS, figure_names
 
@@ -178,6 +206,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         return body
 
     body = with_service(args.url, None, fetch)
+    if body is None:
+        return 0
     text = json.dumps(body, indent=2) + "\n" if fmt == "json" else body
     if out is None:
         print(text, end="" if text.endswith("\n") else "\n")
@@ -188,6 +218,41 @@ def cmd_report(args: argparse.Namespace) -> int:
         fail(f"-o {out}: {exc}")
     print(f"wrote {out} ({len(text.encode()) / 1e3:.0f} kB)")
     return 0
+
+
+class EvaluationBar:
+    """A progress bar on stderr of the report's evaluation jobs, shown once there is one to wait for."""
+
+    def __init__(self, experiment_id: str) -> None:
+        self.experiment_id = experiment_id
+        self.bar = None
+
+    def show(self, evaluation: dict) -> None:
+        from tqdm import tqdm
+
+        total, done = evaluation["jobs_total"], evaluation["jobs_done"]
+        if self.bar is None:
+            self.bar = tqdm(
+                desc=f"evaluating {self.experiment_id}",
+                total=total,
+                initial=done,
+                file=sys.stderr,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} jobs [{elapsed}{postfix}]",
+            )
+        self.bar.total = total
+        self.bar.update(done - self.bar.n)
+        running = evaluation["jobs_running"]
+        self.bar.set_postfix_str(f"{running} running" if running else evaluation["status"])
+
+    def __enter__(self) -> EvaluationBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            if exc[0] is None:  # the report is stored: every job is done
+                self.bar.update(self.bar.total - self.bar.n)
+                self.bar.set_postfix_str("stored")
+            self.bar.close()
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -373,7 +438,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     submit.add_argument("--quiet", action="store_true", help="no progress bars")
     submit.set_defaults(func=cmd_submit)
 
-    report = sub.add_parser("report", help="print or write an experiment's report from a running service")
+    report = sub.add_parser(
+        "report", help="wait for an experiment's report from a running service (its evaluation jobs), print or write it"
+    )
     report.add_argument("experiment_id")
     report.add_argument(
         "--checkpoints", help="comma-separated episode counts (default: quarters of the stored episodes)"
@@ -386,6 +453,19 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     report.add_argument("-o", "--output", help="the file to write, replaced if it exists (default: print it)")
     report.add_argument("--figures", metavar="DIR", help="also write every figure into DIR, as NAME.png and NAME.svg")
+    report.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="ask once: the report if it is stored, else its evaluation's status in one line (exit 0 either way)",
+    )
+    report.add_argument(
+        "--retry",
+        action="store_true",
+        help="first queue the evaluation's failed jobs again (POST /experiments/ID/evaluation)",
+    )
+    report.add_argument(
+        "--timeout", type=float, metavar="SECONDS", help="wait at most this long (exit 1); default: until stored"
+    )
     report.add_argument("--url", help=URL_HELP)
     report.set_defaults(func=cmd_report)
 

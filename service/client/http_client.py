@@ -1,15 +1,17 @@
 """The HTTP client side: ``Client`` for Python, and what the CLI builds on (submit an
-experiment and follow its events with progress bars)."""
+experiment and follow its events with progress bars; wait for its report, which evaluation jobs
+compute on the service's workers)."""
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
 import pyarrow as pa
@@ -20,6 +22,9 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 URL_ENV, TOKEN_ENV = "SANEX_URL", "SANEX_TOKEN"
 RECONNECT_SECONDS = 60.0  # how long a follower keeps reconnecting to a stream that broke off
 RETRY_SECONDS = 1.0  # the pause before each reconnection
+RETRY_AFTER_SECONDS = 5.0  # the pause between asks for a report when the service's 202 names none
+
+T = TypeVar("T")
 
 
 def service_url(url: str | None = None) -> str:
@@ -39,6 +44,42 @@ class ServiceError(Exception):
         self.status = status
 
 
+class NotReady(Exception):
+    """A report or figure not stored yet: its evaluation jobs are queued or running (``202``).
+    ``evaluation``: their progress (GET /experiments/{id}/evaluation's body); ``retry_after``:
+    the seconds the service asks to wait before asking again."""
+
+    def __init__(self, evaluation: dict[str, Any], retry_after: float) -> None:
+        super().__init__(f"not stored yet: its evaluation is {evaluation_line(evaluation)}")
+        self.evaluation = evaluation
+        self.retry_after = retry_after
+
+
+class EvaluationFailed(ServiceError):
+    """A report or figure whose evaluation failed (``409``): ``evaluation`` names the failed job
+    and its error; ``Client.retry_evaluation`` queues it again."""
+
+    def __init__(self, message: str, evaluation: dict[str, Any]) -> None:
+        super().__init__(409, message)
+        self.evaluation = evaluation
+
+
+def evaluation_line(evaluation: dict[str, Any]) -> str:
+    """An evaluation's progress in one line: "running, 3 of 9 jobs done (1 running, 0 failed)"."""
+    return (
+        f"{evaluation['status']}, {evaluation['jobs_done']} of {evaluation['jobs_total']} jobs done "
+        f"({evaluation['jobs_running']} running, {evaluation['jobs_failed']} failed)"
+    )
+
+
+def _retry_after(response: httpx.Response) -> float:
+    """The seconds of a ``Retry-After`` header (a date or nothing: ``RETRY_AFTER_SECONDS``)."""
+    try:
+        return max(0.0, float(response.headers["Retry-After"]))
+    except (KeyError, ValueError):
+        return RETRY_AFTER_SECONDS
+
+
 def _detail(response: httpx.Response) -> str:
     try:
         detail = response.json().get("detail")
@@ -49,10 +90,15 @@ def _detail(response: httpx.Response) -> str:
     return str(detail)
 
 
-def request(client: httpx.Client, method: str, path: str, **kwargs) -> Any:
-    response = client.request(method, path, **kwargs)
+def _refused(response: httpx.Response) -> None:
+    """Raise ``ServiceError`` for a refusal (4xx, 5xx)."""
     if response.status_code >= 400:
         raise ServiceError(response.status_code, _detail(response))
+
+
+def request(client: httpx.Client, method: str, path: str, **kwargs) -> Any:
+    response = client.request(method, path, **kwargs)
+    _refused(response)
     return response
 
 
@@ -73,7 +119,7 @@ def stream_events(client: httpx.Client, path: str, last_id: str | None = None) -
     with client.stream("GET", path, headers=headers) as response:
         if response.status_code >= 400:
             response.read()
-            raise ServiceError(response.status_code, _detail(response))
+            _refused(response)
         event_id, event, data = None, "message", []
         for line in response.iter_lines():
             if not line:  # a blank line ends an event
@@ -158,7 +204,8 @@ class Client:
     ``token`` to ``$SANEX_TOKEN`` (sent as the bearer token when set). Every call raises
     ``ServiceError`` (the status and the service's detail) when the service refuses it, and
     ``httpx.HTTPError`` when it cannot be reached. Ids starting ``run_`` name runs, others
-    experiments (where a call takes either)."""
+    experiments (where a call takes either). A report and its figures wait for the evaluation
+    jobs that compute them (``NotReady`` when they do not; ``EvaluationFailed`` when one failed)."""
 
     def __init__(self, url: str | None = None, token: str | None = None, timeout: float | None = 60.0) -> None:
         self.url = service_url(url)
@@ -205,40 +252,95 @@ class Client:
         response = request(self.http, "GET", f"/runs/{run_id}/pairs", params=_given(params))
         return pq.read_table(io.BytesIO(response.content))
 
-    def report(self, experiment_id: str, checkpoints: list[int] | None = None, format: str = "json") -> Any:
-        params = {"format": format, "checkpoints": ",".join(map(str, checkpoints)) if checkpoints else None}
-        response = request(
-            self.http,
-            "GET",
-            f"/experiments/{experiment_id}/report",
-            params=_given(params),
-        )
-        return response.json() if format == "json" else response.text
+    def evaluation(self, experiment_id: str, checkpoints: list[int] | None = None) -> dict:
+        """How far the evaluation of the report is: status, jobs_total, jobs_done, jobs_failed,
+        jobs_running, and the first failed job and its error."""
+        return self._get(f"/experiments/{experiment_id}/evaluation", checkpoints=_checkpoints(checkpoints))
+
+    def retry_evaluation(self, experiment_id: str, checkpoints: list[int] | None = None) -> dict:
+        """Queue the failed evaluation jobs again (and what the report still needs); its progress."""
+        params = _given({"checkpoints": _checkpoints(checkpoints)})
+        return request(self.http, "POST", f"/experiments/{experiment_id}/evaluation", params=params).json()
+
+    def report(
+        self,
+        experiment_id: str,
+        checkpoints: list[int] | None = None,
+        format: str = "json",
+        *,
+        wait: bool = True,
+        timeout: float | None = None,
+        progress: Callable[[dict], None] | None = None,
+    ) -> Any:
+        """The report (JSON as a dict; "markdown" or "html" as text). Evaluation jobs on the
+        service's workers compute it: ``wait`` asks again while they go, as often as the service's
+        Retry-After says, for at most ``timeout`` seconds (None: until it is stored), handing each
+        progress seen to ``progress``; then, or at once without ``wait``, ``NotReady``.
+        ``EvaluationFailed`` if a job of it failed."""
+        params = _given({"format": format, "checkpoints": _checkpoints(checkpoints)})
+
+        def fetch() -> Any:
+            response = self.http.get(f"/experiments/{experiment_id}/report", params=params)
+            self._check_stored(response, experiment_id, checkpoints)
+            return response.json() if format == "json" else response.text
+
+        return _when_stored(fetch, wait, timeout, progress)
 
     def figure(
-        self, experiment_id: str, name: str, format: str, path: str | Path, checkpoints: list[int] | None = None
+        self,
+        experiment_id: str,
+        name: str,
+        format: str,
+        path: str | Path,
+        checkpoints: list[int] | None = None,
+        *,
+        wait: bool = True,
+        timeout: float | None = None,
+        progress: Callable[[dict], None] | None = None,
     ) -> Path:
-        """One figure of the report (``format`` "png" or "svg"), streamed into ``path``."""
-        params = _given({"checkpoints": ",".join(map(str, checkpoints)) if checkpoints else None})
-        return self._download(f"/experiments/{experiment_id}/figures/{name}.{format}", path, **params)
+        """One figure of the report (``format`` "png" or "svg"), streamed into ``path``; waits for
+        its evaluation as ``report`` does."""
+        url = f"/experiments/{experiment_id}/figures/{name}.{format}"
+        params = _given({"checkpoints": _checkpoints(checkpoints)})
+
+        def fetch() -> Path:
+            return self._download(url, path, lambda r: self._check_stored(r, experiment_id, checkpoints), **params)
+
+        return _when_stored(fetch, wait, timeout, progress)
+
+    def _check_stored(self, response: httpx.Response, experiment_id: str, checkpoints: list[int] | None) -> None:
+        """Raise ``NotReady`` for a ``202``, ``EvaluationFailed`` for a ``409`` of a failed
+        evaluation, ``ServiceError`` for any other refusal."""
+        if response.status_code == 202:
+            raise NotReady(response.json(), _retry_after(response))
+        if response.status_code == 409:
+            try:
+                evaluation = self.evaluation(experiment_id, checkpoints)
+            except ServiceError:  # nothing stored yet to evaluate: the report's 409 says so
+                evaluation = {}
+            if evaluation.get("status") == "failed":
+                raise EvaluationFailed(_detail(response), evaluation)
+        _refused(response)
 
     def recording(self, some_id: str, path: str | Path, control_stride: int | None = None) -> Path:
         """The .rrd of a run or an experiment, streamed into ``path``; ``control_stride`` keeps
         every n-th control step."""
         kind = "runs" if _is_run(some_id) else "experiments"
-        return self._download(f"/{kind}/{some_id}/recording.rrd", path, **_given({"control_stride": control_stride}))
+        params = _given({"control_stride": control_stride})
+        return self._download(f"/{kind}/{some_id}/recording.rrd", path, _refused, **params)
 
     def dataset(self, run_id: str, format: str, path: str | Path) -> Path:
         """A run's dataset (``format`` "minari" or "hf"; service/artifacts/datasets.py), a zip of its
         directory, streamed into ``path``."""
-        return self._download(f"/runs/{run_id}/dataset", path, format=format)
+        return self._download(f"/runs/{run_id}/dataset", path, _refused, format=format)
 
-    def _download(self, url: str, path: str | Path, **params: Any) -> Path:
+    def _download(self, url: str, path: str | Path, check: Callable[[httpx.Response], None], **params: Any) -> Path:
+        """``url``'s body streamed into ``path``, once ``check`` let its answer through (read)."""
         path = Path(path)
         with self.http.stream("GET", url, params=params) as response:
-            if response.status_code >= 400:
+            if response.status_code != 200:
                 response.read()
-                raise ServiceError(response.status_code, _detail(response))
+                check(response)
             with path.open("wb") as out:
                 for chunk in response.iter_bytes():
                     out.write(chunk)
@@ -250,6 +352,27 @@ class Client:
 
     def delete(self, experiment_id: str) -> None:
         request(self.http, "DELETE", f"/experiments/{experiment_id}")
+
+
+def _when_stored(
+    fetch: Callable[[], T], wait: bool, timeout: float | None, progress: Callable[[dict], None] | None
+) -> T:
+    """``fetch()``, asked again after each ``NotReady`` as long as ``wait`` and ``timeout`` allow."""
+    deadline = math.inf if timeout is None else time.monotonic() + timeout
+    while True:
+        try:
+            return fetch()
+        except NotReady as not_ready:
+            left = deadline - time.monotonic()
+            if not wait or left <= 0:
+                raise
+            if progress is not None:
+                progress(not_ready.evaluation)
+            time.sleep(min(not_ready.retry_after, left))
+
+
+def _checkpoints(checkpoints: list[int] | None) -> str | None:
+    return ",".join(map(str, checkpoints)) if checkpoints else None
 
 
 def _given(params: dict[str, Any]) -> dict[str, Any]:

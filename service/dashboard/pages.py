@@ -17,7 +17,9 @@ from service.api.views import experiment_view
 from service.artifacts.recording import WEB_VIEWER_ASSETS, WEB_VIEWER_VERSION, copy_web_viewer
 from service.artifacts.rendering import format_number
 from service.artifacts.visualise import free_port
-from service.jobs.stored_evaluation import EvaluationError, report_cached
+from service.jobs import evaluations
+from service.jobs.manager import JobManager
+from service.jobs.stored_evaluation import EvaluationError
 from storage.catalog import Catalog
 
 LISTED = 1000  # the newest experiments the list and the comparison choose from
@@ -80,6 +82,7 @@ def form_fields() -> list[FormField]:
 # ----------------------------------------------------------------------------- comparison
 
 COMPARISON_MEASURES = COVERAGE_MEASURES  # the report's coverage measures: no encoder, so experiments compare
+RELOAD_SECONDS = 5  # how soon a comparison that waits for a report loads again
 
 
 @dataclass
@@ -93,6 +96,7 @@ class ExperimentComparison:
     variants: list[str] = field(default_factory=list)
     cells: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)  # (variant, experiment id)
     errors: dict[str, str] = field(default_factory=dict)  # experiment id -> why it has no column
+    computing: set[str] = field(default_factory=set)  # the experiments whose report is on its way
 
     def label(self, variant: str) -> str:
         return LABELS.get(variant, variant)
@@ -105,16 +109,33 @@ def common_checkpoint(views: list[Experiment]) -> int | None:
     return min(stored) if stored else None
 
 
-def compare(catalog: Catalog, views: list[Experiment], measure: str, checkpoint: int | None) -> ExperimentComparison:
+def compare(
+    catalog: Catalog, jobs: JobManager, views: list[Experiment], measure: str, checkpoint: int | None
+) -> ExperimentComparison:
+    """The measure of each chosen experiment's report at the checkpoint; an experiment whose
+    report of it is not stored yet gets its evaluation queued and says how far it is (the page
+    then loads itself again after ``RELOAD_SECONDS``)."""
     assert measure in COMPARISON_MEASURES
     checkpoint = checkpoint or common_checkpoint(views)
     out = ExperimentComparison(measure, checkpoint, views)
     present: set[str] = set()
     for view in views:
         try:
-            report, _ = report_cached(catalog, view.id, [checkpoint] if checkpoint else None)
-        except (EvaluationError, ValueError) as exc:  # ValueError: too few pairs yet to fit an encoder
+            target = evaluations.target(catalog, view.id, [checkpoint] if checkpoint else None)
+        except EvaluationError as exc:
             out.errors[view.id] = str(exc)
+            continue
+        report = evaluations.stored_report(catalog, target)
+        if report is None:
+            progress = jobs.request_report(target)
+            if progress.status == "failed":
+                out.errors[view.id] = f"its evaluation failed ({progress.error})"
+            else:
+                out.errors[view.id] = (
+                    f"its report is being computed ({progress.jobs_done} of {progress.jobs_total} jobs done): "
+                    "this page loads again by itself until it is there"
+                )
+                out.computing.add(view.id)
             continue
         (row,) = (r for r in report.coverage.rows if r.checkpoint == checkpoint)
         for variant, measures in row.variants.items():

@@ -20,7 +20,7 @@ from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Resp
 from jinja2 import Environment, PackageLoader
 
 from engine.variants import LABELS, VARIANTS
-from service.api.deps import CatalogDep, ExperimentDep, RunDep
+from service.api.deps import CatalogDep, ExperimentDep, JobsDep, RunDep
 from service.api.security import COOKIE, LOGIN_PATH, token_matches
 from service.api.views import experiment_view, run_detail
 from service.artifacts.plots import FIGURE_CAPTIONS, FIGURE_NAMES, MEASURE_LABELS, figure_names
@@ -92,10 +92,14 @@ def new_experiment() -> HTMLResponse:
 
 @router.get("/ui/experiments/{experiment_id}", response_class=HTMLResponse)
 def experiment_page(experiment: ExperimentDep, catalog: CatalogDep) -> HTMLResponse:
+    """The experiment, its runs and its evaluation's progress as logged (then live from its
+    events); the report's links once the evaluation has stored it."""
+    evaluation = catalog.latest_evaluation(experiment.id)
     return _page(
         "experiment.html",
         experiment=experiment_view(catalog, experiment),
         metrics={run_id: e.data for run_id, e in catalog.latest_events(experiment.id, EPISODE).items()},
+        evaluation=None if evaluation is None else evaluation.data,
         figure_names=figure_names(bool(experiment.spec.get("grid"))),
     )
 
@@ -115,6 +119,7 @@ def run_page(run: RunDep, catalog: CatalogDep) -> HTMLResponse:
 @router.get("/ui/compare", response_class=HTMLResponse)
 def compare_page(
     catalog: CatalogDep,
+    jobs: JobsDep,
     experiment: Annotated[list[str], Query(max_length=20)] = [],  # noqa: B006 (FastAPI copies the default)
     measure: Annotated[str, Query(max_length=100)] = dashboard.COMPARISON_MEASURES[0],
     checkpoint: Annotated[str, Query(pattern=r"^([1-9][0-9]{0,8})?$", description="empty: the largest all have")] = "",
@@ -126,7 +131,7 @@ def compare_page(
     choices = [v for v in dashboard.experiments(catalog) if v.episodes_done > 0]
     chosen = [v for v in choices if v.id in experiment]
     episodes = int(checkpoint) if checkpoint else None
-    comparison = dashboard.compare(catalog, chosen, measure, episodes) if chosen else None
+    comparison = dashboard.compare(catalog, jobs, chosen, measure, episodes) if chosen else None
     chart = dashboard.bars(comparison) if comparison and comparison.variants else None
     return _page(
         "compare.html",
@@ -136,6 +141,7 @@ def compare_page(
         measures=MEASURE_LABELS,
         checkpoint=episodes,
         comparison=comparison,
+        reload_seconds=dashboard.RELOAD_SECONDS if comparison and comparison.computing else None,
         chart=chart,
         chart_size=(dashboard.CHART_WIDTH, dashboard.CHART_HEIGHT, dashboard.CHART_MARGIN),
         palette=dashboard.PALETTE,

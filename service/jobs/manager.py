@@ -7,6 +7,13 @@ worker routes call it, never the catalog). Each slot thread claims the oldest qu
 transaction each) and answers whether to go on. A lost worker or a job that raised ends the
 attempt; the run is queued again and resumes after its last stored episode, until its attempts
 are used up. ``sanex run`` executes its own run the same way, in its own thread.
+
+The slots run evaluation jobs too (service/jobs/evaluations.py), in the same executor: a slot
+takes the oldest queued evaluation job before the oldest queued run (they are short, and a
+report waits on them), so a pool of n processes runs at most n jobs of either kind. Whenever
+something an evaluation waits for happens (an episode at a checkpoint, a run's end, a stage
+stored), the manager enqueues what became ready and logs the evaluation's progress as an event
+(storage/events.py) if it moved.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import logging
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import pyarrow as pa
@@ -22,10 +30,14 @@ import pyarrow as pa
 from engine.config import ExperimentConfig
 from engine.records import EpisodeResult
 from engine.runner import JobSpec, ResumeState
-from evaluation.progress import episode_summary
+from evaluation.progress import Coverage, episode_summary
+from service.jobs import evaluations
+from service.jobs.evaluation_tasks import MalformedResult
+from service.jobs.stored_evaluation import EvaluationError, default_checkpoints
 from storage.catalog import Catalog, Claim, RunRecord, StaleAttempt
+from storage.evaluation_queue import EvaluationClaim
 from storage.states import TERMINAL, Outcome
-from workers.executors import Episode, Executor, Failed, Finished, JobHandle
+from workers.executors import Episode, Executor, Failed, Finished, InProcessExecutor, JobHandle, Returned
 
 log = logging.getLogger("sanex.jobs")
 
@@ -40,26 +52,55 @@ class EpisodeListener(Protocol):
     def run_ended(self, run_id: str) -> None: ...
 
 
+@dataclass(frozen=True)
+class _Kept:
+    """What ``store_episode`` keeps of a run between its episodes: the coverage of its stored
+    pairs, its experiment and the episode counts at which a stage of its evaluation is ready."""
+
+    coverage: Coverage
+    experiment_id: str | None
+    checkpoints: frozenset[int]
+
+
 class JobManager:
     def __init__(
-        self, catalog: Catalog, executor: Executor, lease_seconds: float, listeners: Sequence[EpisodeListener] = ()
+        self,
+        catalog: Catalog,
+        executor: Executor,
+        lease_seconds: float,
+        listeners: Sequence[EpisodeListener] = (),
+        evaluation_attempts: int = 3,
     ) -> None:
         self.catalog = catalog
         self.executor = executor
         self.lease_seconds = lease_seconds
+        self.evaluation_attempts = evaluation_attempts  # failures before an evaluation job is failed
         self.listeners = list(listeners)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._handles: dict[str, JobHandle] = {}
+        self._kept: dict[str, _Kept] = {}  # per run with an attempt going
         self._lock = threading.Lock()
+        self._advancing = threading.Lock()
 
     def start(self) -> None:
         orphans = self.catalog.requeue_orphans("the service restarted while the run was running")
         if orphans:
             log.info("requeued %d runs left running by a previous service: %s", len(orphans), orphans)
+        orphans = self.catalog.requeue_orphan_evaluations("the service restarted while the job was running")
+        if orphans:
+            log.info("requeued %d evaluation jobs left running by a previous service", len(orphans))
+        for experiment in self.catalog.list_experiments(limit=max(1, self.catalog.count_experiments())):
+            self.advance(experiment.id)  # what became ready while no service ran (or before it was asked)
         self.executor.start()
         for i in range(self.executor.capacity):
             t = threading.Thread(target=self._slot, name=f"sanex-slot-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        if self.executor.capacity == 0:
+            # Standalone workers take runs only: without slots of its own the service evaluates
+            # in one background thread (never in a request), so every experiment gets its report.
+            t = threading.Thread(target=self._evaluation_slot, name="sanex-evaluation", daemon=True)
             t.start()
             self._threads.append(t)
         reaper = threading.Thread(target=self._reap, name="sanex-reaper", daemon=True)
@@ -76,10 +117,18 @@ class JobManager:
     def _slot(self) -> None:
         while not self._stop.is_set():
             try:
-                claim = self.claim("embedded")
+                evaluation = self.catalog.claim_evaluation("embedded", self.lease_seconds)
+                claim = None if evaluation is not None else self.claim("embedded")
             except Exception:
-                log.exception("claiming a run failed")
-                claim = None
+                log.exception("claiming a job failed")
+                evaluation = claim = None
+            if evaluation is not None:
+                try:
+                    self.execute_evaluation(evaluation)
+                except Exception:
+                    log.exception("evaluation job %s: the job manager failed", evaluation.job.id)
+                self.advance(evaluation.job.experiment_id)  # what its end made ready, and the progress
+                continue
             if claim is None:
                 self._stop.wait(POLL_SECONDS)
                 continue
@@ -87,6 +136,24 @@ class JobManager:
                 self.execute(claim)
             except Exception:
                 log.exception("run %s: the job manager failed", claim.run.id)
+
+    def _evaluation_slot(self) -> None:
+        """The evaluation jobs of a service with no slots, computed in this thread."""
+        executor = InProcessExecutor("service")
+        while not self._stop.is_set():
+            try:
+                evaluation = self.catalog.claim_evaluation("service", self.lease_seconds)
+            except Exception:
+                log.exception("claiming an evaluation job failed")
+                evaluation = None
+            if evaluation is None:
+                self._stop.wait(POLL_SECONDS)
+                continue
+            try:
+                self.execute_evaluation(evaluation, executor)
+            except Exception:
+                log.exception("evaluation job %s: the job manager failed", evaluation.job.id)
+            self.advance(evaluation.job.experiment_id)
 
     # -- the queue, for the slots and the worker routes ----------------------------------------------
     def claim(self, worker: str) -> Claim | None:
@@ -118,7 +185,7 @@ class JobManager:
         except Exception as exc:  # no worker took it: the attempt ends now, not when its lease expires
             self.finish(run.id, attempt, Outcome.LOST, f"no worker took the job: {exc!r}")
             raise
-        self.catalog.set_worker(run.id, attempt, handle.worker)
+        self.catalog.set_worker(run.id, attempt, handle.worker, handle.node)
         with self._lock:
             self._handles[run.id] = handle
         last_renewal = time.monotonic()
@@ -153,11 +220,23 @@ class JobManager:
 
     def store_episode(self, run_id: str, attempt: int, result: EpisodeResult) -> bool:
         """Store one episode (for embedded and standalone workers alike); True: the job should stop.
-        Its event carries the per-episode metrics of ``evaluation.progress.episode_summary``."""
-        summary = episode_summary(self.catalog.pairs_table(run_id), result.pairs, result.train_losses)
+        Its event carries the per-episode metrics of ``evaluation.progress.episode_summary``, from
+        what is kept of the run here (read once an attempt, or whenever it is not that of the
+        episodes before this one), kept again once the episode is stored."""
+        kept = self._kept.get(run_id)
+        if kept is None or kept.coverage.episodes != result.episode:
+            run = self.catalog.get_run(run_id)
+            if run is None:
+                raise StaleAttempt(f"run {run_id} is gone")
+            checkpoints = frozenset(default_checkpoints(run.episodes_total))
+            kept = _Kept(Coverage.of(self.catalog.pairs_table(run_id)), run.experiment_id, checkpoints)
+        summary, coverage = episode_summary(kept.coverage, result.pairs, result.train_losses)
         stop = self.catalog.store_episode(run_id, attempt, result, self.lease_seconds, summary=summary)
+        self._kept[run_id] = replace(kept, coverage=coverage)
         for listener in self.listeners:
             listener.episode_stored(run_id, result.pairs, result.control_steps)
+        if kept.experiment_id and coverage.episodes in kept.checkpoints:
+            self.advance(kept.experiment_id)  # a run stage at this checkpoint is ready
         return stop
 
     def finish(self, run_id: str, attempt: int, outcome: Outcome | None = None, error: str | None = None) -> RunRecord:
@@ -168,16 +247,97 @@ class JobManager:
             done = run is not None and run.episodes_done == run.episodes_total
             outcome = Outcome.SUCCEEDED if done else Outcome.CANCELLED
         run = self.catalog.finish_attempt(run_id, attempt, outcome, error)
+        self._kept.pop(run_id, None)
         if run.status in TERMINAL:
             for listener in self.listeners:
                 listener.run_ended(run_id)
+            if run.experiment_id:
+                self.advance(run.experiment_id)
         return run
+
+    # -- evaluation jobs ---------------------------------------------------------------------------
+    def advance(self, experiment_id: str) -> list[str]:
+        """Enqueue the stages of the experiment's evaluation that became ready: those of the
+        checkpoints its runs will have (while they go), and, once every run has ended, the
+        report of what they stored; then log the evaluation's progress (``GET .../evaluation``'s
+        body) as an ``evaluation`` event if it moved. Never raises: an experiment that cannot be
+        evaluated yet (nothing stored) has nothing ready."""
+        queued: list[str] = []
+        with self._advancing:  # one at a time, so the progress is logged in the order it was read
+            try:
+                shown = evaluations.target(self.catalog, experiment_id, eager=True)
+                queued += evaluations.advance(self.catalog, shown, self.evaluation_attempts, report=False)
+                if shown.final:
+                    shown = evaluations.target(self.catalog, experiment_id)
+                    queued += evaluations.advance(self.catalog, shown, self.evaluation_attempts, report=True)
+                progress = evaluations.progress(self.catalog, shown)
+                self.catalog.log_evaluation(experiment_id, {k: v for k, v in vars(progress).items() if v is not None})
+            except EvaluationError:
+                pass
+            except Exception:
+                log.exception("experiment %s: scheduling its evaluation failed", experiment_id)
+        return queued
+
+    def request_report(self, target: evaluations.Target) -> evaluations.Progress:
+        """Enqueue what the report of ``target`` still needs (a request for it); its progress."""
+        evaluations.advance(self.catalog, target, self.evaluation_attempts, report=True)
+        return evaluations.progress(self.catalog, target)
+
+    def retry_evaluation(self, experiment_id: str) -> list[str]:
+        """Queue the experiment's failed evaluation jobs again (``POST .../evaluation``)."""
+        retried = self.catalog.retry_failed_evaluations(experiment_id)
+        self.advance(experiment_id)
+        return retried
+
+    def execute_evaluation(self, claim: EvaluationClaim, executor: Executor | None = None) -> None:
+        """Run a claimed evaluation job: its inputs loaded here, its call on a worker (of
+        ``executor``, default the manager's), its result checked and stored with the job's end
+        (or its error, and a retry)."""
+        job, attempt = claim.job, claim.attempt
+        try:
+            prepared = evaluations.prepare(self.catalog, job)
+            handle = (executor or self.executor).submit_call(prepared.call)
+        except Exception as exc:
+            log.exception("evaluation job %s: its inputs could not be loaded", job.id)
+            self.catalog.finish_evaluation(job.id, attempt, error=f"its inputs could not be loaded: {exc!r}")
+            return
+        try:
+            self.catalog.set_evaluation_worker(job.id, attempt, handle.worker, handle.node)
+            last_renewal = time.monotonic()
+            while True:
+                if self._stop.is_set():
+                    handle.abort()
+                    self.catalog.finish_evaluation(job.id, attempt, error="the service shut down", counts=False)
+                    return
+                event = handle.next_event(POLL_SECONDS)
+                if event is None:
+                    if time.monotonic() - last_renewal > self.lease_seconds / 4:
+                        self.catalog.renew_evaluation_lease(job.id, attempt, self.lease_seconds)
+                        last_renewal = time.monotonic()
+                    continue
+                if isinstance(event, Returned):
+                    try:
+                        metrics, reports = prepared.rows(event.value)
+                    except MalformedResult as exc:
+                        self.catalog.finish_evaluation(job.id, attempt, error=f"a malformed result: {exc}")
+                        return
+                    self.catalog.finish_evaluation(job.id, attempt, metrics=metrics, reports=reports)
+                    return
+                error = event.error if isinstance(event, Failed) else f"an unexpected event: {event!r}"
+                self.catalog.finish_evaluation(job.id, attempt, error=error)
+                return
+        except StaleAttempt as exc:
+            log.warning("evaluation job %s attempt %d is stale (%s): dropping it", job.id, attempt, exc)
+            handle.abort()
 
     def _reap(self) -> None:
         """Runs whose worker went silent (a standalone worker that died) are requeued."""
         while not self._stop.wait(max(1.0, self.lease_seconds / 8)):
             try:
                 for run_id in self.catalog.expire_leases():
+                    self._kept.pop(run_id, None)
                     log.warning("run %s: its worker's lease expired; requeued", run_id)
+                for job_id in self.catalog.expire_evaluation_leases():
+                    log.warning("evaluation job %s: its lease expired; requeued", job_id)
             except Exception:
                 log.exception("expiring leases failed")

@@ -1,17 +1,17 @@
-"""Evaluation over what is stored, one way: a request loads its runs' data from the catalog once,
-hands it to ``evaluation`` which computes everything, and keeps the results in DuckDB through
-``cached``, keyed by the metrics' version and the stored data they come from, so they are
-recomputed only when missing or stale (another version, or more stored episodes)."""
+"""What an evaluation reads from the catalog and what it keeps there: a run's stored data as the
+evaluation's arrays (``load_run``), the report's header, the checkpoints and data keys that name
+a result, and the per-run metrics of ``GET /runs/{id}/metrics`` through ``cached``, keyed by the
+metrics' version and the stored data they come from, so they are recomputed only when missing or
+stale. An experiment's report is computed by evaluation jobs (service/jobs/evaluations.py)."""
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import pyarrow as pa
 from pydantic import BaseModel, Field
@@ -20,12 +20,9 @@ from engine.config import ExperimentConfig
 from engine.grid import GridMode, grid_points
 from engine.variants import ENCODER_CHOICES, NOVELTY_VARIANTS
 from evaluation.data import RunData, check_checkpoints, run_data_from_tables
-from evaluation.figure_data import control_window, window_run
 from evaluation.fitted_encoders import TooFewPairs, fit_shared_encoders
 from evaluation.models import MetricEntry, Report, ReportHeader, SweepSpec
-from evaluation.report import METRICS_VERSION, FigureInputs, evaluate_experiment, run_metrics
-from service.artifacts.plots import FIGURE_FORMATS, FIGURES_VERSION
-from service.artifacts.plots import figures as render_figures
+from evaluation.report import METRICS_VERSION, run_metrics
 from storage.catalog import Catalog, ExperimentRecord, RunRecord
 from storage.states import RunStatus
 
@@ -96,56 +93,29 @@ class MetricsKey:
     data_key: str
 
 
-@dataclass(frozen=True)
-class ReportKey:
-    """One result of an experiment: its report's JSON or a figure's PNG or SVG."""
-
-    experiment_id: str
-    key: str
-    data_key: str
-
-
-Key = TypeVar("Key", MetricsKey, ReportKey)
-Value = TypeVar("Value", MetricEntry, bytes)
-
-
-def _get(catalog: Catalog, key: MetricsKey | ReportKey) -> MetricEntry | bytes | None:
-    if isinstance(key, MetricsKey):
-        values = catalog.get_metrics(key.run_id, key.checkpoint, key.encoder, METRICS_VERSION, key.data_key)
-        return None if values is None else MetricEntry.model_validate(values)
-    return catalog.get_report(key.experiment_id, key.key, METRICS_VERSION, key.data_key)
-
-
-def _put(catalog: Catalog, key: MetricsKey | ReportKey, value: MetricEntry | bytes) -> None:
-    if isinstance(key, MetricsKey):
-        assert isinstance(value, MetricEntry)
-        values = value.model_dump(mode="json")
-        catalog.put_metrics(key.run_id, key.checkpoint, key.encoder, METRICS_VERSION, key.data_key, values)
-    else:
-        assert isinstance(value, bytes)
-        catalog.put_report(key.experiment_id, key.key, METRICS_VERSION, key.data_key, value)
-
-
 def cached(
-    catalog: Catalog, keys: Sequence[Key], compute: Callable[[list[Key]], Mapping[Key, Value]]
-) -> dict[Key, Value]:
-    """The values of ``keys``: the stored ones where fresh (this METRICS_VERSION, the same data key),
-    the others from ONE call of ``compute(missing keys)``. Every value compute returns is stored
-    (it may return more than it was asked for: what it computed on the way)."""
-    found: dict[Key, Value] = {}
+    catalog: Catalog,
+    keys: Sequence[MetricsKey],
+    compute: Callable[[list[MetricsKey]], Mapping[MetricsKey, MetricEntry]],
+) -> dict[MetricsKey, MetricEntry]:
+    """The entries of ``keys``: the stored ones where fresh (this METRICS_VERSION, the same data
+    key), the others from ONE call of ``compute(missing keys)``, each stored."""
+    found: dict[MetricsKey, MetricEntry] = {}
     for key in keys:
-        value = _get(catalog, key)
-        if value is not None:
-            found[key] = value  # type: ignore[assignment]
+        values = catalog.get_metrics(key.run_id, key.checkpoint, key.encoder, METRICS_VERSION, key.data_key)
+        if values is not None:
+            found[key] = MetricEntry.model_validate(values)
     missing = [k for k in keys if k not in found]
     if missing:
-        for key, value in compute(missing).items():
-            _put(catalog, key, value)
-            found[key] = value
+        for key, entry in compute(missing).items():
+            values = entry.model_dump(mode="json")
+            catalog.put_metrics(key.run_id, key.checkpoint, key.encoder, METRICS_VERSION, key.data_key, values)
+            found[key] = entry
     return {k: found[k] for k in keys}
 
 
-def _data_key(runs: list[RunRecord]) -> str:
+def data_key(runs: list[RunRecord]) -> str:
+    """Which stored episodes an evaluation of these runs is of."""
     return hashlib.sha256(json.dumps(sorted((r.id, r.episodes_done) for r in runs)).encode()).hexdigest()[:16]
 
 
@@ -190,7 +160,8 @@ def _enough_pairs() -> Iterator[None]:
         raise EvaluationError("checkpoints", f"too early to evaluate: {exc}") from None
 
 
-def _checkpoints(requested: list[int] | None, available: int) -> list[int]:
+def checkpoints_for(requested: list[int] | None, available: int) -> list[int]:
+    """The requested checkpoints, checked, or the defaults of ``available`` episodes."""
     if available == 0:
         raise EvaluationError("run", "no episode is stored yet")
     try:
@@ -212,11 +183,11 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
         raise EvaluationError(
             "encoder", f"a {run.variant} run has no encoder of its own: ask for pca, autoencoder or shared"
         )
-    cps = _checkpoints(checkpoints, run.episodes_done)
+    cps = checkpoints_for(checkpoints, run.episodes_done)
     peers = catalog.list_runs(run.experiment_id) if encoder == "shared" and run.experiment_id else [run]
     # A checkpoint's data (episodes 0..c-1) never changes once stored; a shared encoder also
     # depends on the other runs' stored episodes.
-    shared_key = _data_key(peers) if encoder == "shared" else None
+    shared_key = data_key(peers) if encoder == "shared" else None
 
     def key(c: int) -> MetricsKey:
         return MetricsKey(run.id, c, encoder, shared_key or f"c{c}")
@@ -249,15 +220,6 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
 # ----------------------------------------------------------------------------- the experiment report
 
 
-def _with_control_window(catalog: Catalog, inputs: FigureInputs) -> FigureInputs:
-    """``inputs`` with the window of Figs. 4.1 and 4.2, read from the stored control steps."""
-    run = window_run(inputs.first_runs)
-    if run is None:
-        return inputs
-    table = catalog.control_steps_table(run.run_id, episode_from=0, episode_to=0)
-    return dataclasses.replace(inputs, control_window=control_window(run, table))
-
-
 def sweep_spec(spec: dict[str, Any], runs: Sequence[RunRecord]) -> SweepSpec | None:
     """The grid of an experiment's specification as the evaluation reads it; None without one.
     The thesis' tables are of the runs at the grid's first point (one_at_a_time: the default)."""
@@ -272,65 +234,3 @@ def sweep_spec(spec: dict[str, Any], runs: Sequence[RunRecord]) -> SweepSpec | N
         points={r.id: r.grid_point for r in runs},
         reference_point=grid_points(grid, mode, base)[0],
     )
-
-
-def _experiment_results(
-    catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, names: Sequence[str]
-) -> tuple[list[RunRecord], dict[str, bytes]]:
-    """The experiment's runs, and its results by name: REPORT (the report's JSON) or a figure's
-    "NAME.FORMAT" (its PNG or SVG). On a miss the runs' data is loaded once, and the report and
-    every figure in every format are computed from it and stored: the evaluation is the cost,
-    so whichever result is asked for next (the HTML after the JSON, an SVG) is stored already."""
-    runs = [r for r in catalog.list_runs(experiment_id) if r.episodes_done > 0]
-    if not runs:
-        raise EvaluationError("experiment", "no run of this experiment has a stored episode yet")
-    experiment = catalog.get_experiment(experiment_id)
-    sweep = None if experiment is None else sweep_spec(experiment.spec, runs)
-    if sweep is not None and not any(r.grid_point == sweep.reference_point for r in runs):
-        raise EvaluationError(
-            "experiment", f"no run of the grid point {sweep.reference_point} (the tables') has a stored episode yet"
-        )
-    cps = _checkpoints(checkpoints, min(r.episodes_done for r in runs))
-    data_key, suffix = _data_key(runs), ",".join(map(str, cps))
-
-    def key(name: str) -> ReportKey:
-        figure = f"figure:v{FIGURES_VERSION}:{name}:{suffix}"
-        return ReportKey(experiment_id, f"{REPORT}:{suffix}" if name == REPORT else figure, data_key)
-
-    keys = {key(n): n for n in names}
-
-    def compute(missing: list[ReportKey]) -> dict[ReportKey, bytes]:
-        evaluation = evaluate_experiment([load_run(catalog, r) for r in runs], cps, sweep=sweep)
-        out = {key(REPORT): json.dumps(evaluation.report.model_dump(mode="json"), allow_nan=False).encode()}
-        inputs = _with_control_window(catalog, evaluation.figures)
-        for fmt in FIGURE_FORMATS:
-            out.update({key(f"{name}.{fmt}"): body for name, body in render_figures(inputs, fmt).items()})
-        return out
-
-    values = cached(catalog, list(keys), compute)
-    return runs, {name: values[k] for k, name in keys.items()}
-
-
-def report_cached(
-    catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, figures: Sequence[str] = ()
-) -> tuple[ExperimentReport, dict[str, bytes]]:
-    """The experiment's report, and the PNGs of the named figures (from the same data)."""
-    experiment = catalog.get_experiment(experiment_id)
-    if experiment is None:
-        raise EvaluationError("experiment", f"no experiment {experiment_id!r}")
-    runs, values = _experiment_results(
-        catalog, experiment.id, checkpoints, [REPORT, *(f"{name}.png" for name in figures)]
-    )
-    report = Report.model_validate_json(values.pop(REPORT))
-    partial = any(r.status != RunStatus.SUCCEEDED for r in runs)
-    header = report_header(experiment, runs)
-    pngs = {name: values[f"{name}.png"] for name in figures}
-    return ExperimentReport(**dict(report), experiment_id=experiment.id, partial=partial, header=header), pngs
-
-
-def figure_cached(
-    catalog: Catalog, experiment_id: str, checkpoints: list[int] | None, name: str, fmt: str = "png"
-) -> bytes:
-    """A figure of the experiment's report as PNG or SVG (``fmt``)."""
-    figure = f"{name}.{fmt}"
-    return _experiment_results(catalog, experiment_id, checkpoints, [figure])[1][figure]

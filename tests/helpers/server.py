@@ -143,3 +143,16 @@ def served_pairs(client: httpx.Client, run_id: str) -> pa.Table:
     response = client.get(f"/runs/{run_id}/pairs", params={"format": "parquet"})
     assert response.status_code == 200
     return pq.read_table(io.BytesIO(response.content)).drop_columns(["run_id"])
+
+
+def wait_report(
+    client: httpx.Client, exp_id: str, params: dict | None = None, timeout: float = 300.0, path: str = "report"
+) -> httpx.Response:
+    """``GET /experiments/{id}/{path}`` (the report, or ``figures/NAME.FMT``) once it is no longer
+    ``202`` (its evaluation jobs still going): the answer, 200 or an error."""
+
+    def ready():
+        answer = client.get(f"/experiments/{exp_id}/{path}", params=params)
+        return answer if answer.status_code != 202 else None
+
+    return wait_for(ready, timeout, interval=0.5, what=f"the {path} of {exp_id}")

@@ -143,8 +143,9 @@ async def experiment_events(
     """Server-sent events of every run of the experiment: ``experiment`` (the whole experiment,
     on a fresh connection), then ``run`` (a change of status, attempts or cancel request) and
     ``episode`` (an episode stored, with its metrics: coverage so far, mean |a|, the
-    autoencoder's last loss), each with an id and the run's whole state after it; ``end`` when
-    every run has ended. Reconnecting with ``Last-Event-ID`` resumes after that event."""
+    autoencoder's last loss), each with an id and the run's whole state after it; ``evaluation``
+    (the evaluation's progress, as ``GET .../evaluation``); ``end`` when every run and the
+    evaluation have ended. Reconnecting with ``Last-Event-ID`` resumes after that event."""
     async for event in experiment_stream(catalog, experiment.id, last_event_id):
         yield event
 

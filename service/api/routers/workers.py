@@ -11,6 +11,7 @@ manager.
 from __future__ import annotations
 
 import pyarrow as pa
+import pyarrow.compute as pc
 from fastapi import APIRouter, HTTPException, Response, status
 
 from engine.records import CONTROL_SCHEMA, PAIRS_SCHEMA, EpisodeResult
@@ -68,9 +69,7 @@ def _episode_tables(run: RunRecord, body: EpisodeUpload) -> tuple[pa.Table, pa.T
             raise _invalid(field, f"not a base64 Arrow IPC stream: {exc}") from None
         if not table.schema.equals(schema) or table.num_rows != rows:
             raise _invalid(field, f"expected {rows} rows of the engine's schema")
-        if set(table.column("run_id").to_pylist()) != {run.id} or set(table.column("episode").to_pylist()) != {
-            body.episode
-        }:
+        if not (_only(table.column("run_id"), run.id) and _only(table.column("episode"), body.episode)):
             raise _invalid(field, "rows of another run or episode")
         tables.append(table)
     try:
@@ -78,6 +77,12 @@ def _episode_tables(run: RunRecord, body: EpisodeUpload) -> tuple[pa.Table, pa.T
     except ValueError as exc:
         raise _invalid("checkpoint", f"not base64: {exc}") from None
     return tables[0], tables[1], checkpoint
+
+
+def _only(column: pa.ChunkedArray, value: object) -> bool:
+    """Whether every value of ``column`` is ``value`` (none null)."""
+    distinct = pc.unique(column)
+    return len(distinct) == 1 and distinct[0].as_py() == value
 
 
 def _invalid(field: str, msg: str) -> HTTPException:

@@ -1,5 +1,6 @@
-// The dashboard's few live parts: the event streams of experiments and runs, the cancel buttons
-// and the submission form. Every value goes into the page as text (textContent), never as HTML.
+// The dashboard's few live parts: the event streams of experiments and runs, the cancel buttons,
+// the submission form and a page that loads again while what it shows is computed. Every value
+// goes into the page as text (textContent), never as HTML.
 "use strict";
 
 const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
@@ -61,6 +62,22 @@ function experimentStatus(runs) {
   if (statuses.has("queued") || statuses.has("running")) return "running";
   for (const final of ["failed", "cancelled"]) if (statuses.has(final)) return final;
   return "succeeded";
+}
+
+// The experiment's evaluation: its jobs done, and the report's links once it is stored.
+function showEvaluation(evaluation) {
+  const bar = document.getElementById("evaluation-progress");
+  if (!bar) return;
+  setStatus(document.getElementById("evaluation-status"), evaluation.status);
+  bar.max = evaluation.jobs_total || 1;
+  bar.value = evaluation.jobs_done;
+  const failed = evaluation.jobs_failed ? `, ${evaluation.jobs_failed} failed` : "";
+  document.getElementById("evaluation-progress-text").textContent =
+    `${evaluation.jobs_done} of ${evaluation.jobs_total} jobs done${failed}`;
+  document.getElementById("evaluation-error").textContent = evaluation.error || "";
+  const ready = evaluation.status === "succeeded";
+  document.getElementById("report-links").hidden = !ready;
+  document.getElementById("report-pending").hidden = ready;
 }
 
 // The run page: episodes as they are stored, its attempts and viewer links as they change.
@@ -130,8 +147,11 @@ function followExperiment(url) {
     }
   };
   source.addEventListener("experiment", (e) => {
-    for (const run of JSON.parse(e.data).runs) apply(run.id, run);
+    const experiment = JSON.parse(e.data);
+    for (const run of experiment.runs) apply(run.id, run);
+    if (experiment.evaluation) showEvaluation(experiment.evaluation);
   });
+  source.addEventListener("evaluation", (e) => showEvaluation(JSON.parse(e.data)));
   for (const kind of ["run", "episode"]) {
     source.addEventListener(kind, (e) => {
       const data = JSON.parse(e.data);
@@ -140,7 +160,7 @@ function followExperiment(url) {
     });
   }
   source.addEventListener("end", (e) => {
-    source.close(); // every run has ended: nothing more will come
+    source.close(); // every run and the evaluation have ended: nothing more will come
     showExperimentTotals(runs, JSON.parse(e.data).status);
     document.body.dataset.ended = "true";
   });
@@ -264,8 +284,9 @@ function submissionForm() {
 
 document.addEventListener("DOMContentLoaded", () => {
   cancelButtons();
-  const { page, events, runEvents } = document.body.dataset;
+  const { page, events, runEvents, reloadAfter } = document.body.dataset;
   if (events) followExperiment(events);
   else if (runEvents) followRun(runEvents);
   if (page === "new") submissionForm();
+  if (reloadAfter) setTimeout(() => window.location.reload(), 1000 * Number(reloadAfter));
 });
