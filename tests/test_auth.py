@@ -4,6 +4,7 @@ dashboard logs in with it), refused start-up without one, and a cap on request b
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 from urllib.parse import urlsplit
@@ -61,11 +62,11 @@ def test_with_the_token_the_api_works_and_a_standalone_worker_runs_the_job(serve
     without = {k: v for k, v in env.items() if k != "SANEX_TOKEN"}
     refused = subprocess.run([SANEX, "report", exp["id"]], env=without, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 1 and "401" in refused.stderr
-    # No embedded worker computes the report here: with the token, --no-wait says how far its evaluation is.
-    asked = [SANEX, "report", exp["id"], "--format", "json", "--no-wait"]
-    report = subprocess.run(asked, env=env, capture_output=True, text=True, timeout=120)
+    # With no embedded worker the service evaluates in a thread of its own: with the token the report comes.
+    asked = [SANEX, "report", exp["id"], "--format", "json", "--timeout", "300"]
+    report = subprocess.run(asked, env=env, capture_output=True, text=True, timeout=360)
     assert report.returncode == 0, report.stderr
-    assert report.stdout.startswith(f"{exp['id']}: the report is not stored yet: its evaluation is pending")
+    assert json.loads(report.stdout)["experiment_id"] == exp["id"]
 
 
 def test_the_dashboard_sends_a_browser_to_log_in_and_back(server):

@@ -142,10 +142,9 @@ def test_the_client_and_the_cli_delete_an_experiment_that_has_ended(idle):
 
 
 def test_the_client_waits_for_the_evaluation_jobs_that_compute_the_report(serve, tmp_path):
-    """A service with no embedded worker runs no evaluation job (a standalone worker ran the run):
-    the report is not stored, at once or after a timeout; a service with a worker computes it."""
-    data = tmp_path / "data"
-    queued = serve(data, workers=0)
+    """A standalone worker ran the run; the service (no embedded worker) evaluates it in a thread
+    of its own: the report is not stored at once, nor within a short timeout, then it is."""
+    queued = serve(tmp_path / "data", workers=0)
     with Client(queued.url) as sanex:
         exp = sanex.submit({**SMALL, "seeds": [0], "name": "evaluated later"})
         env = {**queued.env, "SANEX_URL": queued.url}
@@ -154,17 +153,13 @@ def test_the_client_waits_for_the_evaluation_jobs_that_compute_the_report(serve,
         with pytest.raises(NotReady) as at_once:
             sanex.report(exp["id"], wait=False)
         evaluation = at_once.value.evaluation
-        assert evaluation["status"] == "pending" and evaluation["jobs_total"] > evaluation["jobs_done"] == 0
+        assert evaluation["status"] in ("pending", "running") and evaluation["jobs_total"] > evaluation["jobs_done"]
         assert at_once.value.retry_after == 5  # the service's Retry-After
-        assert sanex.evaluation(exp["id"]) == evaluation
         seen, start = [], time.monotonic()
         with pytest.raises(NotReady):
             sanex.figure(exp["id"], "coverage", "png", tmp_path / "coverage.png", timeout=1.0, progress=seen.append)
-        assert seen == [evaluation] and 1.0 <= time.monotonic() - start < 5
+        assert seen and all(s["jobs_done"] < s["jobs_total"] for s in seen) and 1.0 <= time.monotonic() - start < 5
         assert not (tmp_path / "coverage.png").exists()
-    queued.stop()
-    computing = serve(data, workers=1)
-    with Client(computing.url) as sanex:
         assert sanex.report(exp["id"], timeout=300)["checkpoints"] == [1, 2]
         assert sanex.evaluation(exp["id"])["status"] == "succeeded"
         path = sanex.figure(exp["id"], "coverage", "png", tmp_path / "coverage.png", wait=False)
