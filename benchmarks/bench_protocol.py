@@ -97,9 +97,10 @@ def wait_until_up(client: httpx.Client, proc: subprocess.Popen, log: Path, timeo
     raise SystemExit(f"sanex serve did not come up within {timeout:.0f} s: {log}")
 
 
-def evaluation_stages(database: Path, experiment_id: str) -> dict:
+def evaluation_stages(database: Path, experiment_id: str, since: dt.datetime | None = None) -> dict:
     """Per stage of the evaluation: jobs, worker seconds (their successful attempts), the longest,
-    and how many ran after the last run ended; and when the report was stored."""
+    and how many ran after the last run ended; and when the report was stored. ``since``: only
+    the jobs that started then or later."""
     from storage.catalog import Catalog
 
     catalog = Catalog(database)
@@ -109,6 +110,8 @@ def evaluation_stages(database: Path, experiment_id: str) -> dict:
         out: dict = {}
         for job in catalog.evaluation_jobs(experiment_id):
             (attempt,) = [a for a in catalog.evaluation_attempts(job.id) if a["outcome"] == "succeeded"]
+            if since is not None and attempt["started_at"] < since:
+                continue
             seconds = (attempt["finished_at"] - attempt["started_at"]).total_seconds()
             count, total, longest, after = out.get(job.stage, (0, 0.0, 0.0, 0))
             out[job.stage] = (

@@ -4,7 +4,7 @@ service, or (``--synchronous``) in one process as the first report computed it b
 Not a test: prints figures and writes JSON (default benchmarks/results/bench_report.json).
 
     .venv/bin/python benchmarks/bench_report.py --data-dir DIR [--experiment ID] [--workers N]
-                                                [--publish OUT | --synchronous [--profile] | --kernels]
+                                                [--publish OUT | --tail | --synchronous [--profile] | --kernels]
 
 It copies DIR's DuckDB file (a stored experiment, e.g. of `sanex submit --preset thesis`) to a
 temporary directory and drops the copy's stored metrics, reports, figures and evaluation jobs of
@@ -16,6 +16,11 @@ copy's evaluation attempts), and from the service's launch; per stage, its jobs,
 seconds and the longest; then the HTML and the JSON, from the store. CPU is the service's and its
 worker processes' user + system time since the launch. ``--publish DIR`` then writes the report
 (JSON, Markdown, HTML) and its figures into DIR with `sanex report`, from the store.
+``--tail`` replays the wait after the last run: after the evaluation from cold, it drops the
+jobs that only the last run's end makes ready (that run's run stage at the last checkpoint, its
+seed's stage and the shared stage there, the experiment stage) with what they stored, starts
+the service again, and times those jobs alone, on slots that nothing else needs (q = 0 of
+docs/performance.md, "The wait after the last run").
 ``--synchronous`` instead times, in this process, what the first report's request computed
 before evaluation jobs (the reference of docs/performance.md, "The first report"): loading every
 run, then ``evaluate_experiment`` with nothing known and every figure in both formats;
@@ -60,6 +65,7 @@ from benchmarks.bench_protocol import (  # noqa: E402
     wait_until_up,
 )
 from service.api.settings import Settings  # noqa: E402
+from service.jobs.evaluations import COVERAGE, EXPERIMENT, RUN, SEED, SHARED, metric_key, spec_stage  # noqa: E402
 from storage.catalog import Catalog  # noqa: E402
 
 FROM_THE_STORE = (("html with its figures", "html"), ("json", "json"))  # once the report is stored
@@ -172,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--profile", action="store_true", help="with --synchronous: under cProfile")
     parser.add_argument("--kernels", action="store_true", help="time Eq. 5.2 and the k-NN entropy against references")
+    parser.add_argument(
+        "--tail", action="store_true", help="then replay the jobs the last run's end makes ready, and time them"
+    )
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_report.json")
     parser.add_argument(
         "--publish", type=Path, metavar="DIR", help="then write the report (json, md, html) and its figures into DIR"
@@ -206,6 +215,11 @@ def main(argv: list[str] | None = None) -> int:
             timings = {"mode": "synchronous", **synchronous(db, experiment_id, args.profile)}
         else:
             timings = {"mode": "jobs", "workers": args.workers, **through_jobs(copy_dir, experiment_id, args)}
+        if args.tail:
+            forgotten = forget_tail(db, experiment_id)
+            print(f"\nthe last run's tail dropped ({len(forgotten)} jobs), its evaluation again:")
+            since = dt.datetime.now(dt.UTC)
+            timings["tail"] = {"jobs": forgotten, **through_jobs(copy_dir, experiment_id, args, since=since)}
     finally:
         shutil.rmtree(copy_dir, ignore_errors=True)
 
@@ -225,18 +239,57 @@ def publish(url: str, experiment_id: str, out: Path) -> None:
         subprocess.run([*command, "--url", url], check=True)
 
 
-def first_job_started(db: Path, experiment_id: str) -> dt.datetime:
+def first_job_started(db: Path, experiment_id: str, since: dt.datetime | None = None) -> dt.datetime:
     catalog = Catalog(db, read_only=True)
     try:
         jobs = catalog.evaluation_jobs(experiment_id)
-        return min(a["started_at"] for job in jobs for a in catalog.evaluation_attempts(job.id))
+        started = [a["started_at"] for job in jobs for a in catalog.evaluation_attempts(job.id)]
+        return min(t for t in started if since is None or t >= since)
     finally:
         catalog.close()
 
 
-def through_jobs(data_dir: Path, experiment_id: str, args: argparse.Namespace) -> dict:
+def forget_tail(db: Path, experiment_id: str) -> list[str]:
+    """Drop the evaluation jobs that wait for the last run to end, and what they stored: that
+    run's run stage at the last checkpoint, its seed's stage and the shared stage there, and the
+    experiment stage. The ids dropped."""
+    catalog = Catalog(db)
+    try:
+        last = max(catalog.list_runs(experiment_id), key=lambda r: r.finished_at)
+        jobs = catalog.evaluation_jobs(experiment_id)
+        c = max(job.spec["checkpoint"] for job in jobs if job.stage == RUN)
+
+        def waits_for_the_last_run(job) -> bool:
+            spec = job.spec
+            if job.stage == EXPERIMENT:
+                return True
+            if spec["checkpoint"] != c:
+                return False
+            return (
+                (job.stage == RUN and spec["run_id"] == last.id)
+                or (job.stage == SEED and spec["seed"] == last.seed)
+                or job.stage == SHARED
+            )
+
+        tail = [job for job in jobs if waits_for_the_last_run(job)]
+        metrics = []
+        for job in tail:
+            if job.stage == EXPERIMENT:
+                continue
+            stage = spec_stage(job.spec)
+            metrics += [(k[0], k[1], *metric_key(k, job.spec.get("fit"))) for k in stage.entries]
+            metrics += [(r, cc, COVERAGE, f"c{cc}") for r, cc in stage.coverage]
+        catalog.forget_evaluation_jobs(experiment_id, [job.id for job in tail], metrics)
+        return [job.id for job in tail]
+    finally:
+        catalog.close()
+
+
+def through_jobs(
+    data_dir: Path, experiment_id: str, args: argparse.Namespace, since: dt.datetime | None = None
+) -> dict:
     """The evaluation the service queues at start-up, computed by its workers: until its report
-    is stored, then the report from the store."""
+    is stored, then the report from the store. ``since``: timed from the first job started then."""
     launched = time.monotonic()
     proc, port, log = start_service(data_dir, args.workers)
     try:
@@ -272,8 +325,8 @@ def through_jobs(data_dir: Path, experiment_id: str, args: argparse.Namespace) -
     finally:
         stop_service(proc)
     db = Settings(data_dir=data_dir).database
-    stages = evaluation_stages(db, experiment_id)
-    stored_after = (stages.pop("report_stored_at") - first_job_started(db, experiment_id)).total_seconds()
+    stages = evaluation_stages(db, experiment_id, since)
+    stored_after = (stages.pop("report_stored_at") - first_job_started(db, experiment_id, since)).total_seconds()
 
     print(f"\n  the report stored {stored_after:.1f} s after the first evaluation job started")
     print(f"  ({after_launch:.1f} s after the service's launch, seen by polling GET .../evaluation)")

@@ -7,8 +7,11 @@ that a worker computes it while other runs still go (docs/design.md, "Evaluation
   measure at the last checkpoint;
 - the **seed stage** of a seed at c: each run of the seed under the other runs' own encoders
   (the cross-encoder cells of Tables 5.2 and 5.3), once every run of the seed reached c;
+- the **shared stage** at c: every run under the one PCA fitted on all runs' data[:c] (the
+  shared-encoder table), once every run reached c: beside the seed stages, and before the last
+  run ends for every checkpoint but the last;
 - the **experiment stage**: ``evaluate_experiment`` itself, given what the earlier stages
-  computed (``Known``): the shared encoder, its measures, the tables, verdicts and figures.
+  computed (``Known``): the tables, verdicts and figures.
 
 The stages call the functions the report calls, on the same data, and the experiment stage
 takes their results where the report would compute them: its numbers are the synchronous
@@ -24,7 +27,7 @@ import numpy as np
 
 from engine.variants import ENCODER_KINDS, ENCODER_VARIANTS
 from evaluation.data import RunData
-from evaluation.fitted_encoders import TooFewPairs
+from evaluation.fitted_encoders import SharedEncoders, TooFewPairs, fit_shared
 from evaluation.report import SWEEP_ENCODER_KIND, CoverageKey, EntryKey, Known, Memo, cross_encoder
 
 
@@ -53,10 +56,16 @@ class Plan:
     checkpoints: tuple[int, ...]
     runs: dict[tuple[str, int], Stage]  # (run id, c) -> its run stage
     seeds: dict[tuple[int, int], Stage]  # (seed, c) -> its seed stage, where it has one
+    shared: dict[int, Stage]  # c -> its shared stage: every table run under the shared encoder
 
     def seed_runs(self, seed: int, infos: Iterable[PlannedRun]) -> list[str]:
         """The runs a seed stage reads: the tables' runs of that seed."""
         return [r.run_id for r in infos if r.in_tables and r.seed == seed]
+
+    @staticmethod
+    def table_runs(infos: Iterable[PlannedRun]) -> list[str]:
+        """The runs a shared stage reads (the shared encoder is fitted on all of them)."""
+        return [r.run_id for r in infos if r.in_tables]
 
 
 def plan(runs: Sequence[PlannedRun], checkpoints: Iterable[int], sweep: bool = False) -> Plan:
@@ -68,7 +77,10 @@ def plan(runs: Sequence[PlannedRun], checkpoints: Iterable[int], sweep: bool = F
         by.setdefault(r.variant, {})[r.seed] = r
     run_stages: dict[tuple[str, int], tuple[list[EntryKey], list[CoverageKey]]] = {}
     seed_entries: dict[tuple[int, int], list[EntryKey]] = {}
+    shared_entries: dict[int, tuple[EntryKey, ...]] = {}
     for c in cps:
+        if tables:
+            shared_entries[c] = tuple((r.run_id, c, "shared", None) for r in tables)
         for r in tables:
             entries, coverage = run_stages.setdefault((r.run_id, c), ([], []))
             coverage.append((r.run_id, c))
@@ -93,7 +105,20 @@ def plan(runs: Sequence[PlannedRun], checkpoints: Iterable[int], sweep: bool = F
         checkpoints=cps,
         runs={k: Stage(tuple(dict.fromkeys(e)), tuple(cv)) for k, (e, cv) in run_stages.items()},
         seeds={k: Stage(tuple(dict.fromkeys(e))) for k, e in seed_entries.items()},
+        shared={c: Stage(e) for c, e in shared_entries.items()},
     )
+
+
+def _shared_fits(stage: Stage, by_id: dict[str, RunData]) -> SharedEncoders:
+    """The shared encoder of each checkpoint the stage has shared entries of, fitted on the runs
+    those entries are of (a shared stage lists every table run); none where the data is too small."""
+    fits: SharedEncoders = {}
+    for c in dict.fromkeys(c for _, c, encoder, _ in stage.entries if encoder == "shared"):
+        try:
+            fits[c] = fit_shared([by_id[r] for r, cc, e, _ in stage.entries if e == "shared" and cc == c], c)
+        except TooFewPairs:
+            continue
+    return fits
 
 
 def compute_stage(
@@ -108,11 +133,14 @@ def compute_stage(
     be fitted yet (too few pairs) is left out: the experiment stage meets it as the report does."""
     memo = Memo(joint_lower, joint_upper, known)
     by_id = {r.run_id: r for r in runs}
+    shared = _shared_fits(stage, by_id)
     for run_id, c in stage.coverage:
         memo.coverage(by_id[run_id], c)
     for run_id, c, encoder, owner in stage.entries:
+        if encoder == "shared" and c not in shared:
+            continue  # too few pairs to fit it: the experiment stage notes the checkpoint
         try:
-            memo.entry(by_id[run_id], c, encoder, encoder_run=None if owner is None else by_id[owner])
+            memo.entry(by_id[run_id], c, encoder, encoder_run=None if owner is None else by_id[owner], shared=shared)
         except TooFewPairs:
             continue
     return memo.computed

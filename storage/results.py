@@ -162,6 +162,24 @@ class Results(Database):
             cur.execute(f"DELETE FROM evaluation_attempts WHERE job_id IN ({jobs})", [experiment_id])
             cur.execute("DELETE FROM evaluation_jobs WHERE experiment_id = ?", [experiment_id])
 
+    def forget_evaluation_jobs(
+        self, experiment_id: str, job_ids: list[str], metrics: list[tuple[str, int, str, str]]
+    ) -> None:
+        """Drops these evaluation jobs of the experiment with their attempts, the ``metrics`` rows
+        they stored (run id, checkpoint, encoder, data key; any version) and the experiment's
+        reports and figures, so that the service queues and computes them again at start-up (the
+        wait after the last run, replayed: benchmarks/bench_report.py --tail)."""
+        with self._transaction() as cur:
+            for run_id, checkpoint, encoder, data_key in metrics:
+                cur.execute(
+                    "DELETE FROM metrics WHERE run_id = ? AND checkpoint = ? AND encoder = ? AND data_key = ?",
+                    [run_id, checkpoint, encoder, data_key],
+                )
+            cur.execute("DELETE FROM reports WHERE experiment_id = ?", [experiment_id])
+            for job_id in job_ids:
+                cur.execute("DELETE FROM evaluation_attempts WHERE job_id = ?", [job_id])
+                cur.execute("DELETE FROM evaluation_jobs WHERE id = ? AND experiment_id = ?", [job_id, experiment_id])
+
     def get_report(self, experiment_id: str, key: str, version: str, data_key: str) -> bytes | None:
         row = first(
             self._cursor()

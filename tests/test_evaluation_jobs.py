@@ -72,7 +72,7 @@ def test_the_report_is_ready_when_the_runs_end_and_equals_the_synchronous_one(se
         assert report.status_code == 200, report.text
         evaluation = client.get(f"/experiments/{exp['id']}/evaluation").json()
         assert evaluation["status"] == "succeeded"
-        assert evaluation["jobs_done"] == evaluation["jobs_total"] > 1 + 8  # runs' stages, seeds' stages, the report
+        assert evaluation["jobs_done"] == evaluation["jobs_total"] > 1 + 8  # every stage, the report
         # Stored: the HTML, a figure in both formats and a second JSON come without a new job.
         html = client.get(f"/experiments/{exp['id']}/report", params={"format": "html"})
         png = client.get(f"/experiments/{exp['id']}/figures/coverage.png")
@@ -84,7 +84,7 @@ def test_the_report_is_ready_when_the_runs_end_and_equals_the_synchronous_one(se
     database = server.data_dir / "sanex.duckdb"
     assert served(report.json()) == synchronous_report(database, exp["id"])
     jobs = evaluation_jobs(database, exp["id"])
-    assert {job.stage for job, _ in jobs} == {"run", "seed", "experiment"}
+    assert {job.stage for job, _ in jobs} == {"run", "seed", "shared", "experiment"}
     # Each stage was computed once: one job per stage, one attempt each.
     assert all(job.status == "succeeded" and len(attempts) == 1 for job, attempts in jobs)
     assert len({job.id for job, _ in jobs}) == len(jobs)

@@ -1,6 +1,6 @@
 """The evaluation in stages (evaluation/stages.py) gives the synchronous report, every number
-equal: run stages each see one run's data, seed stages their seed's runs without commanded
-velocities, and the experiment stage computes only the shared encoder's entries."""
+equal: run stages each see one run's data, seed and shared stages their runs without commanded
+velocities, and the experiment stage computes no entry at all."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
 from evaluation.data import RunData, run_data_from_results
 from evaluation.report import Known, evaluate_experiment
-from evaluation.stages import PlannedRun, compute_stage, plan
+from evaluation.stages import PlannedRun, Stage, compute_stage, plan
 
 VARIANTS = ("baseline", "pca", "autoencoder", "uniform", "max_speed", "pink", "ou")
 SEEDS = (0, 1)
@@ -64,6 +64,11 @@ def staged(runs: list[RunData], checkpoints: list[int]):
         got = compute_stage(stage, readers, Known(known.entries, known.coverage, strict=True))
         assert not got.coverage  # a seed stage measures no coverage again
         known.entries.update(got.entries)
+    for _, stage in the_plan.shared.items():
+        readers = [without_commanded(by_id[i]) for i in the_plan.table_runs(infos)]
+        got = compute_stage(stage, readers, Known(known.entries, known.coverage, strict=True))
+        assert not got.coverage and set(got.entries) == set(stage.entries)
+        known.entries.update(got.entries)
     lean = [without_commanded(r) for r in runs]
     return evaluate_experiment(lean, checkpoints, known=Known(known.entries, known.coverage, strict=True)), known
 
@@ -82,17 +87,15 @@ def test_the_staged_report_equals_the_synchronous_one_number_for_number(runs, va
     synchronous = evaluate_experiment(chosen, CHECKPOINTS)
     evaluation, known = staged(chosen, CHECKPOINTS)
     assert report_json(evaluation) == report_json(synchronous)
-    # The experiment stage computed the shared encoder's entries and nothing else.
-    assert not evaluation.computed.coverage
-    assert evaluation.computed.entries
-    assert {encoder for _, _, encoder, _ in evaluation.computed.entries} == {"shared"}
-    # The earlier stages computed exactly the other entries the report lists, none twice.
+    # The experiment stage computed nothing: the earlier stages computed exactly the entries
+    # the report lists, none twice.
+    assert not evaluation.computed.coverage and not evaluation.computed.entries
     listed = {
         (e.run_id, e.checkpoint, e.encoder, e.encoder_run if e.encoder == "cross" else None)
         for entries in synchronous.report.runs.values()
         for e in entries
     }
-    assert set(known.entries) == listed - set(evaluation.computed.entries)
+    assert set(known.entries) == listed
 
 
 def test_without_the_run_stages_coverage_a_later_stage_refuses_rather_than_guess(runs):
@@ -113,3 +116,5 @@ def test_the_plan_puts_cross_encoder_entries_in_seed_stages_and_fitted_ones_in_r
     assert (1, 2) not in the_plan.seeds
     assert the_plan.runs[("b1", 2)].entries == (("b1", 2, "autoencoder", None), ("b1", 2, "pca", None))
     assert all(stage.coverage == ((run_id, 2),) for (run_id, _), stage in the_plan.runs.items())
+    # One shared stage per checkpoint: every run under the encoder fitted on all of them.
+    assert the_plan.shared == {2: Stage(tuple((r, 2, "shared", None) for r in ("b0", "p0", "b1")))}

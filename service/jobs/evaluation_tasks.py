@@ -43,7 +43,6 @@ class StageTask:
 class ExperimentResult:
     report: bytes  # the report's JSON (evaluation.models.Report)
     figures: dict[str, bytes]  # "NAME.FORMAT" -> PNG or SVG
-    computed: Known  # what the experiment stage computed itself: the shared encoder's entries
 
 
 @dataclass(frozen=True)
@@ -68,7 +67,7 @@ class ExperimentTask:
         for fmt in FIGURE_FORMATS:
             figures.update({f"{name}.{fmt}": body for name, body in render_figures(inputs, fmt).items()})
         report = json.dumps(evaluation.report.model_dump(mode="json"), allow_nan=False).encode()
-        return ExperimentResult(report, figures, evaluation.computed)
+        return ExperimentResult(report, figures)
 
 
 def check_stage_result(stage: Stage, result: object) -> Known:
@@ -104,8 +103,4 @@ def check_experiment_result(result: object, figure_names: list[str]) -> Experime
         raise MalformedResult(f"figures missing: {', '.join(sorted(missing))}")
     if not all(isinstance(b, bytes) and b for b in result.figures.values()):
         raise MalformedResult("a figure that is not bytes")
-    if not isinstance(result.computed, Known) or not all(
-        isinstance(e, MetricEntry) for e in result.computed.entries.values()
-    ):
-        raise MalformedResult("the experiment stage's own entries are not metric entries")
     return result

@@ -7,6 +7,9 @@ experiment's stages (evaluation/stages.py) and enqueues each one whose inputs ar
 
 * a run stage (a run at checkpoint c) once the run has stored c episodes;
 * a seed stage (a seed at c) once the run stages of that seed's runs at c have succeeded;
+* a shared stage (every run at c under the shared encoder) once the run stages of every table
+  run at c have succeeded: for the last checkpoint that is once the last run ended, and it runs
+  beside that run's seed stage;
 * the experiment stage once every other stage has succeeded and either every run has ended
   (the report every finished experiment gets) or someone asked for a report of these
   checkpoints and stored episodes.
@@ -48,23 +51,39 @@ from storage.evaluation_queue import EvaluationJob, MetricRow, ReportRow
 from storage.states import ACTIVE, EvaluationStatus, RunStatus
 from workers.executors import Call
 
-RUN, SEED, EXPERIMENT = "run", "seed", "experiment"  # the stages, as the queue stores them
+RUN, SEED, SHARED, EXPERIMENT = "run", "seed", "shared", "experiment"  # the stages, as the queue stores them
 COVERAGE = "coverage"  # the metrics table's encoder of a run's coverage measures
 
 
-def metric_encoder(key: EntryKey) -> str:
-    """How the metrics table names an entry's encoder: "cross:<run>" for another run's own."""
-    _, _, encoder, owner = key
-    return f"cross:{owner}" if encoder == "cross" else encoder
+def _digest(value: Any) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def entry_rows(known: Known) -> list[MetricRow]:
-    """What a stage computed, as rows of the metrics table (a checkpoint's data never changes)."""
-    rows = [
-        MetricRow(r, c, metric_encoder((r, c, e, o)), METRICS_VERSION, f"c{c}", v.model_dump(mode="json"))
-        for (r, c, e, o), v in known.entries.items()
-        if e != "shared"
-    ]
+def fit_key(run_ids: list[str]) -> str:
+    """What a shared entry depends on besides its run's data[:c]: the runs the shared encoder
+    was fitted on (every table run of the evaluation)."""
+    return _digest(sorted(run_ids))
+
+
+def metric_key(key: EntryKey, fit: str | None = None) -> tuple[str, str]:
+    """How the metrics table keys an entry: its encoder ("cross:<run>" for another run's own)
+    and its data ("c<c>": a checkpoint's data never changes; a shared entry's adds ``fit``)."""
+    _, c, encoder, owner = key
+    if encoder == "cross":
+        return f"cross:{owner}", f"c{c}"
+    if encoder == "shared":
+        if fit is None:
+            raise ValueError("a shared entry is keyed by the runs its encoder was fitted on: fit missing")
+        return encoder, f"c{c}/{fit}"
+    return encoder, f"c{c}"
+
+
+def entry_rows(known: Known, fit: str | None = None) -> list[MetricRow]:
+    """What a stage computed, as rows of the metrics table."""
+    rows = []
+    for key, v in known.entries.items():
+        encoder, data = metric_key(key, fit)
+        rows.append(MetricRow(key[0], key[1], encoder, METRICS_VERSION, data, v.model_dump(mode="json")))
     rows += [
         MetricRow(r, c, COVERAGE, METRICS_VERSION, f"c{c}", v.model_dump(mode="json"))
         for (r, c), v in known.coverage.items()
@@ -72,13 +91,16 @@ def entry_rows(known: Known) -> list[MetricRow]:
     return rows
 
 
-def stored_known(catalog: Catalog, entries: list[EntryKey], coverage: list[CoverageKey]) -> Known:
+def stored_known(
+    catalog: Catalog, entries: list[EntryKey], coverage: list[CoverageKey], fit: str | None = None
+) -> Known:
     """What the earlier stages stored of ``entries`` and ``coverage`` (strict: a later stage
     never measures coverage itself)."""
     found_entries, found_coverage = {}, {}
     for key in entries:
         run_id, c, _, _ = key
-        values = catalog.get_metrics(run_id, c, metric_encoder(key), METRICS_VERSION, f"c{c}")
+        encoder, data = metric_key(key, fit)
+        values = catalog.get_metrics(run_id, c, encoder, METRICS_VERSION, data)
         if values is not None:
             found_entries[key] = MetricEntry.model_validate(values)
     for run_id, c in coverage:
@@ -104,15 +126,16 @@ class Target:
     def suffix(self) -> str:
         return ",".join(map(str, self.checkpoints))
 
+    @property
+    def fit(self) -> str:
+        """The runs its shared encoder is fitted on (``fit_key``)."""
+        return fit_key(Plan.table_runs(self.planned))
+
     def report_key(self) -> str:
         return f"{REPORT}:{self.suffix}"
 
     def figure_key(self, name: str) -> str:
         return f"figure:v{FIGURES_VERSION}:{name}:{self.suffix}"
-
-
-def _digest(value: Any) -> str:
-    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def stage_spec(stage: Stage) -> dict[str, Any]:
@@ -129,6 +152,10 @@ def run_job_id(experiment_id: str, run_id: str, c: int, stage: Stage) -> str:
 
 def seed_job_id(experiment_id: str, seed: int, c: int, stage: Stage) -> str:
     return f"{experiment_id}/seed/{seed}/c{c}/{_digest(stage_spec(stage))}"
+
+
+def shared_job_id(experiment_id: str, c: int, stage: Stage) -> str:
+    return f"{experiment_id}/shared/c{c}/{_digest(stage_spec(stage))}"
 
 
 def experiment_job_id(target: Target) -> str:
@@ -185,6 +212,8 @@ def stage_job_ids(t: Target) -> dict[str, tuple[str, dict[str, Any]]]:
         )
     for (seed, c), stage in t.plan.seeds.items():
         out[seed_job_id(t.experiment.id, seed, c, stage)] = (SEED, {"seed": seed, "checkpoint": c, **stage_spec(stage)})
+    for c, stage in t.plan.shared.items():
+        out[shared_job_id(t.experiment.id, c, stage)] = (SHARED, {"checkpoint": c, "fit": t.fit, **stage_spec(stage)})
     return out
 
 
@@ -206,9 +235,9 @@ def advance(catalog: Catalog, t: Target, max_attempts: int, *, report: bool) -> 
         c = spec["checkpoint"]
         if kind == RUN and runs[spec["run_id"]].episodes_done >= c:
             enqueue(job_id, kind, spec)
-        elif kind == SEED:
-            needs = [run_ids[(r, c)] for r in t.plan.seed_runs(spec["seed"], t.planned)]
-            if all(n in done for n in needs):
+        elif kind in (SEED, SHARED):
+            readers = t.plan.seed_runs(spec["seed"], t.planned) if kind == SEED else Plan.table_runs(t.planned)
+            if all(run_ids[(r, c)] in done for r in readers):
                 enqueue(job_id, kind, spec)
     if report and set(stages) <= done:
         enqueue(experiment_job_id(t), EXPERIMENT, {"checkpoints": t.checkpoints, "data_key": t.data_key})
@@ -268,21 +297,22 @@ def prepare(catalog: Catalog, job: EvaluationJob) -> Prepared:
         stage = spec_stage(spec)
         task = StageTask(stage, [load_run(catalog, _run(catalog, spec["run_id"]))])
         return Prepared(Call(task), lambda value: (entry_rows(check_stage_result(stage, value)), []))
-    if job.stage == SEED:
-        stage, c = spec_stage(spec), spec["checkpoint"]
+    if job.stage in (SEED, SHARED):  # the runs the entries are of (and whose encoders they use)
+        stage, c, fit = spec_stage(spec), spec["checkpoint"], spec.get("fit")
         ids = list(dict.fromkeys([r for r, *_ in stage.entries] + [o for *_, o in stage.entries if o]))
         runs = [load_run(catalog, _run(catalog, i), commanded=False) for i in ids]
         task = StageTask(stage, runs, stored_known(catalog, [], [(i, c) for i in ids]))
-        return Prepared(Call(task), lambda value: (entry_rows(check_stage_result(stage, value)), []))
+        return Prepared(Call(task), lambda value: (entry_rows(check_stage_result(stage, value), fit), []))
     t = target(catalog, job.experiment_id, spec["checkpoints"])
     sweep = sweep_spec(t.experiment.spec, t.runs)
     runs = [load_run(catalog, r, commanded=False) for r in t.runs]
     tables = [r for r, p in zip(runs, t.planned, strict=True) if p.in_tables]
     shown = window_run(first_runs(tables))
     window = None if shown is None else catalog.control_steps_table(shown.run_id, episode_from=0, episode_to=0)
-    entries = [k for stage in (*t.plan.runs.values(), *t.plan.seeds.values()) for k in stage.entries]
+    stages = (*t.plan.runs.values(), *t.plan.seeds.values(), *t.plan.shared.values())
+    entries = [k for stage in stages for k in stage.entries]
     coverage = [k for stage in t.plan.runs.values() for k in stage.coverage]
-    task = ExperimentTask(runs, t.checkpoints, sweep, stored_known(catalog, entries, coverage), window)
+    task = ExperimentTask(runs, t.checkpoints, sweep, stored_known(catalog, entries, coverage, t.fit), window)
     names = figure_names(sweep.fields if sweep is not None else ())
 
     def rows(value: object) -> tuple[list[MetricRow], list[ReportRow]]:
