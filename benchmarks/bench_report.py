@@ -16,8 +16,9 @@ copy's evaluation attempts), and from the service's launch; per stage, its jobs,
 seconds and the longest; then the HTML and the JSON, from the store. CPU is the service's and its
 worker processes' user + system time since the launch. ``--publish DIR`` then writes the report
 (JSON, Markdown, HTML) and its figures into DIR with `sanex report`, from the store.
-``--tail`` replays the wait after the last run: after the evaluation from cold, it drops the
-jobs that only the last run's end makes ready (that run's run stage at the last checkpoint, its
+``--tail`` replays the wait after the last run: it drops nothing at first (the service
+completes the stored evaluation, e.g. the stages a newer version adds), then drops the jobs
+that only the last run's end makes ready (that run's run stage at the last checkpoint, its
 seed's stage and the shared stage there, the experiment stage) with what they stored, starts
 the service again, and times those jobs alone, on slots that nothing else needs (q = 0 of
 docs/performance.md, "The wait after the last run").
@@ -202,11 +203,13 @@ def main(argv: list[str] | None = None) -> int:
         experiment_id = args.experiment or newest_experiment(catalog)
         if catalog.get_experiment(experiment_id) is None:
             parser.error(f"--experiment: no experiment {experiment_id!r}")
-        catalog.forget_results(experiment_id)
+        if not args.tail:
+            catalog.forget_results(experiment_id)
         runs = catalog.list_runs(experiment_id)
         pairs = sum(catalog.count_pairs(r.id) for r in runs)
         catalog.close()
-        print(f"{experiment_id}: {len(runs)} runs, {pairs:,} pairs; its stored results and evaluation jobs dropped")
+        kept = "kept" if args.tail else "dropped"
+        print(f"{experiment_id}: {len(runs)} runs, {pairs:,} pairs; its stored results and evaluation jobs {kept}")
         started_at = dt.datetime.now(dt.UTC).isoformat()
         if args.kernels:
             kernels(db, experiment_id)

@@ -408,3 +408,22 @@ def test_a_file_written_before_tags_existed_gains_them(tmp_path):
         assert catalog.list_experiments(tag="kept")[0].notes == "n"
     finally:
         catalog.close()
+
+
+def test_forgetting_evaluation_jobs_drops_them_their_metrics_and_the_reports_only(catalog, episodes):
+    (run_id,) = new_experiment(catalog)
+    experiment_id = catalog.get_run(run_id).experiment_id
+    _run_to_the_end(catalog, run_id, episodes)
+    for c in (1, 2):
+        catalog.put_metrics(run_id, c, "coverage", "v", f"c{c}", {"c": c})
+        catalog.enqueue_evaluation(f"{experiment_id}/run/{run_id}/c{c}", experiment_id, "run", {}, 1)
+        claim = catalog.claim_evaluation("w", 60)
+        catalog.finish_evaluation(claim.job.id, claim.attempt)
+    catalog.put_report(experiment_id, "report:1,2", "v", "k", b"{}")
+
+    catalog.forget_evaluation_jobs(experiment_id, [f"{experiment_id}/run/{run_id}/c2"], [(run_id, 2, "coverage", "c2")])
+    assert [j.id for j in catalog.evaluation_jobs(experiment_id)] == [f"{experiment_id}/run/{run_id}/c1"]
+    assert catalog.evaluation_attempts(f"{experiment_id}/run/{run_id}/c2") == []
+    assert catalog.get_metrics(run_id, 2, "coverage", "v", "c2") is None
+    assert catalog.get_metrics(run_id, 1, "coverage", "v", "c1") == {"c": 1}
+    assert catalog.get_report(experiment_id, "report:1,2", "v", "k") is None
