@@ -9,7 +9,9 @@ that a worker computes it while other runs still go (docs/design.md, "Evaluation
   (the cross-encoder cells of Tables 5.2 and 5.3), once every run of the seed reached c;
 - the **shared stage** at c: every run under the one PCA fitted on all runs' data[:c] (the
   shared-encoder table), once every run reached c: beside the seed stages, and before the last
-  run ends for every checkpoint but the last;
+  run ends for every checkpoint but the last. An experiment of one run has none: its shared
+  encoder is fitted on that run alone, a run stage's worth of work with nothing to run beside,
+  which a job of its own would only delay (the experiment stage measures it);
 - the **experiment stage**: ``evaluate_experiment`` itself, given what the earlier stages
   computed (``Known``): the tables, verdicts and figures.
 
@@ -79,7 +81,7 @@ def plan(runs: Sequence[PlannedRun], checkpoints: Iterable[int], sweep: bool = F
     seed_entries: dict[tuple[int, int], list[EntryKey]] = {}
     shared_entries: dict[int, tuple[EntryKey, ...]] = {}
     for c in cps:
-        if tables:
+        if len(tables) > 1:
             shared_entries[c] = tuple((r.run_id, c, "shared", None) for r in tables)
         for r in tables:
             entries, coverage = run_stages.setdefault((r.run_id, c), ([], []))

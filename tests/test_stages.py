@@ -118,3 +118,5 @@ def test_the_plan_puts_cross_encoder_entries_in_seed_stages_and_fitted_ones_in_r
     assert all(stage.coverage == ((run_id, 2),) for (run_id, _), stage in the_plan.runs.items())
     # One shared stage per checkpoint: every run under the encoder fitted on all of them.
     assert the_plan.shared == {2: Stage(tuple((r, 2, "shared", None) for r in ("b0", "p0", "b1")))}
+    # An experiment of one run has none: the experiment stage measures its shared entries.
+    assert plan(infos[:1], [1, 2]).shared == {}
