@@ -8,7 +8,7 @@ means the data of episodes 0..c-1 of a run.
 from __future__ import annotations
 
 import pickle
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +20,27 @@ from engine.records import CMD, EE, PAIR_COLUMNS
 from engine.variants import VARIANTS
 
 COMPATIBLE_FIELDS = ("latent_dim", "standardize", "kde_bandwidth")  # what the runs of one report must share
+
+
+class PickledStates(Mapping[int, dict]):
+    """Episode -> the autoencoder state stored with it (the ``["encoder"]`` entry of the pickled
+    strategy checkpoint), unpickled when first asked for: an evaluation reads the states of a few
+    checkpoints of a run's hundreds, and a stage's argument crosses to a worker as the bytes."""
+
+    def __init__(self, blobs: Mapping[int, bytes]) -> None:
+        self._blobs = {int(e): blob for e, blob in blobs.items()}
+        self._loaded: dict[int, dict] = {}
+
+    def __getitem__(self, episode: int) -> dict:
+        if episode not in self._loaded:
+            self._loaded[episode] = pickle.loads(self._blobs[episode])["encoder"]
+        return self._loaded[episode]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._blobs)
+
+    def __len__(self) -> int:
+        return len(self._blobs)
 
 
 @dataclass
@@ -39,7 +60,7 @@ class RunData:
     pairs: np.ndarray
     ee: np.ndarray
     episode: np.ndarray
-    autoencoder_states: dict[int, dict] | None = None
+    autoencoder_states: Mapping[int, dict] | None = None
     train_losses: dict[int, list[float]] | None = None
     commanded_velocity: np.ndarray | None = None
 
@@ -106,9 +127,7 @@ def run_data_from_tables(
             (column(control_steps, "control_step"), column(control_steps, "step"), column(control_steps, "episode"))
         )
         commanded = np.column_stack([column(control_steps, c) for c in CMD])[corder]
-    states = None
-    if variant == "autoencoder" and checkpoints:
-        states = {int(e): pickle.loads(blob)["encoder"] for e, blob in checkpoints.items()}
+    states = PickledStates(checkpoints) if variant == "autoencoder" and checkpoints else None
     return RunData(
         run_id=run_id,
         variant=variant,
