@@ -75,7 +75,8 @@ class Contrast:
     degrees of freedom; ``pooled_sd``: the pooled sample standard deviation of the groups;
     ``hedges_g``: estimate / pooled_sd with Hedges' small-sample factor; ``p_value``: one-sided
     Welch test of H1: the sum > 0; ``ci95``: its 95 % Welch interval. All but the estimate None
-    with fewer than two values in a group (df also with no spread at all)."""
+    with fewer than two values in a group; with no spread at all, df and Hedges' g too (an
+    effect in units of a standard deviation of 0 is no number: JSON has none for it)."""
 
     estimate: float
     se: float | None
@@ -100,12 +101,11 @@ def contrast(groups: Sequence[Sequence[float]], weights: Sequence[float]) -> Con
     freedom = sum(x.size - 1 for x, _ in kept)
     pooled = math.sqrt(sum((x.size - 1) * v for (x, _), v in zip(kept, variances, strict=True)) / freedom)
     if se2 == 0.0:  # no spread at all: the interval is the point
-        g = math.copysign(math.inf, estimate) if estimate else 0.0
-        return Contrast(estimate, 0.0, None, pooled, g, 0.0 if estimate > 0 else 1.0, [estimate, estimate])
+        return Contrast(estimate, 0.0, None, pooled, None, 0.0 if estimate > 0 else 1.0, [estimate, estimate])
     df = se2**2 / sum(t**2 / (x.size - 1) for t, (x, _) in zip(terms, kept, strict=True))
     se = math.sqrt(se2)
     correction = 1 - 3 / (4 * freedom - 1)  # Hedges' small-sample factor
-    g = estimate / pooled * correction if pooled > 0 else math.copysign(math.inf, estimate)
+    g = estimate / pooled * correction  # pooled > 0: some group has spread
     half = float(stats.t.ppf(0.975, df)) * se
     p = float(stats.t.sf(estimate / se, df))
     return Contrast(estimate, se, float(df), pooled, float(g), p, [estimate - half, estimate + half])

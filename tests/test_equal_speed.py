@@ -85,6 +85,17 @@ def test_a_contrast_with_one_seed_in_a_group_has_an_estimate_only():
     assert got.estimate == 3.0 and (got.se, got.df, got.pooled_sd, got.p_value, got.ci95) == (None,) * 5
 
 
+def test_a_contrast_of_groups_without_spread_has_no_effect_size_and_stays_valid_json():
+    """Every seed equal on both sides (a saturated count, a control at a fixed speed): the
+    difference is certain, and an effect in units of a standard deviation of 0 is no number."""
+    got = contrast(([4.0, 4.0, 4.0], [2.0, 2.0]), (1.0, -1.0))
+    assert (got.estimate, got.se, got.df, got.pooled_sd, got.hedges_g) == (2.0, 0.0, None, 0.0, None)
+    assert (got.p_value, got.ci95) == (0.0, [2.0, 2.0])
+    difference, g, p, ci = compare_seeds([4.0, 4.0], [4.0, 4.0])
+    assert (difference, g, p, ci) == (0.0, None, 1.0, [0.0, 0.0])
+    json.dumps({"hedges_g": g}, allow_nan=False)
+
+
 # --------------------------------------------------------------------------- the section on hand-made coverage
 
 
