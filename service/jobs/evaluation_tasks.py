@@ -29,7 +29,7 @@ class MalformedResult(ValueError):
 
 @dataclass(frozen=True)
 class StageTask:
-    """A run or seed stage: its entries and coverage from the runs it reads."""
+    """A run, seed or shared stage: its entries and coverage from the runs it reads."""
 
     stage: Stage
     runs: list[RunData]
@@ -71,7 +71,7 @@ class ExperimentTask:
 
 
 def check_stage_result(stage: Stage, result: object) -> Known:
-    """The result of a run or seed stage, if it is one: entries and coverage of the stage's own
+    """The result of a run, seed or shared stage, if it is one: entries and coverage of the stage's own
     keys, of the evaluation's models; MalformedResult naming what is wrong otherwise."""
     if not isinstance(result, Known):
         raise MalformedResult(f"a stage answered {type(result).__name__}, not its entries and coverage")
