@@ -19,7 +19,7 @@ worker processes' user + system time since the launch. ``--publish DIR`` then wr
 ``--tail`` replays the wait after the last run: it drops nothing at first (the service
 completes the stored evaluation, e.g. the stages a newer version adds), then drops the jobs
 that only the last run's end makes ready (that run's run stage at the last checkpoint, its
-seed's stage and the shared stage there, the experiment stage) with what they stored, starts
+seed's stage and the shared stage there, the figures and the experiment stage) with what they stored, starts
 the service again, and times those jobs alone, on slots that nothing else needs (q = 0 of
 docs/performance.md, "The wait after the last run").
 ``--synchronous`` instead times, in this process, what the first report's request computed
@@ -66,7 +66,7 @@ from benchmarks.bench_protocol import (  # noqa: E402
     wait_until_up,
 )
 from service.api.settings import Settings  # noqa: E402
-from service.jobs.evaluations import COVERAGE, EXPERIMENT, RUN, SEED, SHARED, metric_key, spec_stage  # noqa: E402
+from service.jobs.evaluations import COVERAGE, EXPERIMENT, FIGURES, RUN, SEED, SHARED, metric_key, spec_stage  # noqa: E402
 from storage.catalog import Catalog  # noqa: E402
 
 FROM_THE_STORE = (("html with its figures", "html"), ("json", "json"))  # once the report is stored
@@ -254,8 +254,8 @@ def first_job_started(db: Path, experiment_id: str, since: dt.datetime | None = 
 
 def forget_tail(db: Path, experiment_id: str) -> list[str]:
     """Drop the evaluation jobs that wait for the last run to end, and what they stored: that
-    run's run stage at the last checkpoint, its seed's stage and the shared stage there, and the
-    experiment stage. The ids dropped."""
+    run's run stage at the last checkpoint, its seed's stage and the shared stage there, the
+    figures and the experiment stage. The ids dropped."""
     catalog = Catalog(db)
     try:
         last = max(catalog.list_runs(experiment_id), key=lambda r: r.finished_at)
@@ -264,7 +264,7 @@ def forget_tail(db: Path, experiment_id: str) -> list[str]:
 
         def waits_for_the_last_run(job) -> bool:
             spec = job.spec
-            if job.stage == EXPERIMENT:
+            if job.stage in (FIGURES, EXPERIMENT):
                 return True
             if spec["checkpoint"] != c:
                 return False
@@ -277,7 +277,7 @@ def forget_tail(db: Path, experiment_id: str) -> list[str]:
         tail = [job for job in jobs if waits_for_the_last_run(job)]
         metrics = []
         for job in tail:
-            if job.stage == EXPERIMENT:
+            if job.stage in (FIGURES, EXPERIMENT):
                 continue
             stage = spec_stage(job.spec)
             metrics += [(k[0], k[1], *metric_key(k, job.spec.get("fit"))) for k in stage.entries]

@@ -9,10 +9,11 @@ Not a test: prints a table and writes JSON (default benchmarks/results/bench_sta
 It opens DIR's DuckDB file read-only, takes the experiment's first N succeeded runs (default
 all; one of each variant and seed) as the tables' runs of one experiment, and computes its
 evaluation stage by stage as the workers would (evaluation/stages.py,
-service/jobs/evaluation_tasks.py), each stage on only the data it reads: every run stage, seed
-stage and shared stage, then the experiment stage (the report and every figure in both
-formats). Timed: loading the runs as the job manager does, and each stage's computation (wall
-and CPU). Run it at two sizes (``--runs``) to see what grows with the runs.
+service/jobs/evaluation_tasks.py), each stage on only the data it reads: every run stage, the
+figures stage (every figure in both formats, from what the run stages computed), every seed and
+shared stage, then the experiment stage (the report). Timed: loading the runs as the job
+manager does, and each stage's computation (wall and CPU). Run it at two sizes (``--runs``)
+to see what grows with the runs.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from evaluation.figure_data import window_run  # noqa: E402
 from evaluation.report import Known  # noqa: E402
 from evaluation.stages import PlannedRun, compute_stage, plan  # noqa: E402
 from service.api.settings import Settings  # noqa: E402
-from service.jobs.evaluation_tasks import ExperimentTask  # noqa: E402
+from service.jobs.evaluation_tasks import ExperimentTask, FiguresTask  # noqa: E402
 from service.jobs.stored_evaluation import default_checkpoints, load_run  # noqa: E402
 from storage.catalog import Catalog, RunRecord  # noqa: E402
 from storage.states import RunStatus  # noqa: E402
@@ -102,6 +103,13 @@ def main(argv: list[str] | None = None) -> int:
         with clock.time("load: every run, no commanded velocities"):
             for r in records:
                 lean[r.id] = load_run(catalog, r, commanded=False)
+        shown = window_run(first_runs(list(lean.values())))
+        window = None if shown is None else catalog.control_steps_table(shown.run_id, episode_from=0, episode_to=0)
+        figures = FiguresTask(
+            list(lean.values()), checkpoints, None, Known(known.entries, known.coverage, strict=True), window
+        )
+        with clock.time("figures stage (every figure, both formats)"):
+            figures()
         for (seed, c), stage in the_plan.seeds.items():
             with clock.time(f"seed stage, c = {c}"):
                 got = compute_stage(
@@ -114,12 +122,8 @@ def main(argv: list[str] | None = None) -> int:
             with clock.time(f"shared stage, c = {c}"):
                 got = compute_stage(stage, list(lean.values()), Known(known.entries, known.coverage, strict=True))
             known.entries.update(got.entries)
-        shown = window_run(first_runs(list(lean.values())))
-        window = None if shown is None else catalog.control_steps_table(shown.run_id, episode_from=0, episode_to=0)
-        task = ExperimentTask(
-            list(lean.values()), checkpoints, None, Known(known.entries, known.coverage, strict=True), window
-        )
-        with clock.time("experiment stage (report and figures)"):
+        task = ExperimentTask(list(lean.values()), checkpoints, None, Known(known.entries, known.coverage, strict=True))
+        with clock.time("experiment stage (the report)"):
             task()
     finally:
         catalog.close()

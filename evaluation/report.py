@@ -751,16 +751,19 @@ class FigureInputs:
     equal_speed: EqualSpeedSection | None = None  # the equal-speed figure, of controls at two or more speeds
 
 
-def _latent_columns(
-    memo: Memo, by: dict[str, dict[int, RunData]], columns: Sequence[EntropyColumn], c: int
-) -> list[LatentColumn]:
-    """Fig. 5.5: each Table 5.2 column's data of its lowest seed at checkpoint c, on the column's encoder."""
+def _latent_columns(memo: Memo, by: dict[str, dict[int, RunData]], c: int) -> list[LatentColumn]:
+    """Fig. 5.5: each Table 5.2 column's data of its lowest seed at the last checkpoint c, on the
+    column's encoder; none where an encoder cannot be fitted there (then the tables have no
+    checkpoint either: a run's pairs only grow with c)."""
     latent = []
-    for col in columns:
+    for col in table_5_2_columns(by):
         seeds = by[col.data]
         run = seeds[min(seeds)]
         owner = run if col.encoder == "own" else by.get(col.encoder, {}).get(run.seed)
-        enc = memo.own(owner, c) if owner is not None else memo.fitted(run, col.encoder, c)
+        try:
+            enc = memo.own(owner, c) if owner is not None else memo.fitted(run, col.encoder, c)
+        except TooFewPairs:
+            return []
         latent.append(LatentColumn(col, run.run_id, run.seed, enc.encode(run.data(c)), run.config.kde_bandwidth))
     return latent
 
@@ -778,26 +781,19 @@ def _coverage_over_episodes(
     return {v: np.stack([curve(r) for r in _by_seed(seeds)]) for v, seeds in by.items()}
 
 
-def _figure_inputs(
-    memo: Memo,
-    runs: Sequence[RunData],
-    by: dict[str, dict[int, RunData]],
-    cps: list[int],
-    latent: list[LatentColumn],
-    sweep: SweepSection | None,
-    speeds: EqualSpeedSection | None,
-) -> FigureInputs:
-    """The figures' inputs of the runs ``by`` variant and seed (``runs``, in the caller's order)."""
+def _figure_inputs(scope: _Scope) -> FigureInputs:
+    """The figures' inputs of the tables' runs (in the caller's order) and the sections."""
+    memo, runs, by, cps = scope.memo, scope.runs, scope.by, scope.checkpoints
     shown = first_runs(runs)
     return FigureInputs(
         checkpoints=cps,
         first_runs=shown,
-        latent=latent,
+        latent=_latent_columns(memo, by, max(cps)),
         autoencoder_runs=[r for r in runs if r.variant == "autoencoder" and r.train_losses],
         coverage=_coverage_over_episodes(by, max(cps), memo.lower, memo.upper),
         first_dimension=first_dimension_codes(shown, cps),
-        sweep=sweep,
-        equal_speed=speeds,
+        sweep=scope.sweep,
+        equal_speed=scope.equal_speed,
     )
 
 
@@ -837,6 +833,47 @@ def _assemble_report(
 
 
 @dataclass(frozen=True)
+class _Scope:
+    """What the report and the figures both start from: the checkpoints, every run and the
+    tables' runs (``by`` variant and seed), one Memo for both, and the sections of every run."""
+
+    checkpoints: list[int]
+    every_run: list[RunData]
+    runs: list[RunData]  # the tables' runs: of the sweep's reference point, or every run
+    by: dict[str, dict[int, RunData]]
+    memo: Memo
+    sweep: SweepSection | None
+    equal_speed: EqualSpeedSection | None
+
+
+def _scope(
+    runs: Sequence[RunData],
+    checkpoints: Iterable[int],
+    joint_lower: np.ndarray | None,
+    joint_upper: np.ndarray | None,
+    sweep: SweepSpec | None,
+    known: Known | None,
+) -> _Scope:
+    cps = check_runs_checkpoints(runs, checkpoints)
+    every_run = list(runs)
+    if sweep is not None:
+        runs = [r for r in runs if sweep.points[r.run_id] == sweep.reference_point]
+    by = runs_by_variant(runs)
+    check_compatible(runs)
+    memo = Memo(joint_lower, joint_upper, known)
+    section = None if sweep is None else sweep_section(every_run, sweep, max(cps), memo)
+    return _Scope(cps, every_run, list(runs), by, memo, section, _equal_speed(memo, every_run, runs, max(cps)))
+
+
+def _report(scope: _Scope) -> Report:
+    memo, by, cps = scope.memo, scope.by, scope.checkpoints
+    tables = _encoder_tables(memo, scope.runs, by, cps)
+    coverage = _coverage_table(memo, by, cps)
+    entries = memo.entries(scope.every_run)
+    return _assemble_report(cps, by, tables, coverage, entries, scope.sweep, scope.equal_speed)
+
+
+@dataclass(frozen=True)
 class ExperimentEvaluation:
     report: Report
     figures: FigureInputs
@@ -857,21 +894,8 @@ def evaluate_experiment(
     the runs at its reference point and the sweep section of every run; with a control family at
     two or more speeds, the equal-speed section of the family's runs at every speed. What ``known`` holds is
     taken from there (evaluation/stages.py computed it), so the report is the same either way."""
-    cps = check_runs_checkpoints(runs, checkpoints)
-    every_run = list(runs)
-    if sweep is not None:
-        runs = [r for r in runs if sweep.points[r.run_id] == sweep.reference_point]
-    by = runs_by_variant(runs)
-    check_compatible(runs)
-    memo = Memo(joint_lower, joint_upper, known)
-    tables = _encoder_tables(memo, runs, by, cps)
-    coverage = _coverage_table(memo, by, cps)
-    # Fig. 5.5: the columns of Table 5.2 at the last checkpoint with encoder tables.
-    latent = _latent_columns(memo, by, tables.table_5_2.columns, max(tables.checkpoints)) if tables.checkpoints else []
-    section = None if sweep is None else sweep_section(every_run, sweep, max(cps), memo)
-    speeds = _equal_speed(memo, every_run, runs, max(cps))
-    report = _assemble_report(cps, by, tables, coverage, memo.entries(every_run), section, speeds)
-    return ExperimentEvaluation(report, _figure_inputs(memo, runs, by, cps, latent, section, speeds), memo.computed)
+    scope = _scope(runs, checkpoints, joint_lower, joint_upper, sweep, known)
+    return ExperimentEvaluation(_report(scope), _figure_inputs(scope), scope.memo.computed)
 
 
 def experiment_report(
@@ -880,6 +904,20 @@ def experiment_report(
     joint_lower: np.ndarray | None = None,
     joint_upper: np.ndarray | None = None,
     sweep: SweepSpec | None = None,
+    known: Known | None = None,
 ) -> Report:
     """The report of evaluate_experiment, without the figures' inputs."""
-    return evaluate_experiment(runs, checkpoints, joint_lower, joint_upper, sweep).report
+    return _report(_scope(runs, checkpoints, joint_lower, joint_upper, sweep, known))
+
+
+def experiment_figures(
+    runs: Sequence[RunData],
+    checkpoints: Iterable[int],
+    joint_lower: np.ndarray | None = None,
+    joint_upper: np.ndarray | None = None,
+    sweep: SweepSpec | None = None,
+    known: Known | None = None,
+) -> FigureInputs:
+    """The figures' inputs of evaluate_experiment, without the report: they need only what each
+    run's own stages compute (its coverage, its entries under its own or its own data's encoders)."""
+    return _figure_inputs(_scope(runs, checkpoints, joint_lower, joint_upper, sweep, known))

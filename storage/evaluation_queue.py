@@ -42,7 +42,7 @@ JOB_COLUMNS = (
 class EvaluationJob:
     id: str
     experiment_id: str
-    stage: str  # "run", "seed", "shared" or "experiment" (evaluation/stages.py)
+    stage: str  # "run", "seed", "shared", "figures" or "experiment" (service/jobs/evaluations.py)
     spec: dict[str, Any]  # what the stage is of: a run and checkpoint, a seed and checkpoint, the checkpoints
     status: EvaluationStatus
     attempts: int

@@ -126,7 +126,7 @@ CREATE TABLE IF NOT EXISTS evaluation_jobs (
     id                VARCHAR PRIMARY KEY,  -- experiment, stage and what it is of: enqueued once
     queue_order       BIGINT NOT NULL DEFAULT nextval('evaluation_order'),
     experiment_id     VARCHAR NOT NULL,
-    stage             VARCHAR NOT NULL,     -- 'run', 'seed', 'shared' or 'experiment'
+    stage             VARCHAR NOT NULL,     -- 'run', 'seed', 'shared', 'figures' or 'experiment'
     spec              JSON NOT NULL,
     status            VARCHAR NOT NULL,
     attempts          INTEGER NOT NULL,

@@ -19,6 +19,7 @@ from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
 from evaluation.report import METRICS_VERSION, evaluate_experiment
 from service.jobs import evaluations
+from service.jobs.evaluation_tasks import MalformedResult, check_experiment_result, check_figures_result
 from service.jobs.manager import JobManager
 from service.jobs.stored_evaluation import default_checkpoints, load_run, sweep_spec
 from storage.catalog import Catalog, ExperimentActive, StaleAttempt
@@ -84,7 +85,7 @@ def test_the_report_is_ready_when_the_runs_end_and_equals_the_synchronous_one(se
     database = server.data_dir / "sanex.duckdb"
     assert served(report.json()) == synchronous_report(database, exp["id"])
     jobs = evaluation_jobs(database, exp["id"])
-    assert {job.stage for job, _ in jobs} == {"run", "seed", "shared", "experiment"}
+    assert {job.stage for job, _ in jobs} == {"run", "seed", "shared", "figures", "experiment"}
     # Each stage was computed once: one job per stage, one attempt each.
     assert all(job.status == "succeeded" and len(attempts) == 1 for job, attempts in jobs)
     assert len({job.id for job, _ in jobs}) == len(jobs)
@@ -161,7 +162,7 @@ def test_a_worker_killed_during_an_evaluation_job_and_the_service_killed_leave_t
     with server.client() as client:
         exp = client.post("/experiments", json={**BODY, "name": "faults"}).json()
         wait_experiment(client, exp["id"])
-        # The report's own stage renders every figure: kill both workers while it runs.
+        # Kill both workers while an evaluation job runs (the figures stage renders every figure).
         wait_for(lambda: _running_evaluation(client, exp["id"]), 120, what="the evaluation to run")
         pids = [w["pid"] for w in client.get("/health").json()["workers"]]
         for pid in pids:
@@ -260,6 +261,23 @@ def test_a_malformed_answer_fails_the_job_with_its_reason_and_stores_nothing(tmp
         assert evaluations.stored_report(catalog, evaluations.target(catalog, experiment_id)) is not None
     finally:
         catalog.close()
+
+
+def test_a_figures_or_report_answer_that_is_not_one_is_refused_naming_what_is_wrong():
+    good = {"coverage.png": b"png", "coverage.svg": b"svg"}
+    assert check_figures_result(good, ["coverage"]) == good
+    for bad, reason in (
+        (b"coverage", "not figures"),
+        ({"coverage.png": b"png"}, "figures missing: coverage.svg"),
+        ({**good, "other.png": b"png"}, "not asked for: other.png"),
+        ({**good, "coverage.svg": ""}, "not bytes"),
+    ):
+        with pytest.raises(MalformedResult, match=reason):
+            check_figures_result(bad, ["coverage"])
+    with pytest.raises(MalformedResult, match="not a report"):
+        check_experiment_result({"report": b"{}"})
+    with pytest.raises(MalformedResult, match="does not parse"):
+        check_experiment_result(b"{}")
 
 
 def test_an_experiment_being_evaluated_cannot_be_deleted_and_nothing_of_it_is_removed(tmp_path):

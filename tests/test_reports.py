@@ -399,7 +399,7 @@ def test_html_places_figures_beside_the_tables_they_illustrate(report, figs):
     assert set(figures_at) == set(FIGURE_NAMES)  # every figure once
 
 
-def test_one_experiment_job_stores_the_report_and_every_figure_in_both_formats(tmp_path):
+def test_one_figures_job_stores_every_figure_in_both_formats_and_one_job_the_report(tmp_path):
     """The experiment stage is what a report costs once its runs' stages are stored: its one job
     stores the report with every figure as PNG and SVG, so the HTML and any figure come from the
     store; asking for the report again queues and computes nothing."""
@@ -436,7 +436,7 @@ def test_one_experiment_job_stores_the_report_and_every_figure_in_both_formats(t
         finally:
             manager.stop()
         jobs = catalog.evaluation_jobs(experiment.id)
-        assert [j.stage for j in jobs].count("experiment") == 1
+        assert [j.stage for j in jobs].count("experiment") == [j.stage for j in jobs].count("figures") == 1
         assert all(j.status == "succeeded" and j.attempts == 1 for j in jobs)
         assert evaluations.stored_report(catalog, target) is not None
         for name in figure_names(()):

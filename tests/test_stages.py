@@ -1,18 +1,20 @@
 """The evaluation in stages (evaluation/stages.py) gives the synchronous report, every number
 equal: run stages each see one run's data, seed and shared stages their runs without commanded
-velocities, and the experiment stage computes no entry at all."""
+velocities, the experiment stage computes no entry at all, and the figures stage, given only
+what the run stages computed, draws from the synchronous figures' inputs."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from engine.config import ExperimentConfig
 from engine.runner import JobSpec, run_job
 from evaluation.data import RunData, run_data_from_results
-from evaluation.report import Known, evaluate_experiment
+from evaluation.report import FigureInputs, Known, evaluate_experiment, experiment_figures
 from evaluation.stages import PlannedRun, Stage, compute_stage, plan
 
 VARIANTS = ("baseline", "pca", "autoencoder", "uniform", "max_speed", "pink", "ou")
@@ -96,6 +98,53 @@ def test_the_staged_report_equals_the_synchronous_one_number_for_number(runs, va
         for e in entries
     }
     assert set(known.entries) == listed
+
+
+def same(a: object, b: object) -> bool:
+    """Equal to the bit: arrays by value and dtype, dataclasses field by field, the rest by ==."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def test_same_compares_arrays_to_the_bit():
+    assert same({"a": [np.array([1.0, 2.0])]}, {"a": [np.array([1.0, 2.0])]})
+    assert not same(np.array([1.0, 2.0]), np.array([1.0, 2.0 + 1e-15]))
+    assert not same(np.array([1, 2]), np.array([1.0, 2.0]))
+
+
+def run_ids(runs: dict[str, RunData] | list[RunData]) -> list[str]:
+    return sorted(r.run_id for r in (runs.values() if isinstance(runs, dict) else runs))
+
+
+@pytest.mark.parametrize("variants", [VARIANTS, ("baseline", "ou")], ids=["every-variant", "no-novelty-run"])
+def test_the_figures_stage_needs_only_the_run_stages_and_draws_the_synchronous_inputs(runs, variants):
+    chosen = [r for r in runs.values() if r.variant in variants]
+    synchronous = evaluate_experiment(chosen, CHECKPOINTS).figures
+    infos = [PlannedRun(r.run_id, r.variant, r.seed) for r in chosen]
+    by_id = {r.run_id: r for r in chosen}
+    known = Known(entries={}, coverage={})
+    for (run_id, _), stage in plan(infos, CHECKPOINTS).runs.items():
+        got = compute_stage(stage, [by_id[run_id]])
+        known.entries.update(got.entries)
+        known.coverage.update(got.coverage)
+    lean = [without_commanded(r) for r in chosen]
+    staged_inputs = experiment_figures(lean, CHECKPOINTS, known=Known(known.entries, known.coverage, strict=True))
+    assert isinstance(staged_inputs, FigureInputs)
+    # Every input but the runs themselves (the stage reads them without commanded velocities).
+    for field in dataclasses.fields(FigureInputs):
+        if field.name in ("first_runs", "autoencoder_runs"):
+            assert run_ids(getattr(staged_inputs, field.name)) == run_ids(getattr(synchronous, field.name))
+        else:
+            assert same(getattr(staged_inputs, field.name), getattr(synchronous, field.name)), field.name
+    if "autoencoder" in variants:
+        assert synchronous.latent and synchronous.first_dimension is not None  # compared, not absent on both sides
 
 
 def test_without_the_run_stages_coverage_a_later_stage_refuses_rather_than_guess(runs):

@@ -2,8 +2,9 @@
 job manager loaded for it, handed to the executor as one picklable call (the local pool's pipe,
 or a Ray task's argument), and its result checked before anything of it is stored.
 
-The experiment stage renders the figures too: they are the part of the evaluation that needs
-every run, and rendering them on a worker keeps the service's CPU for storing.
+The figures are a job of their own: they need every run, but only what the runs' own stages
+computed, so they are rendered beside the seed and shared stages rather than after them, and on a
+worker, which keeps the service's CPU for storing.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import pyarrow as pa
 from evaluation.data import RunData
 from evaluation.figure_data import control_window, window_run
 from evaluation.models import CoverageMetrics, MetricEntry, Report, SweepSpec
-from evaluation.report import Known, evaluate_experiment
+from evaluation.report import Known, experiment_figures, experiment_report
 from evaluation.stages import Stage, compute_stage
 from service.artifacts.plots import FIGURE_FORMATS
 from service.artifacts.plots import figures as render_figures
@@ -40,16 +41,25 @@ class StageTask:
 
 
 @dataclass(frozen=True)
-class ExperimentResult:
-    report: bytes  # the report's JSON (evaluation.models.Report)
-    figures: dict[str, bytes]  # "NAME.FORMAT" -> PNG or SVG
+class ExperimentTask:
+    """The experiment stage: the report's JSON (evaluation.models.Report) of every run, given what
+    the earlier stages computed."""
+
+    runs: list[RunData]
+    checkpoints: list[int]
+    sweep: SweepSpec | None
+    known: Known
+
+    def __call__(self) -> bytes:
+        report = experiment_report(self.runs, self.checkpoints, sweep=self.sweep, known=self.known)
+        return json.dumps(report.model_dump(mode="json"), allow_nan=False).encode()
 
 
 @dataclass(frozen=True)
-class ExperimentTask:
-    """The experiment stage: the report of every run, given what the earlier stages computed,
-    and every figure in every format. ``window_steps``: the stored control steps of episode 0 of
-    the run Figs. 4.1 and 4.2 show (``window_run``), read by the caller."""
+class FiguresTask:
+    """The figures stage: every figure of the report in every format ("NAME.FORMAT" -> PNG or
+    SVG), given what the run stages computed. ``window_steps``: the stored control steps of
+    episode 0 of the run Figs. 4.1 and 4.2 show (``window_run``), read by the caller."""
 
     runs: list[RunData]
     checkpoints: list[int]
@@ -57,17 +67,15 @@ class ExperimentTask:
     known: Known
     window_steps: pa.Table | None
 
-    def __call__(self) -> ExperimentResult:
-        evaluation = evaluate_experiment(self.runs, self.checkpoints, sweep=self.sweep, known=self.known)
-        inputs = evaluation.figures
+    def __call__(self) -> dict[str, bytes]:
+        inputs = experiment_figures(self.runs, self.checkpoints, sweep=self.sweep, known=self.known)
         shown = window_run(inputs.first_runs)
         if shown is not None and self.window_steps is not None:
             inputs = dataclasses.replace(inputs, control_window=control_window(shown, self.window_steps))
         figures = {}
         for fmt in FIGURE_FORMATS:
             figures.update({f"{name}.{fmt}": body for name, body in render_figures(inputs, fmt).items()})
-        report = json.dumps(evaluation.report.model_dump(mode="json"), allow_nan=False).encode()
-        return ExperimentResult(report, figures)
+        return figures
 
 
 def check_stage_result(stage: Stage, result: object) -> Known:
@@ -89,18 +97,29 @@ def check_stage_result(stage: Stage, result: object) -> Known:
     return result
 
 
-def check_experiment_result(result: object, figure_names: list[str]) -> ExperimentResult:
-    """The result of the experiment stage, if it is one (a report that parses, every figure in
-    every format, metric entries); MalformedResult otherwise."""
-    if not isinstance(result, ExperimentResult):
+def check_experiment_result(result: object) -> bytes:
+    """The result of the experiment stage, if it is one (a report that parses); MalformedResult
+    otherwise."""
+    if not isinstance(result, bytes):
         raise MalformedResult(f"the experiment stage answered {type(result).__name__}, not a report")
     try:
-        Report.model_validate_json(result.report)
+        Report.model_validate_json(result)
     except ValueError as exc:
         raise MalformedResult(f"the report does not parse: {str(exc)[:300]}") from None
-    missing = {f"{n}.{fmt}" for n in figure_names for fmt in FIGURE_FORMATS} - set(result.figures)
+    return result
+
+
+def check_figures_result(result: object, figure_names: list[str]) -> dict[str, bytes]:
+    """The result of the figures stage, if it is one (every figure in every format, each bytes);
+    MalformedResult otherwise."""
+    if not isinstance(result, dict):
+        raise MalformedResult(f"the figures stage answered {type(result).__name__}, not figures")
+    expected = {f"{n}.{fmt}" for n in figure_names for fmt in FIGURE_FORMATS}
+    missing = expected - set(result)
     if missing:
         raise MalformedResult(f"figures missing: {', '.join(sorted(missing))}")
-    if not all(isinstance(b, bytes) and b for b in result.figures.values()):
+    if set(result) - expected:
+        raise MalformedResult(f"figures the stage was not asked for: {', '.join(sorted(set(result) - expected))}")
+    if not all(isinstance(b, bytes) and b for b in result.values()):
         raise MalformedResult("a figure that is not bytes")
     return result

@@ -10,11 +10,14 @@ experiment's stages (evaluation/stages.py) and enqueues each one whose inputs ar
 * a shared stage (every run at c under the shared encoder) once the run stages of every table
   run at c have succeeded: for the last checkpoint that is once the last run ended, and it runs
   beside that run's seed stage;
-* the experiment stage once every other stage has succeeded and either every run has ended
-  (the report every finished experiment gets) or someone asked for a report of these
-  checkpoints and stored episodes.
+* the figures stage once every run stage has succeeded (it needs every run, but none of the seed
+  or shared entries: it runs beside those stages), and the experiment stage (the report) once
+  every other stage has succeeded; each of the two when either every run has ended (the report
+  every finished experiment gets) or someone asked for a report of these checkpoints and stored
+  episodes.
 
-Job ids name what a job computes (and, for the experiment stage, the stored episodes it is of),
+Job ids name what a job computes (and, for the figures and experiment stages, the stored
+episodes they are of),
 so enqueueing is idempotent: concurrent requests, retries and restarts never queue a stored or
 running computation twice. Checkpoints are the report's: the defaults of the experiment's
 episodes while its runs go, then of the episodes they stored (as ``GET .../report`` asks).
@@ -34,7 +37,14 @@ from evaluation.models import CoverageMetrics, MetricEntry, Report
 from evaluation.report import METRICS_VERSION, CoverageKey, EntryKey, Known
 from evaluation.stages import Plan, PlannedRun, Stage, plan
 from service.artifacts.plots import FIGURE_FORMATS, FIGURES_VERSION, figure_names
-from service.jobs.evaluation_tasks import ExperimentTask, StageTask, check_experiment_result, check_stage_result
+from service.jobs.evaluation_tasks import (
+    ExperimentTask,
+    FiguresTask,
+    StageTask,
+    check_experiment_result,
+    check_figures_result,
+    check_stage_result,
+)
 from service.jobs.stored_evaluation import (
     REPORT,
     EvaluationError,
@@ -51,7 +61,7 @@ from storage.evaluation_queue import EvaluationJob, MetricRow, ReportRow
 from storage.states import ACTIVE, EvaluationStatus, RunStatus
 from workers.executors import Call
 
-RUN, SEED, SHARED, EXPERIMENT = "run", "seed", "shared", "experiment"  # the stages, as the queue stores them
+RUN, SEED, SHARED, FIGURES, EXPERIMENT = "run", "seed", "shared", "figures", "experiment"  # as the queue stores them
 COVERAGE = "coverage"  # the metrics table's encoder of a run's coverage measures
 
 
@@ -162,6 +172,10 @@ def experiment_job_id(target: Target) -> str:
     return f"{target.experiment.id}/experiment/{target.suffix}/{target.data_key}"
 
 
+def figures_job_id(target: Target) -> str:
+    return f"{target.experiment.id}/figures/{target.suffix}/{target.data_key}"
+
+
 def target(
     catalog: Catalog, experiment_id: str, checkpoints: list[int] | None = None, *, eager: bool = False
 ) -> Target:
@@ -239,15 +253,18 @@ def advance(catalog: Catalog, t: Target, max_attempts: int, *, report: bool) -> 
             readers = t.plan.seed_runs(spec["seed"], t.planned) if kind == SEED else Plan.table_runs(t.planned)
             if all(run_ids[(r, c)] in done for r in readers):
                 enqueue(job_id, kind, spec)
-    if report and set(stages) <= done:
-        enqueue(experiment_job_id(t), EXPERIMENT, {"checkpoints": t.checkpoints, "data_key": t.data_key})
+    whole = {"checkpoints": t.checkpoints, "data_key": t.data_key}
+    if report and set(run_ids.values()) <= done:
+        enqueue(figures_job_id(t), FIGURES, whole)
+    if report and set(stages) | {figures_job_id(t)} <= done:
+        enqueue(experiment_job_id(t), EXPERIMENT, whole)
     return queued
 
 
 def progress(catalog: Catalog, t: Target) -> Progress:
-    """How far the evaluation of ``t`` is: its stages and its experiment stage."""
+    """How far the evaluation of ``t`` is: its stages, its figures and its experiment stage."""
     jobs = {j.id: j for j in catalog.evaluation_jobs(t.experiment.id)}
-    ids = [*stage_job_ids(t), experiment_job_id(t)]
+    ids = [*stage_job_ids(t), figures_job_id(t), experiment_job_id(t)]
     mine: list[EvaluationJob | None] = [jobs.get(i) for i in ids]
     done = sum(1 for j in mine if j is not None and j.status == EvaluationStatus.SUCCEEDED)
     failed = [j for j in mine if j is not None and j.status == EvaluationStatus.FAILED]
@@ -306,22 +323,30 @@ def prepare(catalog: Catalog, job: EvaluationJob) -> Prepared:
     t = target(catalog, job.experiment_id, spec["checkpoints"])
     sweep = sweep_spec(t.experiment.spec, t.runs)
     runs = [load_run(catalog, r, commanded=False) for r in t.runs]
-    tables = [r for r, p in zip(runs, t.planned, strict=True) if p.in_tables]
-    shown = window_run(first_runs(tables))
-    window = None if shown is None else catalog.control_steps_table(shown.run_id, episode_from=0, episode_to=0)
+    if job.stage == FIGURES:  # what the run stages stored, and the control steps Figs. 4.1 and 4.2 show
+        entries = [k for stage in t.plan.runs.values() for k in stage.entries]
+        coverage = [k for stage in t.plan.runs.values() for k in stage.coverage]
+        tables = [r for r, p in zip(runs, t.planned, strict=True) if p.in_tables]
+        shown = window_run(first_runs(tables))
+        window = None if shown is None else catalog.control_steps_table(shown.run_id, episode_from=0, episode_to=0)
+        names = list(figure_names(sweep.fields if sweep is not None else ()))
+        figures = FiguresTask(runs, t.checkpoints, sweep, stored_known(catalog, entries, coverage), window)
+
+        def figure_rows(value: object) -> tuple[list[MetricRow], list[ReportRow]]:
+            bodies = check_figures_result(value, names)
+            return [], [ReportRow(t.figure_key(n), METRICS_VERSION, t.data_key, b) for n, b in bodies.items()]
+
+        return Prepared(Call(figures), figure_rows)
     stages = (*t.plan.runs.values(), *t.plan.seeds.values(), *t.plan.shared.values())
     entries = [k for stage in stages for k in stage.entries]
     coverage = [k for stage in t.plan.runs.values() for k in stage.coverage]
-    task = ExperimentTask(runs, t.checkpoints, sweep, stored_known(catalog, entries, coverage, t.fit), window)
-    names = figure_names(sweep.fields if sweep is not None else ())
+    task = ExperimentTask(runs, t.checkpoints, sweep, stored_known(catalog, entries, coverage, t.fit))
 
-    def rows(value: object) -> tuple[list[MetricRow], list[ReportRow]]:
-        result = check_experiment_result(value, list(names))
-        reports = [ReportRow(t.report_key(), METRICS_VERSION, t.data_key, result.report)]
-        reports += [ReportRow(t.figure_key(n), METRICS_VERSION, t.data_key, b) for n, b in result.figures.items()]
-        return [], reports
+    def report_rows(value: object) -> tuple[list[MetricRow], list[ReportRow]]:
+        body = check_experiment_result(value)
+        return [], [ReportRow(t.report_key(), METRICS_VERSION, t.data_key, body)]
 
-    return Prepared(Call(task), rows)
+    return Prepared(Call(task), report_rows)
 
 
 # ----------------------------------------------------------------------------- what is stored
