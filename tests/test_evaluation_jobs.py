@@ -20,7 +20,7 @@ from engine.runner import JobSpec, run_job
 from evaluation.report import METRICS_VERSION, evaluate_experiment
 from service.jobs import evaluations
 from service.jobs.evaluation_tasks import MalformedResult, check_experiment_result, check_figures_result
-from service.jobs.manager import JobManager
+from service.jobs.manager import Evaluate, JobManager
 from service.jobs.stored_evaluation import default_checkpoints, load_run, sweep_spec
 from storage.catalog import Catalog, ExperimentActive, StaleAttempt
 from storage.evaluation_queue import MetricRow
@@ -259,6 +259,27 @@ def test_a_malformed_answer_fails_the_job_with_its_reason_and_stores_nothing(tmp
         while _execute_all(catalog, manager):
             pass
         assert evaluations.stored_report(catalog, evaluations.target(catalog, experiment_id)) is not None
+    finally:
+        catalog.close()
+
+
+def test_on_request_an_ended_experiment_is_evaluated_only_once_its_report_is_asked_for(tmp_path):
+    catalog = Catalog(tmp_path / "sanex.duckdb")
+    try:
+        experiment_id = _stored_experiment(catalog)
+        manager = JobManager(catalog, InProcessExecutor("test"), 600.0, evaluate=Evaluate.ON_REQUEST)
+        assert manager.advance(experiment_id) == [] and catalog.evaluation_jobs(experiment_id) == []
+        target = evaluations.target(catalog, experiment_id)
+        assert manager.request_report(target).status == "pending"
+        assert catalog.evaluation_jobs(experiment_id)  # the ask queued what is ready; the rest follows
+        while _execute_all(catalog, manager):
+            pass
+        stored = catalog.get_report(experiment_id, target.report_key(), METRICS_VERSION, target.data_key)
+        data = [load_run(catalog, r) for r in catalog.list_runs(experiment_id)]
+        expected = evaluate_experiment(data, target.checkpoints).report
+        assert json.loads(stored) == json.loads(json.dumps(expected.model_dump(mode="json"), allow_nan=False))
+        stages = {j.stage for j in catalog.evaluation_jobs(experiment_id)}
+        assert stages == {"run", "seed", "shared", "figures", "experiment"}
     finally:
         catalog.close()
 

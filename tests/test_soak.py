@@ -62,7 +62,8 @@ def _parent(pid: int) -> int | None:
 
 
 def test_many_clients_and_killed_workers_lose_nothing_and_duplicate_nothing(serve):
-    server = serve(workers=2, env={"SANEX_MAX_ATTEMPTS": "1000"})
+    # Runs only: 200 one-run experiments' evaluations (their figures) would take the slots for minutes.
+    server = serve(workers=2, env={"SANEX_MAX_ATTEMPTS": "1000", "SANEX_EVALUATE": "on_request"})
     service_pid = server.proc.pid
     # experiment i is submitted by client i % CLIENTS; the first RESUBMITTED again by the client after it
     plans = {c: [i for i in range(EXPERIMENTS) if i % CLIENTS == c] for c in range(CLIENTS)}

@@ -58,6 +58,7 @@ def create_app(settings: Settings) -> FastAPI:
             settings.lease_seconds,
             listeners=[live],
             evaluation_attempts=settings.max_attempts,
+            evaluate=settings.evaluate,
         )
         app.state.settings, app.state.catalog, app.state.jobs, app.state.live = settings, catalog, jobs, live
         app.state.web_viewer = WebViewerFiles(settings.data_dir)

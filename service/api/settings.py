@@ -10,6 +10,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.jobs.manager import Evaluate
+
 _UNITS = {
     "B": 1,
     "KB": 10**3,
@@ -53,6 +55,11 @@ class Settings(BaseSettings):
     log_format: Literal["text", "json"] = Field("text", description="json: one JSON object per log line")
     ray_address: str | None = None
     max_attempts: int = Field(3, ge=1, description="failed or lost attempts before a run is failed")
+    evaluate: Evaluate = Field(
+        Evaluate.ON_END,
+        description="on_end: each experiment's evaluation computed as its runs go and end; "
+        "on_request: only once a report or figure of it is asked for (many small experiments nobody reads)",
+    )
     lease_seconds: float = Field(120.0, gt=0, description="a worker that stays silent this long has lost its job")
     max_decision_steps: int = Field(
         2_000_000, ge=1, description="cap on variants x seeds x episodes x steps of one experiment"

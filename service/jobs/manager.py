@@ -23,6 +23,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from typing import Protocol
 
 import pyarrow as pa
@@ -42,6 +43,13 @@ from workers.executors import Episode, Executor, Failed, Finished, InProcessExec
 log = logging.getLogger("sanex.jobs")
 
 POLL_SECONDS = 0.2  # how often an idle slot looks for queued runs, and a busy one for its job's events
+
+
+class Evaluate(StrEnum):
+    """When an experiment's evaluation is queued."""
+
+    ON_END = "on_end"  # its stages as the runs store their checkpoints, its report once they end
+    ON_REQUEST = "on_request"  # nothing until a report or figure of it is asked for
 
 
 class EpisodeListener(Protocol):
@@ -70,11 +78,13 @@ class JobManager:
         lease_seconds: float,
         listeners: Sequence[EpisodeListener] = (),
         evaluation_attempts: int = 3,
+        evaluate: Evaluate = Evaluate.ON_END,
     ) -> None:
         self.catalog = catalog
         self.executor = executor
         self.lease_seconds = lease_seconds
         self.evaluation_attempts = evaluation_attempts  # failures before an evaluation job is failed
+        self.evaluate = evaluate
         self.listeners = list(listeners)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -261,9 +271,12 @@ class JobManager:
         checkpoints its runs will have (while they go), and, once every run has ended, the
         report of what they stored; then log the evaluation's progress (``GET .../evaluation``'s
         body) as an ``evaluation`` event if it moved. Never raises: an experiment that cannot be
-        evaluated yet (nothing stored) has nothing ready."""
+        evaluated yet (nothing stored) has nothing ready. With ``Evaluate.ON_REQUEST``, an
+        experiment whose report nobody asked for yet (no evaluation job) has nothing ready either."""
         queued: list[str] = []
         with self._advancing:  # one at a time, so the progress is logged in the order it was read
+            if self.evaluate == Evaluate.ON_REQUEST and not self.catalog.evaluation_jobs(experiment_id):
+                return queued
             try:
                 shown = evaluations.target(self.catalog, experiment_id, eager=True)
                 queued += evaluations.advance(self.catalog, shown, self.evaluation_attempts, report=False)
