@@ -16,12 +16,13 @@ copy's evaluation attempts), and from the service's launch; per stage, its jobs,
 seconds and the longest; then the HTML and the JSON, from the store. CPU is the service's and its
 worker processes' user + system time since the launch. ``--publish DIR`` then writes the report
 (JSON, Markdown, HTML) and its figures into DIR with `sanex report`, from the store.
-``--tail`` replays the wait after the last run: it drops nothing at first (the service
-completes the stored evaluation, e.g. the stages a newer version adds), then drops the jobs
-that only the last run's end makes ready (that run's run stage at the last checkpoint, its
-seed's stage and the shared stage there, the figures and the experiment stage) with what they stored, starts
-the service again, and times those jobs alone, on slots that nothing else needs (q = 0 of
-docs/performance.md, "The wait after the last run").
+``--tail`` replays the wait after the last run: it drops only the figures and the report at
+first (the service completes the stored evaluation, e.g. the stages a newer version adds, and
+then computes them again), then drops the jobs that only the last run's end makes ready (that
+run's run stage at the last checkpoint, its seed's stage and the shared stage there, the figures
+and the experiment stage) with what they stored, starts the service again, and times those jobs
+alone, on slots that nothing else needs (q = 0 of docs/performance.md, "The wait after the last
+run").
 ``--synchronous`` instead times, in this process, what the first report's request computed
 before evaluation jobs (the reference of docs/performance.md, "The first report"): loading every
 run, then ``evaluate_experiment`` with nothing known and every figure in both formats;
@@ -203,7 +204,9 @@ def main(argv: list[str] | None = None) -> int:
         experiment_id = args.experiment or newest_experiment(catalog)
         if catalog.get_experiment(experiment_id) is None:
             parser.error(f"--experiment: no experiment {experiment_id!r}")
-        if not args.tail:
+        if args.tail:
+            forget_whole(catalog, experiment_id)
+        else:
             catalog.forget_results(experiment_id)
         runs = catalog.list_runs(experiment_id)
         pairs = sum(catalog.count_pairs(r.id) for r in runs)
@@ -250,6 +253,14 @@ def first_job_started(db: Path, experiment_id: str, since: dt.datetime | None = 
         return min(t for t in started if since is None or t >= since)
     finally:
         catalog.close()
+
+
+def forget_whole(catalog: Catalog, experiment_id: str) -> None:
+    """Drop the stages of every run (the figures, the report) and what they stored, keeping every
+    measure: the report waits for every other stage again, so the stages a newer version adds
+    are computed before it (a report an older version stored would count as the evaluation done)."""
+    whole = [job.id for job in catalog.evaluation_jobs(experiment_id) if job.stage in (FIGURES, EXPERIMENT)]
+    catalog.forget_evaluation_jobs(experiment_id, whole, [])
 
 
 def forget_tail(db: Path, experiment_id: str) -> list[str]:
