@@ -68,6 +68,7 @@ from benchmarks.bench_protocol import (  # noqa: E402
 )
 from service.api.settings import Settings  # noqa: E402
 from service.jobs.evaluations import COVERAGE, EXPERIMENT, FIGURES, RUN, SEED, SHARED, metric_key, spec_stage  # noqa: E402
+from service.jobs.stored_evaluation import checkpoint_key  # noqa: E402
 from storage.catalog import Catalog  # noqa: E402
 
 FROM_THE_STORE = (("html with its figures", "html"), ("json", "json"))  # once the report is stored
@@ -292,7 +293,7 @@ def forget_tail(db: Path, experiment_id: str) -> list[str]:
                 continue
             stage = spec_stage(job.spec)
             metrics += [(k[0], k[1], *metric_key(k, job.spec.get("fit"))) for k in stage.entries]
-            metrics += [(r, cc, COVERAGE, f"c{cc}") for r, cc in stage.coverage]
+            metrics += [(r, cc, COVERAGE, checkpoint_key(cc)) for r, cc in stage.coverage]
         catalog.forget_evaluation_jobs(experiment_id, [job.id for job in tail], metrics)
         return [job.id for job in tail]
     finally:

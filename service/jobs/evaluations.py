@@ -49,6 +49,7 @@ from service.jobs.stored_evaluation import (
     REPORT,
     EvaluationError,
     ExperimentReport,
+    checkpoint_key,
     checkpoints_for,
     data_key,
     default_checkpoints,
@@ -80,12 +81,12 @@ def metric_key(key: EntryKey, fit: str | None = None) -> tuple[str, str]:
     and its data ("c<c>": a checkpoint's data never changes; a shared entry's adds ``fit``)."""
     _, c, encoder, owner = key
     if encoder == "cross":
-        return f"cross:{owner}", f"c{c}"
+        return f"cross:{owner}", checkpoint_key(c)
     if encoder == "shared":
         if fit is None:
             raise ValueError("a shared entry is keyed by the runs its encoder was fitted on: fit missing")
-        return encoder, f"c{c}/{fit}"
-    return encoder, f"c{c}"
+        return encoder, f"{checkpoint_key(c)}/{fit}"
+    return encoder, checkpoint_key(c)
 
 
 def entry_rows(known: Known, fit: str | None = None) -> list[MetricRow]:
@@ -95,7 +96,7 @@ def entry_rows(known: Known, fit: str | None = None) -> list[MetricRow]:
         encoder, data = metric_key(key, fit)
         rows.append(MetricRow(key[0], key[1], encoder, METRICS_VERSION, data, v.model_dump(mode="json")))
     rows += [
-        MetricRow(r, c, COVERAGE, METRICS_VERSION, f"c{c}", v.model_dump(mode="json"))
+        MetricRow(r, c, COVERAGE, METRICS_VERSION, checkpoint_key(c), v.model_dump(mode="json"))
         for (r, c), v in known.coverage.items()
     ]
     return rows
@@ -114,7 +115,7 @@ def stored_known(
         if values is not None:
             found_entries[key] = MetricEntry.model_validate(values)
     for run_id, c in coverage:
-        values = catalog.get_metrics(run_id, c, COVERAGE, METRICS_VERSION, f"c{c}")
+        values = catalog.get_metrics(run_id, c, COVERAGE, METRICS_VERSION, checkpoint_key(c))
         if values is not None:
             found_coverage[(run_id, c)] = CoverageMetrics.model_validate(values)
     return Known(found_entries, found_coverage, strict=True)

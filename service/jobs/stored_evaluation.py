@@ -123,6 +123,12 @@ def cached(
     return {k: found[k] for k in keys}
 
 
+def checkpoint_key(c: int) -> str:
+    """The metrics table's data key of what depends on a run's first c episodes alone: stored
+    once, it never changes."""
+    return f"c{c}"
+
+
 def data_key(runs: list[RunRecord]) -> str:
     """Which stored episodes an evaluation of these runs is of."""
     return hashlib.sha256(json.dumps(sorted((r.id, r.episodes_done) for r in runs)).encode()).hexdigest()[:16]
@@ -199,7 +205,7 @@ def run_metrics_cached(catalog: Catalog, run: RunRecord, checkpoints: list[int] 
     shared_key = data_key(peers) if encoder == "shared" else None
 
     def key(c: int) -> MetricsKey:
-        return MetricsKey(run.id, c, encoder, shared_key or f"c{c}")
+        return MetricsKey(run.id, c, encoder, shared_key or checkpoint_key(c))
 
     def compute(missing: list[MetricsKey]) -> dict[MetricsKey, MetricEntry]:
         missing_cps = [k.checkpoint for k in missing]
