@@ -12,6 +12,8 @@ reported with every episode, ``peak_rss_mb`` of ``GET /runs/{id}``); the service
 peak (VmHWM of /proc, Linux) at the end. Then it waits for the report, which evaluation jobs
 compute on the same workers as the runs go, and prints how long after the last run's end it was
 stored, and each stage's jobs and worker time (``--seeds 0``: the thesis preset of one seed).
+``--stored EXPERIMENT --data-dir DIR`` runs nothing: it prints that wait, job by job, for an
+experiment that ran already (the service stopped).
 """
 
 from __future__ import annotations
@@ -127,6 +129,36 @@ def evaluation_stages(database: Path, experiment_id: str, since: dt.datetime | N
         catalog.close()
 
 
+def stored_wait(database: Path, experiment_id: str) -> int:
+    """``--stored``: the wait after the last run of an experiment that ran already, from its
+    DuckDB file (the service stopped): when the report was stored, and every evaluation job that
+    ended after the last run, with its start and end from that run's end."""
+    from storage.catalog import Catalog
+
+    catalog = Catalog(database, read_only=True)
+    try:
+        runs = catalog.list_runs(experiment_id)
+        if not runs or any(r.finished_at is None for r in runs):
+            raise SystemExit(f"--stored: experiment {experiment_id!r} has no runs, or runs that have not ended")
+        last = max(runs, key=lambda r: r.finished_at)
+        tail = []
+        for job in catalog.evaluation_jobs(experiment_id):
+            for a in catalog.evaluation_attempts(job.id):
+                if a["outcome"] == "succeeded" and a["finished_at"] > last.finished_at:
+                    start, end = ((a[k] - last.finished_at).total_seconds() for k in ("started_at", "finished_at"))
+                    tail.append((start, end, job.stage, job.id.split("/", 1)[1]))
+    finally:
+        catalog.close()
+    print(f"{experiment_id}: {len(runs)} runs, the last ({last.variant}, seed {last.seed}) ended {last.finished_at}")
+    for start, end, stage, what in sorted(tail):
+        print(f"  {start:+7.1f} s .. {end:+7.1f} s  {stage:<10} {what}")
+    reports = [end for _, end, stage, _ in tail if stage == "experiment"]
+    if not reports:
+        raise SystemExit("no report was stored after the last run ended")
+    print(f"the report stored {max(reports):.1f} s after the last run ended")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="thesis")
@@ -140,7 +172,14 @@ def main(argv: list[str] | None = None) -> int:
         "--data-dir", type=Path, help="keep the DuckDB file here (default: a temporary directory, removed)"
     )
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_protocol.json")
+    parser.add_argument(
+        "--stored", metavar="EXPERIMENT", help="run nothing: the wait after the last run of EXPERIMENT in --data-dir"
+    )
     args = parser.parse_args(argv)
+    if args.stored is not None:
+        if args.data_dir is None:
+            parser.error("--stored needs --data-dir, the service's data directory (the service stopped)")
+        return stored_wait(args.data_dir / "sanex.duckdb", args.stored)
     if (
         args.workers < 1
         or args.poll <= 0
