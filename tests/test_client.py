@@ -168,14 +168,14 @@ def test_the_client_waits_for_the_evaluation_jobs_that_compute_the_report(serve,
 
 @pytest.mark.slow
 def test_a_failed_evaluation_is_named_and_the_cli_retries_it(serve):
-    """One attempt per job: killing the worker processes during the experiment stage fails it.
+    """One attempt per job: killing the worker processes during the figures stage fails it.
     The client raises EvaluationFailed with the job, `sanex report` exits 1 naming it and saying
     how to retry, and `sanex report --retry` queues it again and prints the report."""
     server = serve(workers=2, env={"SANEX_MAX_ATTEMPTS": "1"})
     with Client(server.url) as sanex:
         exp = wait_experiment(sanex.http, sanex.submit({**SMALL, "name": "fails"})["id"])
         assert wait_report(sanex.http, exp["id"]).status_code == 200
-        # A report no one asked for yet: only its experiment stage is left to compute.
+        # A report no one asked for yet: only its figures and then its report are left to compute.
         with pytest.raises(NotReady):
             sanex.report(exp["id"], checkpoints=[1], wait=False)
 
@@ -190,7 +190,7 @@ def test_a_failed_evaluation_is_named_and_the_cli_retries_it(serve):
             return evaluation if evaluation["status"] == "failed" else None
 
         evaluation = wait_for(failed, 120, interval=0.3, what="the evaluation to fail")
-        assert evaluation["jobs_failed"] == 1 and "/experiment/" in evaluation["failed_job"]
+        assert evaluation["jobs_failed"] == 1 and "/figures/" in evaluation["failed_job"]
         with pytest.raises(EvaluationFailed) as refused:
             sanex.report(exp["id"], checkpoints=[1])
         assert refused.value.status == 409 and refused.value.evaluation == evaluation

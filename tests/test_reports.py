@@ -400,9 +400,9 @@ def test_html_places_figures_beside_the_tables_they_illustrate(report, figs):
 
 
 def test_one_figures_job_stores_every_figure_in_both_formats_and_one_job_the_report(tmp_path):
-    """The experiment stage is what a report costs once its runs' stages are stored: its one job
-    stores the report with every figure as PNG and SVG, so the HTML and any figure come from the
-    store; asking for the report again queues and computes nothing."""
+    """The figures and experiment stages are what a report costs once its runs' stages are
+    stored: one job stores every figure as PNG and SVG, one the report, so the HTML and any
+    figure come from the store; asking for the report again queues and computes nothing."""
     from service.jobs import evaluations
     from service.jobs.manager import JobManager
     from storage.catalog import Catalog
