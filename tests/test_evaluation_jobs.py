@@ -20,7 +20,8 @@ from engine.runner import JobSpec, run_job
 from evaluation.report import METRICS_VERSION, evaluate_experiment
 from service.jobs import evaluations
 from service.jobs.evaluation_tasks import MalformedResult, check_experiment_result, check_figures_result
-from service.jobs.manager import Evaluate, JobManager
+from service.jobs.manager import JobManager
+from service.jobs.scheduling import Evaluate
 from service.jobs.stored_evaluation import default_checkpoints, load_run, sweep_spec
 from storage.catalog import Catalog, ExperimentActive, StaleAttempt
 from storage.evaluation_queue import MetricRow

@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.jobs.manager import Evaluate
+from service.jobs.scheduling import Evaluate
 
 _UNITS = {
     "B": 1,

@@ -23,7 +23,6 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from enum import StrEnum
 from typing import Protocol
 
 import pyarrow as pa
@@ -34,6 +33,7 @@ from engine.runner import JobSpec, ResumeState
 from evaluation.progress import Coverage, episode_summary
 from service.jobs import evaluations
 from service.jobs.evaluation_tasks import MalformedResult
+from service.jobs.scheduling import Evaluate
 from service.jobs.stored_evaluation import EvaluationError, default_checkpoints
 from storage.catalog import Catalog, Claim, RunRecord, StaleAttempt
 from storage.evaluation_queue import EvaluationClaim
@@ -43,13 +43,6 @@ from workers.executors import Episode, Executor, Failed, Finished, InProcessExec
 log = logging.getLogger("sanex.jobs")
 
 POLL_SECONDS = 0.2  # how often an idle slot looks for queued runs, and a busy one for its job's events
-
-
-class Evaluate(StrEnum):
-    """When an experiment's evaluation is queued."""
-
-    ON_END = "on_end"  # its stages as the runs store their checkpoints, its report once they end
-    ON_REQUEST = "on_request"  # nothing until a report or figure of it is asked for
 
 
 class EpisodeListener(Protocol):
