@@ -17,9 +17,8 @@ experiment's stages (evaluation/stages.py) and enqueues each one whose inputs ar
   episodes.
 
 Job ids name what a job computes (and, for the figures and experiment stages, the stored
-episodes they are of),
-so enqueueing is idempotent: concurrent requests, retries and restarts never queue a stored or
-running computation twice. Checkpoints are the report's: the defaults of the experiment's
+episodes they are of), so enqueueing is idempotent: concurrent requests, retries and restarts
+never queue a stored or running computation twice. Checkpoints are the report's: the defaults of the experiment's
 episodes while its runs go, then of the episodes they stored (as ``GET .../report`` asks).
 """
 
@@ -324,24 +323,25 @@ def prepare(catalog: Catalog, job: EvaluationJob) -> Prepared:
     t = target(catalog, job.experiment_id, spec["checkpoints"])
     sweep = sweep_spec(t.experiment.spec, t.runs)
     runs = [load_run(catalog, r, commanded=False) for r in t.runs]
-    if job.stage == FIGURES:  # what the run stages stored, and the control steps Figs. 4.1 and 4.2 show
-        entries = [k for stage in t.plan.runs.values() for k in stage.entries]
-        coverage = [k for stage in t.plan.runs.values() for k in stage.coverage]
+    read = list(t.plan.runs.values())  # what earlier stages stored: the figures read the run stages'
+    if job.stage == EXPERIMENT:
+        read += [*t.plan.seeds.values(), *t.plan.shared.values()]  # the report every stage's
+    entries = [k for stage in read for k in stage.entries]
+    coverage = [k for stage in t.plan.runs.values() for k in stage.coverage]
+    known = stored_known(catalog, entries, coverage, t.fit)
+    if job.stage == FIGURES:  # and the control steps Figs. 4.1 and 4.2 show
         tables = [r for r, p in zip(runs, t.planned, strict=True) if p.in_tables]
         shown = window_run(first_runs(tables))
         window = None if shown is None else catalog.control_steps_table(shown.run_id, episode_from=0, episode_to=0)
         names = list(figure_names(sweep.fields if sweep is not None else ()))
-        figures = FiguresTask(runs, t.checkpoints, sweep, stored_known(catalog, entries, coverage), window)
+        figures = FiguresTask(runs, t.checkpoints, sweep, known, window)
 
         def figure_rows(value: object) -> tuple[list[MetricRow], list[ReportRow]]:
             bodies = check_figures_result(value, names)
             return [], [ReportRow(t.figure_key(n), METRICS_VERSION, t.data_key, b) for n, b in bodies.items()]
 
         return Prepared(Call(figures), figure_rows)
-    stages = (*t.plan.runs.values(), *t.plan.seeds.values(), *t.plan.shared.values())
-    entries = [k for stage in stages for k in stage.entries]
-    coverage = [k for stage in t.plan.runs.values() for k in stage.coverage]
-    task = ExperimentTask(runs, t.checkpoints, sweep, stored_known(catalog, entries, coverage, t.fit))
+    task = ExperimentTask(runs, t.checkpoints, sweep, known)
 
     def report_rows(value: object) -> tuple[list[MetricRow], list[ReportRow]]:
         body = check_experiment_result(value)
